@@ -1,0 +1,1 @@
+"""SinuSim bench package."""

@@ -1,0 +1,1 @@
+"""SinuSim controller package."""

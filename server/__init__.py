@@ -1,0 +1,1 @@
+"""SinuSim server package."""

@@ -1,0 +1,127 @@
+"""Tissue fracture law, eq (1)-(2) and Tables 1-2."""
+
+import math
+
+import numpy as np
+import pytest
+from pydantic import ValidationError
+
+from controller import paper
+from controller.tissue import (
+    TissueModel,
+    TissueParams,
+    TissuePhase,
+    cutting_slope_gf_per_mm,
+    fracture_displacement_mm,
+    fracture_force_gf,
+    loading_force_gf,
+    static_force_gf,
+)
+
+P = TissueParams()
+
+
+@pytest.mark.parametrize("x", [0.0, 1.0, 7.5, 14.46, 20.0])
+def test_static_force_matches_table1(x):
+    assert static_force_gf(x, P) == pytest.approx(0.008 * x**3 + 2.087 * x**2 + 8.766 * x, rel=1e-12)
+
+
+@pytest.mark.parametrize("v", [10.0, 100.0, 287.5, 500.0])
+def test_rate_polynomials_match_table1(v):
+    assert fracture_displacement_mm(v, P) == pytest.approx(0.0001 * v**2 - 0.0575 * v + 19.21)
+    assert fracture_force_gf(v, P) == pytest.approx(0.001 * v**2 - 1.176 * v + 697.1)
+    assert cutting_slope_gf_per_mm(v, P) == pytest.approx(
+        1e-7 * v**4 - 7e-5 * v**3 + 0.0101 * v**2 + 0.0485 * v - 79.313
+    )
+
+
+def test_fracture_force_is_continuous_with_static_force_at_100_mm_min():
+    # The unit reading of SPEC-NOTES: F_s(x_f(100)) ~ F_f(100) ~ 5.8 N.
+    xf = fracture_displacement_mm(100.0, P)
+    assert static_force_gf(xf, P) == pytest.approx(fracture_force_gf(100.0, P), rel=0.01)
+    assert fracture_force_gf(100.0, P) * paper.GRAM_FORCE_N == pytest.approx(5.78, abs=0.01)
+
+
+def test_loading_force_viscous_term_constant_and_local():
+    x, v = 5.0, 200.0
+    vt = v * P.relaxation_b / P.relaxation_k
+    want = static_force_gf(x, P) + P.relaxation_k * vt * (1 - math.exp(-x / vt))
+    assert loading_force_gf(x, v, P) == pytest.approx(want)
+    local = TissueParams(stiffness_mode="local")
+    k = 3 * 0.008 * x**2 + 2 * 2.087 * x + 8.766
+    assert loading_force_gf(x, v, local) == pytest.approx(static_force_gf(x, P) + k * vt * (1 - math.exp(-x / vt)))
+    assert loading_force_gf(-1.0, v, P) == 0.0
+
+
+def test_loading_force_is_vectorised():
+    f = loading_force_gf(np.array([0.0, 2.0, 4.0]), np.array([100.0, 100.0, 100.0]), P)
+    assert f.shape == (3,) and f[0] == 0.0 and f[1] < f[2]
+
+
+def _push(model, v_m_s, *, start_mm=-8.0, stop_mm=25.0, dt=1e-3):
+    pos = start_mm / 1000
+    out = []
+    while pos * 1000 < stop_mm:
+        out.append((pos, model.step(pos, v_m_s)))
+        pos += v_m_s * dt
+    return out
+
+
+@pytest.mark.parametrize("v_mm_min", [60.0, 100.0, 400.0])
+def test_fracture_happens_at_xf_of_rate_and_latches(v_mm_min):
+    model = TissueModel(P)
+    trace = _push(model, v_mm_min / 60000)
+    first = next(i for i, (_, s) in enumerate(trace) if s.fracture_just_happened)
+    xf = fracture_displacement_mm(v_mm_min, P)
+    assert trace[first][1].indentation_mm == pytest.approx(xf, abs=v_mm_min / 60000 * 1e-3 * 1000 + 1e-9)
+    assert trace[first - 1][1].indentation_mm < xf
+    assert model.fracture_rate_mm_min == pytest.approx(v_mm_min)
+    # Latched: pulling back out leaves it fractured, and only reset() heals it.
+    model.step(-0.02, -0.01)
+    assert model.phase is TissuePhase.FRACTURED
+    model.reset()
+    assert model.step(-0.02, 0.0).phase is TissuePhase.NO_CONTACT
+
+
+def test_phase_sequence_no_contact_loading_fractured():
+    model = TissueModel(P)
+    phases = [s.phase for _, s in _push(model, 100 / 60000)]
+    compressed = [p for i, p in enumerate(phases) if i == 0 or p != phases[i - 1]]
+    assert compressed == [TissuePhase.NO_CONTACT, TissuePhase.LOADING, TissuePhase.FRACTURED]
+
+
+def test_cutting_force_after_fracture_follows_slope_and_drops():
+    model = TissueModel(P)
+    trace = _push(model, 100 / 60000, stop_mm=P.surface_position_mm + 20)
+    i = next(i for i, (_, s) in enumerate(trace) if s.fracture_just_happened)
+    peak = trace[i][1].force_n
+    later = trace[i + 3000][1]  # 3 s later at 100 mm/min: 5 mm further
+    a = cutting_slope_gf_per_mm(model.fracture_rate_mm_min, P)
+    want = (fracture_force_gf(model.fracture_rate_mm_min, P) + a * (later.indentation_mm - model.fracture_x_mm)) * paper.GRAM_FORCE_N
+    assert later.force_n == pytest.approx(want, rel=1e-9)
+    assert later.force_n < peak
+
+
+def test_rate_seen_by_law_is_the_rate_at_fracture_not_later():
+    model = TissueModel(P)
+    _push(model, 50 / 60000, stop_mm=P.surface_position_mm + fracture_displacement_mm(50, P) + 0.01)
+    xf_latched = model.fracture_x_mm
+    model.step((P.surface_position_mm + 18) / 1000, 500 / 60000)
+    assert model.fracture_x_mm == xf_latched
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {"relaxation_k": float("nan")},
+        {"relaxation_b": -1.0},
+        {"surface_position_mm": float("inf")},
+        {"stiffness_mode": "cubic"},
+        {"rate_min_mm_min": 700.0},
+        {"static_force_coeffs_gf": (1.0, 2.0)},
+        {"unknown": 1.0},
+    ],
+)
+def test_bad_tissue_params_raise(kwargs):
+    with pytest.raises(ValidationError):
+        TissueParams(**kwargs)
