@@ -71,6 +71,9 @@ class TissueParams(BaseModel):
     rate_max_mm_min: float = Field(
         600.0, gt=0, le=1e4, description="Indentation rates above this are lowered to it [mm/min]."
     )
+    rate_filter_s: float = Field(
+        0.2, ge=0, le=5, description="Time constant of the low-pass filter on the indentation rate [s]."
+    )
 
     @model_validator(mode="after")
     def _rate_range(self) -> "TissueParams":
@@ -176,6 +179,7 @@ class TissueModel:
 
     def reset(self) -> None:
         """Intact tissue, no contact."""
+        self.rate_mm_min = 0.0
         self.fractured = False
         self.fracture_rate_mm_min = float("nan")
         self.fracture_x_mm = float("nan")
@@ -189,14 +193,19 @@ class TissueModel:
         """Indentation below the surface [mm] of a tool at ``position_m`` [m]."""
         return position_m * MM_PER_M - self.params.surface_position_mm
 
-    def step(self, position_m: float, velocity_m_s: float) -> TissueState:
-        """Advance the phase for a tool at ``position_m`` [m] moving at ``velocity_m_s``.
+    def step(self, position_m: float, velocity_m_s: float, dt_s: float) -> TissueState:
+        """Advance by ``dt_s`` [s] for a tool at ``position_m`` [m] moving at ``velocity_m_s``.
 
-        Returns the tissue reaction force [N] (>= 0, opposing indentation).
+        The indentation rate the law sees is ``velocity_m_s`` low-pass filtered
+        with ``rate_filter_s``: sensor noise on the tool velocity must not
+        move x_f(v). Returns the tissue reaction force [N] (>= 0).
         """
         p = self.params
         x = self.indentation_mm(position_m)
-        v = velocity_m_s * MM_PER_M * S_PER_MIN
+        v_now = velocity_m_s * MM_PER_M * S_PER_MIN
+        alpha = 1.0 if p.rate_filter_s == 0 else dt_s / (p.rate_filter_s + dt_s)
+        self.rate_mm_min += alpha * (v_now - self.rate_mm_min)
+        v = self.rate_mm_min
         just = False
         if not self.fractured:
             if x <= 0.0:

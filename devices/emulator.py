@@ -24,6 +24,7 @@ import argparse
 import collections
 import os
 import random
+import signal
 import sys
 import threading
 import time
@@ -38,9 +39,9 @@ from devices.serial_sensor import PROTOCOLS, SEQ_MODULUS, WireProtocol, encode_a
 
 #: Bits on the wire per byte with 8N1 framing (start + 8 data + stop).
 BITS_PER_BYTE_8N1: int = 10
-#: Longest burst allowed to catch up after a late wake-up [s]; a UART cannot
-#: send faster than the baud rate, so lateness beyond this is not made up.
-MAX_CATCH_UP_S: float = 0.02
+#: Lateness made up after a late wake-up [s]; beyond it the backlog is dropped
+#: (as if the Arduino had been slow), so no burst ever exceeds this much data.
+MAX_CATCH_UP_S: float = 0.05
 
 ForceFunction = Callable[[float], float]
 
@@ -254,17 +255,25 @@ class FakeArduino:
 
     def _run(self) -> None:
         byte_time_s = BITS_PER_BYTE_8N1 / self.baud
-        t_next = time.monotonic()
+        t_next = time.monotonic()  # when the wire is free for the next byte [s]
         while not self._stop.is_set():
             now = time.monotonic()
             if not self.connected or now < self._paused_until:
                 self._stop.wait(0.002)
                 t_next = time.monotonic()
                 continue
-            data, is_sample = self._next_chunk()
-            self._write(data)
-            self._lines += is_sample
-            t_next = max(t_next + len(data) * byte_time_s, time.monotonic() - MAX_CATCH_UP_S)
+            # Send everything due by now in one write: a late wake-up (GIL, busy
+            # CPU) then costs latency, not throughput.
+            t_next = max(t_next, now - MAX_CATCH_UP_S)
+            batch = bytearray()
+            lines = 0
+            while t_next <= now:
+                data, is_sample = self._next_chunk()
+                batch += data
+                lines += is_sample
+                t_next += len(data) * byte_time_s
+            self._write(bytes(batch))
+            self._lines += lines
             delay_s = t_next - time.monotonic()
             if delay_s > 0:
                 self._stop.wait(delay_s)
@@ -291,6 +300,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         file=sys.stderr,
         flush=True,
     )
+    # SIGTERM exits through ``finally`` too, so the symlink is removed.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     try:
         while True:
             time.sleep(3600)

@@ -8,7 +8,7 @@ Wire protocols (one line per sample, ASCII, terminated by CR, LF or CRLF):
     ``seq,counts,CS``: ``seq`` is a decimal sample counter 0..255 that wraps,
     ``counts`` the reading, ``CS`` the checksum as two hex digits, defined as
     the sum of the bytes of ``"seq,counts"`` (everything before the second
-    comma) modulo 256: ``17,1001,3B\\r\\n``. A missing sequence number counts one
+    comma) modulo 256: ``17,1001,56\\r\\n``. A missing sequence number counts one
     ``seq_gaps`` event (a frame lost to a checksum error therefore also shows
     up as a gap at the next good frame); the first frame after a (re)connect
     never counts as a gap.

@@ -19,6 +19,7 @@ from controller.tissue import (
 )
 
 P = TissueParams()
+P_RAW = TissueParams(rate_filter_s=0.0)  # the law itself, no rate filter
 
 
 @pytest.mark.parametrize("x", [0.0, 1.0, 7.5, 14.46, 20.0])
@@ -62,14 +63,14 @@ def _push(model, v_m_s, *, start_mm=-8.0, stop_mm=25.0, dt=1e-3):
     pos = start_mm / 1000
     out = []
     while pos * 1000 < stop_mm:
-        out.append((pos, model.step(pos, v_m_s)))
+        out.append((pos, model.step(pos, v_m_s, dt)))
         pos += v_m_s * dt
     return out
 
 
 @pytest.mark.parametrize("v_mm_min", [60.0, 100.0, 400.0])
 def test_fracture_happens_at_xf_of_rate_and_latches(v_mm_min):
-    model = TissueModel(P)
+    model = TissueModel(P_RAW)
     trace = _push(model, v_mm_min / 60000)
     first = next(i for i, (_, s) in enumerate(trace) if s.fracture_just_happened)
     xf = fracture_displacement_mm(v_mm_min, P)
@@ -77,10 +78,10 @@ def test_fracture_happens_at_xf_of_rate_and_latches(v_mm_min):
     assert trace[first - 1][1].indentation_mm < xf
     assert model.fracture_rate_mm_min == pytest.approx(v_mm_min)
     # Latched: pulling back out leaves it fractured, and only reset() heals it.
-    model.step(-0.02, -0.01)
+    model.step(-0.02, -0.01, 1e-3)
     assert model.phase is TissuePhase.FRACTURED
     model.reset()
-    assert model.step(-0.02, 0.0).phase is TissuePhase.NO_CONTACT
+    assert model.step(-0.02, 0.0, 1e-3).phase is TissuePhase.NO_CONTACT
 
 
 def test_phase_sequence_no_contact_loading_fractured():
@@ -106,7 +107,7 @@ def test_rate_seen_by_law_is_the_rate_at_fracture_not_later():
     model = TissueModel(P)
     _push(model, 50 / 60000, stop_mm=P.surface_position_mm + fracture_displacement_mm(50, P) + 0.01)
     xf_latched = model.fracture_x_mm
-    model.step((P.surface_position_mm + 18) / 1000, 500 / 60000)
+    model.step((P.surface_position_mm + 18) / 1000, 500 / 60000, 1e-3)
     assert model.fracture_x_mm == xf_latched
 
 
@@ -125,3 +126,20 @@ def test_rate_seen_by_law_is_the_rate_at_fracture_not_later():
 def test_bad_tissue_params_raise(kwargs):
     with pytest.raises(ValidationError):
         TissueParams(**kwargs)
+
+
+def test_rate_filter_keeps_velocity_noise_from_moving_xf():
+    rng = np.random.default_rng(0)
+    noisy, clean, raw = TissueModel(P), TissueModel(P), TissueModel(P_RAW)
+    v = 70 / 60000
+    pos = -0.008
+    while pos < 0.02:
+        jitter = v * 0.5 * rng.standard_normal()
+        noisy.step(pos, v + jitter, 1e-3)
+        raw.step(pos, v + jitter, 1e-3)
+        clean.step(pos, v, 1e-3)
+        pos += v * 1e-3
+    assert noisy.fractured and clean.fractured
+    assert abs(noisy.fracture_x_mm - clean.fracture_x_mm) < 0.1
+    # Without the filter the same noise moves x_f by much more.
+    assert abs(raw.fracture_x_mm - clean.fracture_x_mm) > abs(noisy.fracture_x_mm - clean.fracture_x_mm)

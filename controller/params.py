@@ -1,0 +1,82 @@
+"""The tunable parameter groups, defined once for the code, REST, storage and export.
+
+Groups: ``tissue`` (eq 1-2), ``controller`` (Section 4.2 and the variant),
+``observer`` (eq 6), ``operator`` (the simulated rig's arm, load cell and
+operator) and ``virtual_tool`` (the admittance tool). ``RigParams`` holds
+them all; ``REDESIGN_FIELDS`` names the changes that need an offline
+re-design rather than a swap at a step boundary.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from controller import paper
+from controller.mpc import MpcParams
+from controller.plant import ArmParams
+from controller.tissue import TissueParams
+from controller.virtual_env import VirtualToolParams
+
+ControllerName = Literal["qmm-du", "qmm-u", "kothare", "pd"]
+CONTROLLER_NAMES: tuple[str, ...] = ("qmm-du", "qmm-u", "kothare", "pd")
+
+
+class ControllerParams(MpcParams):
+    """Which controller runs, on which model set, with the MPC settings."""
+
+    name: ControllerName = Field("qmm-du", description="Controller: qmm-du (the paper), qmm-u, kothare or pd.")
+    model: Literal["paper", "derived"] = Field("derived", description="Model set the controller and observer use.")
+
+
+class ObserverParams(BaseModel):
+    """Robust observer design, eq (6)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    decay_rate: float = Field(
+        0.9, gt=0.05, le=0.9999, description="Decay rate rho of the closed-loop (position-output) observer; see docs/CONTROLLER.md."
+    )
+
+
+class OperatorParams(BaseModel):
+    """The simulated rig: the operator's arm, its push and the load cell."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    arm: ArmParams = Field(default_factory=ArmParams, description="The true arm of the simulated operator (Table 3 by default).")
+    mode: Literal["profile", "interactive"] = Field(
+        "profile", description="Follow a force profile, or the push set from the dashboard."
+    )
+    profile: str = Field("medium", min_length=1, max_length=200, description="Shipped profile name or path to a t,force CSV.")
+    push_n: float = Field(0.0, ge=0, le=8, description="Interactive push of the simulated operator [N].")
+    push_rate_n_per_s: float = Field(4.0, gt=0, le=100, description="How fast the simulated hand follows the push target [N/s].")
+    sensor_noise_n: float = Field(0.01, ge=0, le=1, description="Load-cell noise, standard deviation [N].")
+    sensor_quantum_n: float = Field(0.005, ge=0, le=0.5, description="Load-cell quantisation step [N].")
+    sensor_rate_hz: float = Field(125.0, gt=1, le=10000, description="Load-cell sample rate; held between samples [Hz].")
+    start_position_m: float = Field(-0.015, ge=-0.05, le=0.05, description="Where the tool rests at the start of a trial [m].")
+
+
+class RigParams(BaseModel):
+    """All parameter groups."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    tissue: TissueParams = Field(default_factory=TissueParams)
+    controller: ControllerParams = Field(default_factory=ControllerParams)
+    observer: ObserverParams = Field(default_factory=ObserverParams)
+    operator: OperatorParams = Field(default_factory=OperatorParams)
+    virtual_tool: VirtualToolParams = Field(default_factory=VirtualToolParams)
+
+
+GROUPS: dict[str, type[BaseModel]] = {
+    "tissue": TissueParams,
+    "controller": ControllerParams,
+    "observer": ObserverParams,
+    "operator": OperatorParams,
+    "virtual_tool": VirtualToolParams,
+}
+
+#: Groups whose change needs design_stack() (slow, off the loop); the rest swap in at a step boundary.
+REDESIGN_GROUPS: frozenset[str] = frozenset({"controller", "observer"})

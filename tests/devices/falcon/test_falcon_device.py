@@ -1,0 +1,161 @@
+"""FalconDevice against the fake: homing, I/O loop, spring hold, clamp/ramp, faults."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from devices.base import DeviceState, HapticDevice
+from devices.falcon import FalconDevice, kinematics as kin, open_falcon
+from devices.falcon.errors import FalconError, FalconFirmwareMissingError, FalconHomingError, FalconNotHomedError
+from devices.falcon.fake import FakeFalcon
+from devices.falcon.firmware import FIRMWARE_ENV_VAR
+
+from falcon_helpers import wait_for  # type: ignore[import-not-found]
+
+Make = Callable[..., tuple[FalconDevice, FakeFalcon]]
+
+
+def test_open_falcon_returns_unopened_haptic_device() -> None:
+    dev = open_falcon(0)
+    assert isinstance(dev, HapticDevice)
+    assert dev.state.state is DeviceState.DISCONNECTED
+
+
+def test_open_uploads_firmware_then_waits_for_homing(make_device: Make, firmware_file: Path, firmware_image: bytes) -> None:
+    dev, fake = make_device(expected_image=firmware_image, device=dict(firmware_path=firmware_file, wait_for_homing=False))
+    dev.open()
+    assert fake.upload_attempts == 1 and fake.firmware_running
+    assert dev.state.state is DeviceState.CONNECTING and "move the grip through its full range" in dev.state.reason
+    with pytest.raises(FalconNotHomedError, match="not homed yet.*move the grip through its full range"):
+        dev.command_force(1.0)
+    time.sleep(0.1)
+    assert not dev.homed and np.all(dev.output_force_n == 0) and fake.last_motor_units == (0, 0, 0)
+    fake.do_homing_motion()
+    assert wait_for(lambda: dev.state.state is DeviceState.OK)
+    dev.command_force(1.0)  # accepted now
+
+
+def test_open_without_firmware_file_names_the_env_var(make_device: Make, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(FIRMWARE_ENV_VAR, raising=False)
+    dev, _ = make_device()
+    with pytest.raises(FalconFirmwareMissingError, match="SINUSIM_FALCON_FIRMWARE"):
+        dev.open()
+    assert dev.state.state is DeviceState.FAULT and "SINUSIM_FALCON_FIRMWARE" in dev.state.reason
+
+
+def test_homing_timeout_error_names_the_fix(make_device: Make) -> None:
+    dev, fake = make_device(firmware_loaded=True, device=dict(homing_timeout_s=0.3))
+    t0 = time.monotonic()
+    with pytest.raises(FalconHomingError, match=r"homing did not finish within 0.3 s: move the grip through its full range"):
+        dev.open()
+    assert time.monotonic() - t0 < 3.0
+    assert dev.state.state is DeviceState.FAULT and "move the grip" in dev.state.reason
+    assert fake.last_motor_units == (0, 0, 0)
+
+
+def test_io_loop_runs_near_1khz(make_device: Make) -> None:
+    dev, fake = make_device(firmware_loaded=True, homed=True)
+    dev.open()
+    time.sleep(1.5)
+    stats = dev.stats
+    # Generous: a loaded 2-core CI box may lose cycles; the loop never bursts above its rate.
+    assert 500 <= stats.loop_rate_hz <= 1100, stats
+    assert stats.errors == 0 and stats.malformed == 0
+    assert fake.packets_answered >= stats.loops
+
+
+def test_position_and_velocity_follow_the_grip(make_device: Make) -> None:
+    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(axes=3))
+    dev.open()
+    fake.move_grip(kin.WORKSPACE_CENTRE_M + [0.02, -0.01, 0.015])
+    assert wait_for(lambda: np.allclose(dev.read_3d().position_m, [0.02, -0.01, 0.015], atol=2e-4))
+    assert dev.read().position_m == pytest.approx(0.02, abs=2e-4)
+    fake.set_hand_force([1.0, 0.0, 0.0])  # free axis: the grip accelerates along x
+    assert wait_for(lambda: dev.read().velocity_m_s > 0.01, timeout_s=2.0)
+
+
+def test_one_axis_mode_holds_y_and_z_with_a_spring(make_device: Make) -> None:
+    dev, fake = make_device(firmware_loaded=True, homed=True, start_position_m=kin.WORKSPACE_CENTRE_M + [0, 0.02, -0.02],
+                            device=dict(ramp_s=0.05))
+    dev.open()
+    # Pulled back to the centre on y and z ...
+    assert wait_for(lambda: np.all(np.abs(fake.position_m[1:] - kin.WORKSPACE_CENTRE_M[1:]) < 1e-3), timeout_s=5.0)
+    # ... and held against a 2 N push: about 2 N / 800 N/m = 2.5 mm.
+    fake.set_hand_force([0.0, 2.0, -2.0])
+    time.sleep(1.0)
+    offset = fake.position_m - kin.WORKSPACE_CENTRE_M
+    assert 1.5e-3 < offset[1] < 3.5e-3 and -3.5e-3 < offset[2] < -1.5e-3
+    # x stays free: a push on x moves it to the stop.
+    fake.set_hand_force([2.0, 0.0, 0.0])
+    assert wait_for(lambda: fake.position_m[0] > 0.04, timeout_s=3.0)
+
+
+def test_force_is_clamped_to_8n_and_ramped(make_device: Make) -> None:
+    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(ramp_s=0.4))
+    dev.open()
+    dev.command_force(20.0)
+    seen: list[tuple[float, float]] = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 0.8:
+        seen.append((time.monotonic() - t0, float(np.linalg.norm(fake.last_motor_force_n))))
+        time.sleep(0.005)
+    peak = max(f for _, f in seen)
+    assert peak <= 8.0 * 1.01  # motor-unit quantisation
+    assert peak > 7.5
+    early = [f for t, f in seen if t < 0.1]
+    assert early and max(early) < 6.0  # still ramping
+    assert dev.output_force_n[0] == pytest.approx(8.0, abs=0.05)
+    dev.command_force(-3.0)
+    assert wait_for(lambda: dev.output_force_n[0] == pytest.approx(-3.0, abs=0.05))
+    dev.command_force(float("nan"))
+    assert wait_for(lambda: abs(dev.output_force_n[0]) < 0.05)
+
+
+def test_three_axis_mode(make_device: Make) -> None:
+    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(axes=3, ramp_s=0.0))
+    dev.open()
+    dev.command_force_3d([0.0, 3.0, 4.0])
+    assert wait_for(lambda: np.allclose(fake.last_motor_force_n, [0, 3, 4], atol=0.05))
+    dev.command_force_3d([0.0, 30.0, 40.0])
+    assert wait_for(lambda: np.allclose(fake.last_motor_force_n, [0, 4.8, 6.4], atol=0.08))
+    one_axis, _ = make_device(firmware_loaded=True, homed=True)
+    with pytest.raises(FalconError, match="needs a FalconDevice made with axes=3"):
+        one_axis.command_force_3d([1, 2, 3])
+
+
+def test_disconnect_faults_with_reason(make_device: Make) -> None:
+    dev, fake = make_device(firmware_loaded=True, homed=True)
+    dev.open()
+    dev.command_force(2.0)
+    fake.disconnect()
+    assert wait_for(lambda: dev.state.state is DeviceState.FAULT)
+    assert "USB disconnected" in dev.state.reason and "FAKE0001" in dev.state.reason
+    assert np.all(dev.output_force_n == 0)
+    dev.command_force(2.0)  # ignored after a fault, no exception
+    dev.close()
+    assert dev.state.state is DeviceState.FAULT
+
+
+def test_close_zeros_motors_and_joins_thread(make_device: Make) -> None:
+    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(ramp_s=0.0))
+    dev.open()
+    dev.command_force(5.0)
+    assert wait_for(lambda: abs(fake.last_motor_force_n[0]) > 4.5)
+    dev.close()
+    assert fake.last_motor_units == (0, 0, 0) and fake.closed
+    assert dev.state.state is DeviceState.DISCONNECTED
+    assert not any(t.name.startswith("falcon-io") and t.is_alive() for t in __import__("threading").enumerate())
+
+
+def test_constructor_validates_options() -> None:
+    with pytest.raises(ValueError, match="axes must be 1 or 3"):
+        FalconDevice(0, axes=2)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="axis must be"):
+        FalconDevice(0, axis="w")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="loop_hz"):
+        FalconDevice(0, loop_hz=0)

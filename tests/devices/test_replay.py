@@ -1,0 +1,99 @@
+"""ReplayForceSensor: CSV validation and playback on an injected clock."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from devices.base import DeviceState, ForceSensor
+from devices.replay import ReplayForceSensor, load_force_csv
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def _csv(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "trace.csv"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("", "empty file"),
+        ("t,force\n", "no data rows"),
+        ("time,f\n0,1\n", "line 1: header must name"),
+        ("t,force\n0,1\n0.1,2\n0.1,3\n", "line 4: time 0.1 s is not after"),
+        ("t,force\n0,1\n0.2,2\n0.1,3\n", "line 4"),
+        ("t,force\n0,1\n0.1,nan\n", "line 3: non-finite"),
+        ("t,force\n0,1\n0.1,abc\n", "line 3: expected numbers"),
+        ("t,force\n0,1\n0.1\n", "line 3: expected numbers"),
+    ],
+)
+def test_validation_names_the_row(tmp_path, text, match):
+    with pytest.raises(ValueError, match=match):
+        ReplayForceSensor(_csv(tmp_path, text))
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ValueError, match="cannot read replay file"):
+        load_force_csv(tmp_path / "absent.csv")
+
+
+def test_extra_columns_and_blank_lines_are_accepted(tmp_path):
+    times, forces = load_force_csv(_csv(tmp_path, "force, t ,note\n1.5,0,a\n\n2.5,0.5,b\n"))
+    assert times == [0.0, 0.5] and forces == [1.5, 2.5]
+
+
+def test_hold_playback_and_end(tmp_path):
+    clock = FakeClock()
+    sensor = ReplayForceSensor(_csv(tmp_path, "t,force\n1.0,0.5\n1.1,2.0\n1.3,-1.0\n"), clock=clock)
+    assert isinstance(sensor, ForceSensor)
+    assert sensor.state.state is DeviceState.DISCONNECTED
+    assert sensor.latest().seq == 0
+    sensor.open()
+    assert sensor.state.state is DeviceState.OK
+    assert sensor.latest() == (100.0, 0.5, 0.0, 1)
+    clock.now = 100.15  # between rows 2 and 3: row 2 held
+    sample = sensor.latest()
+    assert (sample.force_n, sample.seq) == (2.0, 2)
+    assert sample.t_measured == pytest.approx(100.1) and sample.age_s == pytest.approx(0.05)
+    assert not sensor.finished
+    clock.now = 105.0  # past the end: last value held, still ok, age grows
+    sample = sensor.latest()
+    assert (sample.force_n, sample.seq) == (-1.0, 3)
+    assert sample.age_s == pytest.approx(105.0 - 100.3)
+    assert sensor.finished and sensor.state.state is DeviceState.OK
+    assert sensor.duration_s == pytest.approx(0.3)
+    sensor.close()
+    assert sensor.state.state is DeviceState.DISCONNECTED
+
+
+def test_interpolated_playback(tmp_path):
+    clock = FakeClock()
+    sensor = ReplayForceSensor(
+        _csv(tmp_path, "t,force\n0,0\n0.2,2.0\n"), interpolate=True, clock=clock
+    )
+    sensor.open()
+    clock.now += 0.05
+    sample = sensor.latest()
+    assert sample.force_n == pytest.approx(0.5) and sample.age_s == 0.0 and sample.seq == 1
+    clock.now += 1.0
+    assert sensor.latest().force_n == 2.0
+
+
+def test_real_clock_playback(tmp_path):
+    sensor = ReplayForceSensor(_csv(tmp_path, "t,force\n0,1\n0.05,2\n"))
+    sensor.open()
+    assert sensor.latest().force_n == 1.0
+    while not sensor.finished:
+        pass  # <= 50 ms of busy wait on the real monotonic clock
+    assert sensor.latest().force_n == 2.0 and math.isfinite(sensor.latest().age_s)
