@@ -52,9 +52,11 @@ class MpcParams(BaseModel):
     tail_bound_min_n: float = Field(
         0.2, gt=0, le=20, description="Smallest input bound used for the tail when the feed-forward uses most of u_max [N]."
     )
-    solver_max_iter: int = Field(50, ge=5, le=500, description="Interior-point iteration limit.")
+    solver_max_iter: int = Field(100, ge=5, le=500, description="Interior-point iteration limit.")
     solver_tol: float = Field(1e-6, gt=0, le=1e-2, description="Clarabel gap and feasibility tolerance.")
-    solver_time_limit_s: float = Field(0.05, gt=0, le=10, description="Solver watchdog [s].")
+    solver_time_limit_s: float = Field(
+        1.0, gt=0, le=10, description="Solver watchdog [s]; a real-time loop also has its own deadline watchdog."
+    )
 
 
 @dataclass(frozen=True)
@@ -230,19 +232,24 @@ class QmmController:
         try:
             if not (np.all(np.isfinite(xi)) and np.all(np.isfinite(innovation)) and math.isfinite(u_offset_n)):
                 raise ValueError("non-finite input")
-            self._tail_u2.value = max(tail_bound_n, p.tail_bound_min_n) ** 2
             zeta = self.T @ xi
+            # Every LMI is homogeneous in (Phi, Y, gamma, X) against the square of the
+            # state, so the data are divided by s = |zeta|^2: gamma stays of order one
+            # whatever the size of the error, which keeps Clarabel well conditioned.
+            scale = max(float(zeta @ zeta), 1e-8)
+            root = math.sqrt(scale)
+            self._tail_u2.value = max(tail_bound_n, p.tail_bound_min_n) ** 2 / scale
             if self._du is None:
-                self._xi.value = zeta
+                self._xi.value = zeta / root
             else:
                 inn = np.zeros(self.n)
                 inn[: innovation.shape[0]] = innovation
-                self._free.value = self.A_v[region] @ zeta + self.T @ inn
+                self._free.value = (self.A_v[region] @ zeta + self.T @ inn) / root
                 self._b_now.value = self.B_v[region][:, 0]
-                self._stage_sqrt.value = math.sqrt(max(float(xi @ self._q_orig @ xi), 0.0))
+                self._stage_sqrt.value = math.sqrt(max(float(xi @ self._q_orig @ xi), 0.0)) / root
                 # Bound on the applied deviation delta = base + du.
-                self._u_lo.value = -p.u_max_n - u_offset_n - base
-                self._u_hi.value = p.u_max_n - u_offset_n - base
+                self._u_lo.value = (-p.u_max_n - u_offset_n - base) / root
+                self._u_hi.value = (p.u_max_n - u_offset_n - base) / root
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
                 self._prob.solve(
@@ -261,8 +268,8 @@ class QmmController:
             if self._du is None:
                 du = float((psi @ xi)[0])
             else:
-                du = float(self._du.value)
-            gamma = float(self._gamma.value)
+                du = float(self._du.value) * root
+            gamma = float(self._gamma.value) * scale
             if not (math.isfinite(du) and math.isfinite(gamma) and np.all(np.isfinite(psi))):
                 raise ValueError("non-finite solution")
             self.last_psi = psi

@@ -19,8 +19,8 @@ from controller.plant import ArmParams
 from controller.tissue import TissueParams
 from controller.virtual_env import VirtualToolParams
 
-ControllerName = Literal["qmm-du", "qmm-u", "kothare", "pd"]
-CONTROLLER_NAMES: tuple[str, ...] = ("qmm-du", "qmm-u", "kothare", "pd")
+ControllerName = Literal["qmm-du", "qmm-du-fast", "qmm-du-rt", "qmm-u", "kothare", "pd"]
+CONTROLLER_NAMES: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-rt", "qmm-u", "kothare", "pd")
 
 
 class ControllerParams(MpcParams):

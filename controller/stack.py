@@ -18,10 +18,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from controller.fast_qmm import design_fast_qmm
 from controller.mpc import MpcParams, MpcStep, QmmController, design_qmm
 from controller.observer import ObserverDesign, design_observer
 from controller.params import RigParams
 from controller.pd import PdController, design_pd
+from controller.rt_qmm import design_rt_qmm
 from controller.plant import ArmParams, model_set
 from controller.tissue import TissuePhase
 from controller.tracking import MM_PER_M, TrackingModel, build_tracking_model
@@ -80,7 +82,12 @@ def design_stack(params: RigParams, *, rate_hz: float = 200.0, arm: ArmParams | 
         ctl: Controller = design_pd(tm, u_max_n=cp.u_max_n)
     else:
         mpc = MpcParams(**{k: v for k, v in cp.model_dump().items() if k in MpcParams.model_fields})
-        ctl = design_qmm(cp.name, tm, mpc)
+        if cp.name == "qmm-du-fast":
+            ctl = design_fast_qmm(tm, mpc)
+        elif cp.name == "qmm-du-rt":
+            ctl = design_rt_qmm(tm, mpc)
+        else:
+            ctl = design_qmm(cp.name, tm, mpc)
     return StackDesign(params, rate_hz, tm, obs, ctl)
 
 

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 
 from controller import paper
+from controller.observer import design_observer
 from controller.plant import ModelSet, model_set
 from server.commands import CliError
 
@@ -29,7 +30,35 @@ def describe_model_set(ms: ModelSet) -> dict[str, Any]:
                 "observable": r.is_observable(),
             }
         )
-    return {"model": ms.name, "ts": ms.ts, "region_bounds_m": list(ms.region_bounds_m), "regions": regions}
+    return {
+        "model": ms.name,
+        "ts": ms.ts,
+        "region_bounds_m": list(ms.region_bounds_m),
+        "regions": regions,
+        "observer": describe_observer(ms),
+    }
+
+
+def observer_rate_for(ts: float) -> float:
+    """The paper's rho = sqrt(0.7) per 5 ms step, as the same decay per second at ``ts``."""
+    return paper.OBSERVER_DECAY_RATE ** (ts / paper.SAMPLE_TIME_S)
+
+
+def describe_observer(ms: ModelSet) -> dict[str, Any]:
+    """The eq (6) observer of this set at the paper's decay rate, with its numpy certificate."""
+    rho = observer_rate_for(ms.ts)
+    a = [r.A for r in ms.regions]
+    c = [r.C for r in ms.regions]
+    try:
+        d = design_observer(a, c, rho=rho)
+    except ValueError as exc:
+        return {"L": None, "rho": rho, "certified": False, "spectral_radius_per_region": None, "error": str(exc)}
+    return {
+        "L": d.L[:, 0].tolist(),
+        "rho": rho,
+        "certified": d.certified,
+        "spectral_radius_per_region": list(d.spectral_radius_per_region),
+    }
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -47,6 +76,8 @@ def _run(args: argparse.Namespace) -> int:
         for i, r in enumerate(out["regions"]):
             mods = ", ".join(f"{e['modulus']:.4f}@{e['angle']:+.3f}" for e in r["eig_A"])
             print(f"  region {i}: eig(A) = [{mods}], controllable={r['controllable']}, observable={r['observable']}")
+        ob = out["observer"]
+        print(f"  observer: rho = {ob['rho']:.4f}, certified = {ob['certified']}, L = {ob['L']}")
     return 0
 
 

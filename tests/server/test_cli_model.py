@@ -45,3 +45,20 @@ def test_model_bad_ts_is_one_line_error():
     )
     assert proc.returncode == 2
     assert proc.stderr.strip().count("\n") == 0 and "--ts" in proc.stderr
+
+
+@pytest.mark.parametrize("name", ["paper", "derived"])
+def test_model_json_reports_a_certified_observer(name, capsys):
+    main(["model", "--json", "--model", name])
+    ob = json.loads(capsys.readouterr().out)["observer"]
+    assert ob["certified"] is True
+    assert ob["rho"] == pytest.approx(np.sqrt(0.7))
+    assert len(ob["L"]) == 3
+    assert all(r < ob["rho"] + 1e-9 for r in ob["spectral_radius_per_region"])
+
+
+def test_model_json_observer_at_1ms_keeps_the_decay_per_second(capsys):
+    main(["model", "--json", "--ts", "0.001"])
+    ob = json.loads(capsys.readouterr().out)["observer"]
+    assert ob["rho"] == pytest.approx(np.sqrt(0.7) ** 0.2)
+    assert ob["certified"] is True

@@ -1,0 +1,280 @@
+"""``sinusim bench``: solver latency, loop timing and tracking of the controllers, in one run.
+
+Three sections, each compared against a baseline measured in the same run
+(the machine is shared and noisy, so only same-run ratios are meaningful):
+
+latency
+    Per-step wall time (median, p99, max) of the cvxpy reference (qmm-du),
+    the direct Clarabel solve (qmm-du-fast) and the 1 kHz law (qmm-du-rt) on
+    one common set of recorded closed-loop states; calls are interleaved
+    state by state so that all three see the same machine load.
+loop
+    ``server.loop.ControlLoop`` driving the simulated rig (``devices.sim``)
+    through the full ``ControlStack`` at 200 Hz (qmm-du-fast and qmm-du-rt)
+    and 1 kHz (qmm-du-rt), alone and with a thread that holds the GIL in
+    2 ms pure-Python bursts.
+tracking
+    RMSD [% of the reference span] of every controller on the shipped
+    profiles (``--quick``: the 'fast' profile only, since the cvxpy
+    controllers take ~30 ms per step).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller.params import ControllerParams, OperatorParams, RigParams
+from controller.plant import ArmParams
+from controller.profiles import SHIPPED_PROFILES, load_profile
+from controller.simulation import simulate
+from controller.stack import ControlStack, design_stack
+
+TRACKING_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-rt", "qmm-u", "kothare", "pd")
+LATENCY_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-rt")
+#: (rate [Hz], controller) pairs of the loop section.
+LOOP_CASES: tuple[tuple[float, str], ...] = ((200.0, "qmm-du-fast"), (200.0, "qmm-du-rt"), (1000.0, "qmm-du-rt"))
+GIL_BURST_S = 0.002
+GIL_PAUSE_S = 0.003
+
+
+@dataclass(frozen=True)
+class StepInput:
+    """Arguments of one recorded ``controller.step`` call."""
+
+    xi: NDArray[np.float64]
+    region: int
+    innovation: NDArray[np.float64]
+    u_offset_n: float
+    tail_bound_n: float
+
+
+def rig_params(controller: str, profile: str) -> RigParams:
+    """Rig parameters of a shipped profile (its arm) with ``controller``."""
+    spec = SHIPPED_PROFILES[profile]
+    return RigParams(
+        controller=ControllerParams(name=controller),  # type: ignore[arg-type]
+        operator=OperatorParams(arm=ArmParams().scaled(spec.arm_scale), profile=profile),
+    )
+
+
+def rmsd_percent(y: NDArray[np.float64], r: NDArray[np.float64]) -> float:
+    """100 RMS(y - r) / (max r - min r)."""
+    return float(100.0 * np.sqrt(np.mean((y - r) ** 2)) / (np.max(r) - np.min(r)))
+
+
+def _stats_ms(ms: NDArray[np.float64]) -> dict[str, float]:
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(np.max(ms))}
+
+
+def record_states(n_states: int, *, profile: str = "fast", controller: str = "qmm-du-rt") -> list[StepInput]:
+    """Closed-loop controller inputs of a simulated run, ``n_states`` spread evenly over the profile."""
+    params = rig_params(controller, profile)
+    design = design_stack(params)
+    ctl = design.controller
+    seen: list[StepInput] = []
+    inner = ctl.step
+
+    def recording(xi: NDArray[np.float64], region: int, **kw: Any) -> Any:
+        seen.append(StepInput(xi.copy(), region, np.array(kw["innovation"]), kw["u_offset_n"], kw["tail_bound_n"]))
+        return inner(xi, region, **kw)
+
+    ctl.step = recording  # type: ignore[method-assign]
+    prof = load_profile(profile)
+    simulate(prof.force_at, prof.duration_s, params=params, design=design)
+    pick = np.linspace(0, len(seen) - 1, min(n_states, len(seen))).astype(int)
+    return [seen[i] for i in pick]
+
+
+def bench_latency(states: list[StepInput], *, rt_repeats: int = 20) -> dict[str, Any]:
+    """Per-step latency of each controller on the same states, interleaved; ratios to qmm-du."""
+    ctls = {name: design_stack(rig_params(name, "fast")).controller for name in LATENCY_CONTROLLERS}
+    times: dict[str, list[float]] = {name: [] for name in ctls}
+    fallbacks = dict.fromkeys(ctls, 0)
+    for s in states:
+        for name, ctl in ctls.items():
+            reps = rt_repeats if name == "qmm-du-rt" else 1
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                res = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
+                times[name].append((time.perf_counter() - t0) * 1e3)
+            fallbacks[name] += int(res.fallback)
+    ref = _stats_ms(np.array(times["qmm-du"]))
+    out: dict[str, Any] = {"states": len(states), "controllers": {}}
+    for name, ts in times.items():
+        st = _stats_ms(np.array(ts))
+        st["ratio_median"] = st["median_ms"] / ref["median_ms"]
+        st["ratio_p99"] = st["p99_ms"] / ref["p99_ms"]
+        st["fallbacks"] = fallbacks[name]
+        out["controllers"][name] = st
+    return out
+
+
+def _gil_hog(stop: threading.Event) -> None:
+    """Hold the GIL in ~2 ms pure-Python bursts (what a busy web thread does)."""
+    while not stop.is_set():
+        t_end = time.perf_counter() + GIL_BURST_S
+        while time.perf_counter() < t_end:
+            pass
+        time.sleep(GIL_PAUSE_S)
+
+
+def bench_loop(rate_hz: float, controller: str, duration_s: float, *, gil_bursts: bool) -> dict[str, Any]:
+    """Run the stack on the simulated rig under ``ControlLoop`` for ``duration_s``; its stats."""
+    from devices.sim import SimRig
+    from server.loop import ControlLoop
+
+    profile = "fast"
+    params = rig_params(controller, profile)
+    stack = ControlStack(design_stack(params, rate_hz=rate_hz), start_m=params.operator.start_position_m)
+    rig = SimRig(params.operator)
+    rig.haptic.open()
+    rig.sensor.open()
+    rig.start_operator(profile)
+    fallbacks = [0]
+
+    def tick(_index: int, _t: float) -> None:
+        pos = rig.haptic.read().position_m
+        out = stack.step(pos, rig.sensor.latest().force_n)
+        rig.haptic.command_force(out.u_n)
+        fallbacks[0] += out.status.startswith("fallback")
+
+    loop = ControlLoop(tick, rate_hz=rate_hz, miss_threshold=10**9, window=int(rate_hz * duration_s) + 16)
+    stop = threading.Event()
+    hog = threading.Thread(target=_gil_hog, args=(stop,), daemon=True) if gil_bursts else None
+    if hog is not None:
+        hog.start()
+    loop.start()
+    try:
+        time.sleep(duration_s)
+    finally:
+        loop.stop()
+        stop.set()
+        if hog is not None:
+            hog.join()
+        rig.haptic.close()
+    st = loop.stats()
+    return {
+        "rate_hz": rate_hz,
+        "controller": controller,
+        "gil_bursts": gil_bursts,
+        "duration_s": duration_s,
+        "ticks": st.ticks,
+        "period_error_p50_ms": st.period_error_p50_ms,
+        "period_error_p99_ms": st.period_error_p99_ms,
+        "compute_p50_ms": st.compute_p50_ms,
+        "compute_p99_ms": st.compute_p99_ms,
+        "deadline_misses": st.deadline_misses,
+        "miss_percent": 100.0 * st.deadline_misses / max(1, st.ticks),
+        "controller_fallbacks": fallbacks[0],
+    }
+
+
+def bench_tracking(profiles: tuple[str, ...], controllers: tuple[str, ...]) -> dict[str, Any]:
+    """RMSD, fallbacks and solve time of each controller on each profile at 200 Hz."""
+    rows = []
+    for profile in profiles:
+        prof = load_profile(profile)
+        for name in controllers:
+            res = simulate(prof.force_at, prof.duration_s, params=rig_params(name, profile))
+            rows.append(
+                {
+                    "profile": profile,
+                    "controller": name,
+                    "rmsd_percent": rmsd_percent(res.position_m, res.reference_m),
+                    "fallbacks": sum(s.startswith("fallback") for s in res.status),
+                    "steps": len(res.status),
+                    "max_abs_u_n": float(np.max(np.abs(res.u_n))),
+                    "solve_median_ms": float(np.median(res.solve_ms)),
+                    "solve_p99_ms": float(np.percentile(res.solve_ms, 99)),
+                }
+            )
+    by = {(r["profile"], r["controller"]): r for r in rows}
+    for r in rows:
+        base = by.get((r["profile"], "qmm-du"))
+        r["rmsd_vs_qmm_du"] = r["rmsd_percent"] / base["rmsd_percent"] if base else math.nan
+    return {"rate_hz": 200.0, "rows": rows}
+
+
+def machine() -> dict[str, Any]:
+    """nproc, CPU model and Python version of this machine."""
+    cpu = "unknown"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            cpu = next((ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")), cpu)
+    except OSError:
+        pass
+    return {"nproc": os.cpu_count(), "cpu": cpu, "python": platform.python_version(), "load_avg": os.getloadavg()}
+
+
+def run(*, quick: bool, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """All three sections; ``quick``: fewer states, 10 s loops, the 'fast' profile only."""
+    say = progress if progress is not None else (lambda _msg: None)
+    out: dict[str, Any] = {"quick": quick, "machine": machine()}
+    say("recording states")
+    states = record_states(100 if quick else 300)
+    say("latency")
+    out["latency"] = bench_latency(states)
+    duration = 10.0 if quick else 30.0
+    out["loop"] = []
+    for rate, name in LOOP_CASES:
+        for gil in (False, True):
+            say(f"loop {rate:g} Hz {name} gil={gil}")
+            out["loop"].append(bench_loop(rate, name, duration, gil_bursts=gil))
+    profiles = ("fast",) if quick else tuple(SHIPPED_PROFILES)
+    say(f"tracking on {', '.join(profiles)}")
+    out["tracking"] = bench_tracking(profiles, TRACKING_CONTROLLERS)
+    return out
+
+
+def format_report(res: dict[str, Any]) -> str:
+    """Markdown tables of a ``run`` result."""
+    m = res["machine"]
+    lines = [f"machine: {m['nproc']} x {m['cpu']}, Python {m['python']}, load {m['load_avg']}", ""]
+    lat = res["latency"]
+    lines += [
+        f"### Step latency ({lat['states']} recorded states, interleaved)",
+        "",
+        "| controller | median ms | p99 ms | max ms | median / qmm-du | p99 / qmm-du | fallbacks |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for name, s in lat["controllers"].items():
+        lines.append(
+            f"| {name} | {s['median_ms']:.4f} | {s['p99_ms']:.4f} | {s['max_ms']:.3f} | {s['ratio_median']:.4f} "
+            f"| {s['ratio_p99']:.4f} | {s['fallbacks']} |"
+        )
+    lines += [
+        "",
+        "### Control loop (ControlLoop + ControlStack + SimRig)",
+        "",
+        "| rate Hz | controller | GIL bursts | s | ticks | period err p50 ms | p99 ms | compute p50 ms | p99 ms | misses (%) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in res["loop"]:
+        lines.append(
+            f"| {r['rate_hz']:g} | {r['controller']} | {'yes' if r['gil_bursts'] else 'no'} | {r['duration_s']:g} | {r['ticks']} "
+            f"| {r['period_error_p50_ms']:.3f} | {r['period_error_p99_ms']:.3f} | {r['compute_p50_ms']:.3f} "
+            f"| {r['compute_p99_ms']:.3f} | {r['deadline_misses']} ({r['miss_percent']:.1f}) |"
+        )
+    lines += [
+        "",
+        "### Tracking at 200 Hz",
+        "",
+        "| profile | controller | RMSD % | / qmm-du | fallbacks / steps | max abs u N | solve median ms | p99 ms |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in res["tracking"]["rows"]:
+        lines.append(
+            f"| {r['profile']} | {r['controller']} | {r['rmsd_percent']:.3f} | {r['rmsd_vs_qmm_du']:.3f} "
+            f"| {r['fallbacks']} / {r['steps']} | {r['max_abs_u_n']:.2f} | {r['solve_median_ms']:.3f} | {r['solve_p99_ms']:.3f} |"
+        )
+    return "\n".join(lines)

@@ -1,0 +1,101 @@
+"""Computations behind the reproduction report (Section 4 of the paper); no plotting, no files.
+
+* ``observer_step_experiment``: Section 4.1, Figs. 6-7: a 5 N step into the
+  switched 3-state model, x(0) = [0 0 0.001], x_hat(0) = [0 0 0.0015],
+  observers with our certified gain and with the paper's two gains of eq (38).
+* ``switch_jumps``: the measured effect of the delta-u cost: the largest
+  |delta-u| and the total variation of u in a window around each region switch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controller import paper
+from controller.observer import Observer, design_observer, paper_observer_gains
+from controller.plant import model_set
+
+
+@dataclass(frozen=True)
+class ObserverExperiment:
+    """Traces of the Section 4.1 experiment: output y and each observer's estimate."""
+
+    model: str
+    t: NDArray[np.float64]
+    y: NDArray[np.float64]
+    region: NDArray[np.int64]
+    estimates: dict[str, NDArray[np.float64]]
+    spectral_radius: dict[str, tuple[float, ...]]
+    rho: float
+
+
+def observer_step_experiment(
+    *, model: str = "paper", duration_s: float = 1.5, start_position_m: float = -0.015
+) -> ObserverExperiment:
+    """Run the 5 N step through the switched model with three observer gains.
+
+    The region is selected from the position, integrated from the output
+    velocity from ``start_position_m``, so the step crosses both boundaries.
+    """
+    ms = model_set(model)
+    a = [r.A for r in ms.regions]
+    b = [r.B for r in ms.regions]
+    c = [r.C for r in ms.regions]
+    ours = design_observer(a, c, rho=paper.OBSERVER_DECAY_RATE)
+    gains = {"ours": ours.L}
+    if model == "paper":
+        pg = paper_observer_gains()
+        gains["paper L_p (eq 38)"] = pg["L_printed"]
+        gains["paper P_e^-1 Y_e (eq 38)"] = pg["L_from_P_and_Y"]
+    from controller.observer import spectral_radii
+
+    radii = {k: spectral_radii(g, a, c) for k, g in gains.items()}
+    observers = {k: Observer(a, b, c, g, x0=np.array(paper.OBSERVER_XHAT0)) for k, g in gains.items()}
+    x = np.array(paper.OBSERVER_X0, dtype=float)
+    steps = int(round(duration_s / ms.ts))
+    t = np.arange(steps) * ms.ts
+    ys = np.zeros(steps)
+    regs = np.zeros(steps, dtype=np.int64)
+    est = {k: np.zeros(steps) for k in gains}
+    pos = start_position_m
+    u = np.array([paper.OBSERVER_STEP_N])
+    for k in range(steps):
+        j = int(ms.region_of(pos))
+        y = float((c[j] @ x)[0])
+        ys[k], regs[k] = y, j
+        for name, ob in observers.items():
+            est[name][k] = float(ob.output(j)[0])
+            ob.step(j, u, y)
+        x = a[j] @ x + b[j] @ u
+        pos += ms.ts * y
+    return ObserverExperiment(model, t, ys, regs, est, radii, ours.rho)
+
+
+@dataclass(frozen=True)
+class SwitchJumps:
+    """Control smoothness around region switches."""
+
+    switches: int
+    max_abs_du_n: float
+    mean_total_variation_n: float
+
+
+def switch_jumps(u_n: NDArray[np.float64], region: NDArray[np.int64], *, ts: float, window_s: float = 0.05) -> SwitchJumps:
+    """Largest |u(k) - u(k-1)| and mean total variation of u within +/- ``window_s`` of each switch."""
+    u = np.asarray(u_n, dtype=float)
+    reg = np.asarray(region)
+    idx = np.flatnonzero(np.diff(reg) != 0) + 1
+    if idx.size == 0:
+        return SwitchJumps(0, float("nan"), float("nan"))
+    w = max(1, int(round(window_s / ts)))
+    du = np.abs(np.diff(u, prepend=u[0]))
+    max_du, tvs = 0.0, []
+    for k in idx:
+        lo, hi = max(k - w, 1), min(k + w + 1, u.size)
+        seg = du[lo:hi]
+        max_du = max(max_du, float(seg.max()))
+        tvs.append(float(seg.sum()))
+    return SwitchJumps(int(idx.size), max_du, float(np.mean(tvs)))

@@ -1,0 +1,123 @@
+"""The FastAPI application: settings, lifespan (store, runtime, telemetry, viser) and routers.
+
+``create_app(settings)`` builds the app; its lifespan opens the store
+(recovering trials left ``running``), loads or generates the instructor
+token, starts the runtime and the telemetry hub, and, if ``web/scene.py``
+exists, the viser scene with ``start_scene(runtime.snapshot, port=...)``.
+The dashboard in ``web/static`` is served when ``index.html`` exists.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import importlib
+import importlib.util
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Any, Literal
+
+from fastapi import FastAPI
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field
+
+from controller.params import ControllerName, ControllerParams, RigParams
+from server.auth import load_or_create_token
+from server.routes import auth, health, params, presets, sim, telemetry, trials
+from server.routes.telemetry import TelemetryHub
+from server.runtime import Runtime, RuntimeConfig
+from server.storage import open_store
+
+log = logging.getLogger(__name__)
+
+STATIC_DIR = Path(__file__).resolve().parent.parent / "web" / "static"
+
+
+class Settings(BaseModel):
+    """Server settings (``sinusim serve`` options)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    viser_port: int | None = Field(8080, ge=0, le=65535, description="Port of the 3-D scene; None = no scene.")
+    device: str = "sim"
+    force_sensor: str = "sim"
+    rate: Literal[200, 1000] = 200
+    controller: ControllerName | None = Field(None, description="Controller at start; None = the params default.")
+    data_dir: Path = Path("data")
+    database_url: str | None = Field(None, description="Repository URL; default sqlite:///<data_dir>/sinusim.db.")
+    instructor_token: str | None = Field(None, description="Token; default env SINUSIM_INSTRUCTOR_TOKEN or the file.")
+    stale_sensor_s: float = Field(0.1, gt=0, le=5, description="Largest force-sample age that allows force [s].")
+    frame_rate_hz: float = Field(60.0, ge=50, le=100, description="Telemetry frame rate [Hz].")
+
+    def initial_params(self) -> RigParams:
+        params = RigParams()
+        if self.controller is not None:
+            controller = ControllerParams.model_validate({**params.controller.model_dump(), "name": self.controller})
+            params = params.model_copy(update={"controller": controller})
+        return params
+
+    def store_url(self) -> str:
+        return self.database_url or f"sqlite:///{(self.data_dir / 'sinusim.db').resolve()}"
+
+
+def _start_scene(runtime: Runtime, port: int | None) -> tuple[Any, str | None]:
+    """Start ``web.scene`` if the web engineer's module exists; (handle, url) or (None, None)."""
+    if port is None or importlib.util.find_spec("web.scene") is None:
+        return None, None
+    try:
+        scene = importlib.import_module("web.scene")
+        handle = scene.start_scene(runtime.snapshot, port=port)
+    except Exception:  # noqa: BLE001 - the scene is optional; the rig runs without it
+        log.exception("viser scene failed to start; continuing without it")
+        return None, None
+    return handle, f"http://127.0.0.1:{port}"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The SinuSim app for ``settings``."""
+    settings = settings if settings is not None else Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        settings.data_dir.mkdir(parents=True, exist_ok=True)
+        store = open_store(settings.store_url())
+        for trial_id in store.recover_running():
+            log.warning("trial %d was running when the server stopped: marked aborted", trial_id)
+        token, created = load_or_create_token(settings.data_dir, explicit=settings.instructor_token)
+        if created:
+            log.warning("instructor token (stored in %s/instructor_token, shown once): %s", settings.data_dir, token)
+        runtime = Runtime(RuntimeConfig(params=settings.initial_params(), data_dir=settings.data_dir,
+                                        device=settings.device, force_sensor=settings.force_sensor,
+                                        rate_hz=float(settings.rate), stale_sensor_s=settings.stale_sensor_s),
+                          store)
+        await asyncio.to_thread(runtime.start)  # design_stack is slow; keep the event loop free
+        hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz)
+        hub.start()
+        scene, viser_url = _start_scene(runtime, settings.viser_port)
+        app.state.settings, app.state.store, app.state.runtime = settings, store, runtime
+        app.state.instructor_token, app.state.telemetry, app.state.viser_url = token, hub, viser_url
+        try:
+            yield
+        finally:
+            if scene is not None:
+                scene.stop()
+            await hub.stop()
+            await asyncio.to_thread(runtime.stop)
+            store.close()
+
+    app = FastAPI(title="SinuSim", version="0.1.0", lifespan=lifespan,
+                  description="Haptic training simulator for endoscopic sinus surgery: rig, trials, telemetry.")
+    for module in (health, params, presets, trials, sim, telemetry, auth):
+        app.include_router(module.router)
+    if (STATIC_DIR / "index.html").is_file():
+        app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+
+        @app.get("/", include_in_schema=False)
+        def index() -> FileResponse:
+            return FileResponse(STATIC_DIR / "index.html")
+
+    return app

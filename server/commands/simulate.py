@@ -1,0 +1,74 @@
+"""``sinusim simulate``: one closed-loop run on a profile, printing its metrics."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from controller.metrics import metrics_of
+from controller.params import CONTROLLER_NAMES, ControllerParams, OperatorParams, RigParams
+from controller.plant import ArmParams
+from controller.profiles import SHIPPED_PROFILES, ProfileError, load_profile
+from controller.simulation import simulate
+from server.commands import CliError
+
+
+def progress_bar(label: str) -> "callable":
+    """A one-line progress bar on stderr."""
+
+    def show(frac: float) -> None:
+        n = int(frac * 30)
+        sys.stderr.write(f"\r{label} [{'#' * n}{'.' * (30 - n)}] {frac * 100:5.1f}%")
+        if frac >= 1.0:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+    return show
+
+
+def rig_params_for(profile: str, *, controller: str, model: str) -> RigParams:
+    """Defaults, with the simulated arm of a shipped profile (Table 3 for a CSV)."""
+    spec = SHIPPED_PROFILES.get(profile)
+    arm = ArmParams().scaled(spec.arm_scale) if spec else ArmParams()
+    return RigParams(
+        controller=ControllerParams(name=controller, model=model),
+        operator=OperatorParams(arm=arm, profile=profile),
+    )
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.controller not in CONTROLLER_NAMES:
+        raise CliError(f"unknown controller {args.controller!r}: expected one of {', '.join(CONTROLLER_NAMES)}")
+    if not (math.isfinite(args.rate) and 1 <= args.rate <= 5000):
+        raise CliError(f"--rate must be within 1-5000 Hz, got {args.rate}")
+    try:
+        prof = load_profile(args.profile)
+    except ProfileError as exc:
+        raise CliError(str(exc)) from None
+    params = rig_params_for(args.profile, controller=args.controller, model=args.model)
+    bar = None if args.json else progress_bar(f"{prof.name} {args.controller}")
+    try:
+        res = simulate(prof.force_at, prof.duration_s, params=params, rate_hz=args.rate, progress=bar)
+    except ValueError as exc:
+        raise CliError(f"design failed: {exc}") from None
+    if bar is not None:
+        bar(1.0)
+    m = metrics_of(res).to_dict()
+    if args.json:
+        print(json.dumps(m))
+    else:
+        for k, v in m.items():
+            print(f"{k:>22}: {v}")
+    return 0
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("simulate", help="run one closed-loop simulation and print its metrics")
+    p.add_argument("--profile", default="medium", help="shipped profile (slow, medium, fast) or a t,force CSV")
+    p.add_argument("--controller", default="qmm-du", help=f"one of {', '.join(CONTROLLER_NAMES)}")
+    p.add_argument("--model", choices=["paper", "derived"], default="derived")
+    p.add_argument("--rate", type=float, default=200.0, help="control rate [Hz] (default 200)")
+    p.add_argument("--json", action="store_true", help="print the metrics as one JSON object, no progress bar")
+    p.set_defaults(func=_run)

@@ -1,0 +1,34 @@
+"""FastAPI dependencies as ``Annotated`` aliases: the runtime, the store and instructor auth."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, Header, HTTPException, Request, status
+
+from server.auth import bearer_token, token_matches
+from server.runtime import Runtime
+from server.storage import Store
+
+
+def get_runtime(request: Request) -> Runtime:
+    return request.app.state.runtime
+
+
+def get_store(request: Request) -> Store:
+    return request.app.state.store
+
+
+def require_instructor(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
+    """401 without a bearer token, 403 with a wrong one."""
+    token = bearer_token(authorization)
+    if token is None:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "instructor token required",
+                            headers={"WWW-Authenticate": "Bearer"})
+    if not token_matches(token, request.app.state.instructor_token):
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "wrong instructor token")
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+StoreDep = Annotated[Store, Depends(get_store)]
+InstructorDep = Annotated[None, Depends(require_instructor)]

@@ -1,0 +1,70 @@
+"""``GET /api/health``: loop timing, devices, controller, redesign and the running trial."""
+
+from __future__ import annotations
+
+import math
+
+from fastapi import APIRouter, Request
+
+from devices.base import DeviceState
+from server.deps import RuntimeDep, StoreDep
+from server.schemas import (
+    ControllerHealth,
+    DeviceHealth,
+    HealthPublic,
+    LoopHealth,
+    RedesignHealth,
+    SensorHealth,
+    TrialRef,
+    WatchdogPublic,
+)
+from server.storage import NotFoundError
+
+router = APIRouter(prefix="/api", tags=["health"])
+
+
+@router.get("/health", response_model=HealthPublic)
+def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPublic:
+    stats = runtime.loop_stats()
+    snap = runtime.snapshot()
+    dev, sen = runtime.device_status(), runtime.sensor_status()
+    solves, fallbacks, solve_p99 = runtime.controller_counters()
+    params = runtime.params
+    tripped = bool(stats and stats.watchdog_tripped)
+    faults = {dev.state, sen.state} & {DeviceState.FAULT, DeviceState.DISCONNECTED}
+    safety = snap.safety if snap is not None else "starting"
+    if tripped or faults:
+        overall = "fault"
+    elif safety or runtime.redesign.state == "failed":
+        overall = "degraded"
+    else:
+        overall = "ok"
+    trial = None
+    if (trial_id := runtime.active_trial_id) is not None:
+        try:
+            trial = TrialRef(id=trial_id, state=store.get_trial(trial_id).state)
+        except NotFoundError:
+            trial = None
+    age_s = snap.sensor_age_s if snap is not None else math.inf
+    return HealthPublic(
+        status=overall,
+        loop=LoopHealth(
+            rate_hz=runtime.rate_hz,
+            period_p99_ms=stats.period_error_p99_ms if stats else 0.0,
+            compute_p99_ms=stats.compute_p99_ms if stats else 0.0,
+            deadline_misses=stats.deadline_misses if stats else 0,
+            consecutive_misses=stats.consecutive_misses if stats else 0,
+            watchdog=WatchdogPublic(tripped=tripped, reason=stats.watchdog_reason if stats else ""),
+        ),
+        device=DeviceHealth(kind=runtime.device_kind, state=dev.state.value, reason=dev.reason),
+        sensor=SensorHealth(kind=runtime.sensor_kind, state=sen.state.value, reason=sen.reason,
+                            age_ms=age_s * 1e3 if math.isfinite(age_s) else None),
+        controller=ControllerHealth(name=params.controller.name, model=params.controller.model, solves=solves,
+                                    fallbacks=fallbacks, solve_ms_p99=solve_p99,
+                                    last_status=snap.status if snap is not None else ""),
+        redesign=RedesignHealth(state=runtime.redesign.state, progress=runtime.redesign.progress,  # type: ignore[arg-type]
+                                error=runtime.redesign.error),
+        trial=trial,
+        safety=safety,
+        viser_url=request.app.state.viser_url,
+    )

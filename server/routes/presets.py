@@ -1,0 +1,61 @@
+"""Named parameter presets: list, save the current params, read, load, delete."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, HTTPException, Path, Response, status
+
+from server.deps import InstructorDep, RuntimeDep, StoreDep
+from server.runtime import ConflictError
+from server.schemas import PresetPublic
+from server.storage import NotFoundError
+
+router = APIRouter(prefix="/api/presets", tags=["presets"])
+
+PresetName = Annotated[str, Path(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.\- ]+$",
+                                  description="Preset name: letters, digits, space, _ . -")]
+
+
+@router.get("", response_model=list[PresetPublic])
+def list_presets(store: StoreDep) -> list[PresetPublic]:
+    return store.list_presets()
+
+
+@router.put("/{name}", response_model=PresetPublic)
+def save_preset(name: PresetName, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> PresetPublic:
+    """Save the parameters applied now under ``name`` (replaces an existing preset)."""
+    return store.put_preset(name, runtime.params)
+
+
+@router.get("/{name}")
+def get_preset(name: PresetName, store: StoreDep) -> dict[str, Any]:
+    try:
+        return store.get_preset(name).model_dump(mode="json")
+    except NotFoundError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"preset {name!r} not found") from exc
+
+
+@router.post("/{name}/load")
+def load_preset(name: PresetName, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> dict[str, Any]:
+    """Apply a preset: ``{name, applied: "now"|"redesigning", params}``."""
+    try:
+        params = store.get_preset(name)
+    except NotFoundError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"preset {name!r} not found") from exc
+    try:
+        applied = runtime.apply_params(params)
+    except ConflictError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    except TimeoutError as exc:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
+    return {"name": name, "applied": applied, "params": params.model_dump(mode="json")}
+
+
+@router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_preset(name: PresetName, store: StoreDep, _: InstructorDep) -> Response:
+    try:
+        store.delete_preset(name)
+    except NotFoundError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, f"preset {name!r} not found") from exc
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -1,0 +1,112 @@
+"""Trials: create, start/stop/abort, list, read, samples, delete, export."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable
+from datetime import UTC, datetime
+from typing import Annotated, Literal, TypeVar
+
+from fastapi import APIRouter, HTTPException, Query, Response, status
+
+from server.deps import InstructorDep, RuntimeDep, StoreDep
+from server.export import MEDIA_TYPES, build_export, clean_row, export_name
+from server.runtime import ConflictError
+from server.schemas import SAMPLE_FIELDS, SAMPLE_UNITS, SamplesPublic, TrialCreate, TrialPublic, TrialsPublic, TrialState
+from server.storage import NotFoundError
+
+router = APIRouter(prefix="/api/trials", tags=["trials"])
+T = TypeVar("T")
+
+
+def _http(fn: Callable[[], T]) -> T:
+    """Run ``fn`` with the runtime's and the store's errors as HTTP errors."""
+    try:
+        return fn()
+    except NotFoundError as exc:
+        raise HTTPException(status.HTTP_404_NOT_FOUND, exc.args[0]) from exc
+    except ConflictError as exc:
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
+    except TimeoutError as exc:
+        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
+
+
+def _utc(value: datetime | None) -> datetime | None:
+    if value is None:
+        return None
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+@router.post("", response_model=TrialPublic, status_code=status.HTTP_201_CREATED)
+def create_trial(body: TrialCreate, runtime: RuntimeDep, store: StoreDep) -> TrialPublic:
+    """A pending trial with the parameters applied now."""
+    return store.create_trial(body, runtime.params)
+
+
+@router.get("", response_model=TrialsPublic)
+def list_trials(
+    store: StoreDep,
+    subject: str | None = None,
+    state: TrialState | None = None,
+    since: Annotated[datetime | None, Query(description="Created at or after (ISO 8601; UTC if naive).")] = None,
+    until: Annotated[datetime | None, Query(description="Created before (ISO 8601; UTC if naive).")] = None,
+    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+) -> TrialsPublic:
+    items, total = store.list_trials(subject=subject, state=state, since=_utc(since), until=_utc(until),
+                                     offset=offset, limit=limit)
+    return TrialsPublic(items=items, total=total)
+
+
+@router.get("/{trial_id}", response_model=TrialPublic)
+def get_trial(trial_id: int, store: StoreDep) -> TrialPublic:
+    return _http(lambda: store.get_trial(trial_id))
+
+
+@router.post("/{trial_id}/start", response_model=TrialPublic)
+def start_trial(trial_id: int, runtime: RuntimeDep) -> TrialPublic:
+    """Start recording (409 if another trial runs or this one is not pending)."""
+    return _http(lambda: runtime.start_trial(trial_id))
+
+
+@router.post("/{trial_id}/stop", response_model=TrialPublic)
+def stop_trial(trial_id: int, runtime: RuntimeDep) -> TrialPublic:
+    """Stop the running trial: completed, with metrics."""
+    return _http(lambda: runtime.stop_trial(trial_id))
+
+
+@router.post("/{trial_id}/abort", response_model=TrialPublic)
+def abort_trial(trial_id: int, runtime: RuntimeDep) -> TrialPublic:
+    """Abort a running or pending trial (samples kept)."""
+    return _http(lambda: runtime.abort_trial(trial_id))
+
+
+@router.get("/{trial_id}/samples", response_model=SamplesPublic)
+def get_samples(trial_id: int, store: StoreDep, every: Annotated[int, Query(ge=1, le=100000)] = 1) -> SamplesPublic:
+    """One sample in ``every`` (for plots and overlays); NaN as null."""
+    _http(lambda: store.get_trial(trial_id))
+    rows = store.samples(trial_id, every=every)
+    return SamplesPublic(fields=list(SAMPLE_FIELDS), units=list(SAMPLE_UNITS), rows=[clean_row(r) for r in rows])
+
+
+@router.delete("/{trial_id}", status_code=status.HTTP_204_NO_CONTENT)
+def delete_trial(trial_id: int, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> Response:
+    """Delete a trial with its events and samples (409 while it runs)."""
+    if runtime.active_trial_id == trial_id:
+        raise HTTPException(status.HTTP_409_CONFLICT, f"trial {trial_id} is running; stop it first")
+    _http(lambda: store.delete_trial(trial_id))
+    return Response(status_code=status.HTTP_204_NO_CONTENT)
+
+
+@router.get("/{trial_id}/export")
+async def export_trial(trial_id: int, store: StoreDep,
+                       format: Literal["csv", "json", "mcap", "zip"] = "csv") -> Response:  # noqa: A002 - API name
+    """The trial as an attachment; built in a worker thread, off the event loop."""
+
+    def build() -> tuple[str, bytes]:
+        trial = _http(lambda: store.get_trial(trial_id))
+        return export_name(trial, format), build_export(trial, store.samples(trial_id), format)
+
+    name, data = await asyncio.to_thread(build)
+    return Response(data, media_type=MEDIA_TYPES[format],
+                    headers={"Content-Disposition": f'attachment; filename="{name}"'})

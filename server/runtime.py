@@ -1,0 +1,543 @@
+"""The rig at run time: devices, control stack, control loop, trials and parameter changes.
+
+This is the only module that touches the devices and the stack together.
+Every tick (loop thread) it runs the commands queued for the step boundary,
+reads the device and the force sensor, decides whether force may be output
+(see *Safety*), steps the stack, commands the device, publishes a frozen
+:class:`RuntimeSnapshot` (one reference replaced; readers never lock) and
+queues the sample for the recorder when a trial runs.
+
+Safety: a time-based envelope bounds the commanded force. It falls to 0 N
+within ``ramp_s`` whenever a reason exists (stopping, watchdog, device
+fault, sensor fault, stale or missing sensor data) and grows back over
+``ramp_s`` when the reason clears (the watchdog stays latched until the
+next trial start re-arms it). A sensor or device fault also aborts the
+running trial, keeping its data.
+
+Parameter changes arrive validated. Live groups (tissue, operator,
+virtual_tool) are applied in the loop thread at the next step boundary;
+redesign groups (controller, observer) run ``design_stack`` in a
+background thread and are swapped in at a step boundary only on success.
+Each applied change is an event of the running trial.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import dataclasses
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numpy as np
+from pydantic import BaseModel
+
+from controller.params import REDESIGN_GROUPS, OperatorParams, RigParams
+from controller.stack import ControlStack, StackDesign, design_stack
+from devices.base import DeviceState, DeviceStatus, ForceSample, ForceSensor, HapticDevice
+from devices.factory import make_force_sensor, make_haptic_device, parse_force_sensor_spec, parse_haptic_spec
+from devices.sim import SimRig
+from server.loop import ControlLoop, LoopStats
+from server.metrics_adapter import compute_trial_metrics
+from server.schemas import EventCreate, TrialPublic
+from server.storage import NotFoundError, SampleWriter, Store, utc_now
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+class ConflictError(RuntimeError):
+    """The request conflicts with the current state (HTTP 409)."""
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """How the runtime is built.
+
+    ``device`` / ``force_sensor`` are spec strings of :mod:`devices.factory`;
+    ``stale_sensor_s`` the largest force-sample age that still allows force [s];
+    ``ramp_s`` the safety ramp duration [s].
+    """
+
+    params: RigParams
+    data_dir: Path
+    device: str = "sim"
+    force_sensor: str = "sim"
+    rate_hz: float = 200.0
+    stale_sensor_s: float = 0.1
+    miss_threshold: int = 20
+    ramp_s: float = 0.3
+
+
+@dataclass(frozen=True, slots=True)
+class RuntimeSnapshot:
+    """State after one tick (SI units). ``t_s`` is ``time.perf_counter`` time [s];
+    ``u_n`` the force actually commanded (after the safety envelope);
+    ``safety`` why force is being held at zero ('' when it is not)."""
+
+    tick: int
+    t_s: float
+    position_m: float
+    reference_m: float
+    reference_velocity_m_s: float
+    force_n: float
+    u_n: float
+    u_requested_n: float
+    region: int
+    phase: str
+    fracture: bool
+    fracture_just_happened: bool
+    tissue_force_n: float
+    solve_ms: float
+    status: str
+    trial_id: int | None
+    trial_t_s: float | None
+    safety: str
+    device_state: str
+    sensor_state: str
+    sensor_age_s: float
+
+
+@dataclass(frozen=True)
+class RedesignStatus:
+    state: str = "idle"  # idle | running | failed
+    progress: float = 1.0
+    error: str = ""
+
+
+@dataclass(frozen=True)
+class _ActiveTrial:
+    id: int
+    t0_s: float  # perf_counter time of its first tick [s]
+    started_at: datetime
+
+
+class SensorDrivenRig(SimRig):
+    """A simulated rig whose operator force is what a real force sensor measures."""
+
+    def __init__(self, params: OperatorParams, sensor: ForceSensor, *, stale_after_s: float) -> None:
+        self._external = sensor
+        self._stale_after_s = stale_after_s
+        super().__init__(params)
+
+    def operator_force_n(self, t: float) -> float:
+        s: ForceSample = self._external.latest()
+        ok = s.seq > 0 and s.age_s <= self._stale_after_s and math.isfinite(s.force_n)
+        return s.force_n if ok else 0.0
+
+
+def _status_text(status: DeviceStatus) -> str:
+    return f"{status.state.value}" + (f" ({status.reason})" if status.reason else "")
+
+
+class Runtime:
+    """Owns the devices, the stack, the control loop and the trial being recorded.
+
+    Parameters
+    ----------
+    config : RuntimeConfig
+        Devices, rate and initial parameters.
+    store : Store
+        Repository for trials, events and samples.
+    """
+
+    def __init__(self, config: RuntimeConfig, store: Store) -> None:
+        parse_haptic_spec(config.device)
+        sensor_kind = parse_force_sensor_spec(config.force_sensor)
+        if config.device != "sim" and type(sensor_kind).__name__ == "SimSpec":
+            raise ValueError("--force-sensor sim needs --device sim (the simulated sensor measures the simulated hand)")
+        self.config = config
+        self.store = store
+        self.writer = SampleWriter(store)
+        self.device_kind = config.device.split(":", 1)[0]
+        self.sensor_kind = config.force_sensor.split(":", 1)[0]
+        self._params = config.params
+        self._params_lock = threading.Lock()
+        self._trial_lock = threading.Lock()
+        self._inbox: collections.deque[Callable[[], None]] = collections.deque()
+        self._redesign_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="redesign")
+        self._finalize_pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="trial-finalize")
+        self._redesign_gen = 0
+        self._redesign_target: RigParams | None = None
+        self.redesign = RedesignStatus()
+        self.rig: SimRig | None = None
+        self._device: HapticDevice | None = None
+        self._sensor: ForceSensor | None = None
+        self._stack: ControlStack | None = None
+        self._loop: ControlLoop | None = None
+        self._trial: _ActiveTrial | None = None
+        self._watchdog_reason = ""
+        self._stopping = False
+        self._allowed_n = 0.0
+        self._last_cmd_n = 0.0
+        self._last_t_s: float | None = None
+        self._safety_kind = "starting"
+        self._solve_ms = np.zeros(2048)
+        self._snapshot: RuntimeSnapshot | None = None
+
+    # -- life cycle -------------------------------------------------------------------
+    def start(self) -> None:
+        """Open the devices, design the stack (slow) and start the loop; raises on bad devices."""
+        cfg = self.config
+        design = design_stack(self._params, rate_hz=cfg.rate_hz)
+        haptic = make_haptic_device(cfg.device)
+        external = make_force_sensor(cfg.force_sensor, data_dir=cfg.data_dir, stale_after_s=cfg.stale_sensor_s)
+        if haptic is None:
+            op = self._params.operator
+            self.rig = (SensorDrivenRig(op, external, stale_after_s=cfg.stale_sensor_s)
+                        if external is not None else SimRig(op))
+            haptic = self.rig.haptic
+        self._device = haptic
+        self._sensor = external if external is not None else self.rig.sensor  # type: ignore[union-attr]
+        self._sensor.open()
+        self._device.open()
+        start_m = self._device.read().position_m if self.rig is None else self._params.operator.start_position_m
+        self._stack = ControlStack(design, start_m=start_m)
+        self.writer.start()
+        self._loop = ControlLoop(self._tick, rate_hz=cfg.rate_hz, miss_threshold=cfg.miss_threshold,
+                                 on_watchdog=self._on_watchdog)
+        self._loop.start()
+        log.info("runtime started: device %s, sensor %s, %s at %g Hz", cfg.device, cfg.force_sensor,
+                 self._params.controller.name, cfg.rate_hz)
+
+    def stop(self) -> None:
+        """Abort a running trial, ramp the force to zero, stop the loop and close the devices."""
+        active = self._trial
+        if active is not None and self._loop is not None and self._loop.running:
+            try:
+                self.abort_trial(active.id, detail="server stopped")
+            except (ConflictError, NotFoundError, TimeoutError):
+                log.exception("could not abort trial %d on stop", active.id)
+        self._stopping = True
+        deadline = time.monotonic() + self.config.ramp_s + 0.2
+        while self._loop is not None and self._loop.running and time.monotonic() < deadline:
+            if self._allowed_n == 0.0:
+                break
+            time.sleep(0.01)
+        if self._loop is not None:
+            self._loop.stop(2.0)
+        if self._device is not None:
+            self._device.command_force(0.0)
+            self._device.close()
+        if self._sensor is not None:
+            self._sensor.close()
+        self._redesign_pool.shutdown(wait=False, cancel_futures=True)
+        self._finalize_pool.shutdown(wait=True)
+        self.writer.stop()
+
+    # -- read side (any thread, lock-free) --------------------------------------------
+    def snapshot(self) -> RuntimeSnapshot | None:
+        """The latest tick's state (``None`` before the first tick)."""
+        return self._snapshot
+
+    @property
+    def params(self) -> RigParams:
+        """Parameters applied now (a redesign in progress is not included)."""
+        return self._params
+
+    @property
+    def rate_hz(self) -> float:
+        return self.config.rate_hz
+
+    def loop_stats(self) -> LoopStats | None:
+        return self._loop.stats() if self._loop is not None else None
+
+    def device_status(self) -> DeviceStatus:
+        return self._device.state if self._device is not None else DeviceStatus(DeviceState.DISCONNECTED, "not started")
+
+    def sensor_status(self) -> DeviceStatus:
+        return self._sensor.state if self._sensor is not None else DeviceStatus(DeviceState.DISCONNECTED, "not started")
+
+    def controller_counters(self) -> tuple[int, int, float]:
+        """Solves and fallbacks of the current design, and the solve-time p99 [ms]."""
+        ctl = self._stack.design.controller if self._stack is not None else None
+        n = min(self._loop.stats().ticks if self._loop else 0, self._solve_ms.shape[0])
+        p99 = float(np.percentile(self._solve_ms[:n], 99)) if n else 0.0
+        return (ctl.solves, ctl.fallbacks, p99) if ctl is not None else (0, 0, 0.0)
+
+    @property
+    def active_trial_id(self) -> int | None:
+        trial = self._trial
+        return trial.id if trial is not None else None
+
+    # -- loop thread ------------------------------------------------------------------
+    def _call_in_loop(self, fn: Callable[[], T], *, timeout_s: float = 2.0) -> T:
+        """Run ``fn`` in the loop thread at the next step boundary and return its result."""
+        if self._loop is None or not self._loop.running:
+            raise ConflictError("the control loop is not running")
+        fut: concurrent.futures.Future[T] = concurrent.futures.Future()
+
+        def run() -> None:
+            try:
+                fut.set_result(fn())
+            except Exception as exc:  # noqa: BLE001 - re-raised in the caller's thread
+                fut.set_exception(exc)
+
+        self._inbox.append(run)
+        try:
+            return fut.result(timeout_s)
+        except concurrent.futures.TimeoutError as exc:
+            raise TimeoutError("the control loop did not take the command in time") from exc
+
+    def _event(self, kind: str, detail: str, *, trial: _ActiveTrial | None = None, t_s: float | None = None) -> None:
+        """Queue an event for the running trial (no-op when none runs)."""
+        trial = trial if trial is not None else self._trial
+        if trial is None:
+            return
+        t_rel = (t_s if t_s is not None else time.perf_counter()) - trial.t0_s
+        self.writer.append_event(EventCreate(trial_id=trial.id, t=max(t_rel, 0.0), kind=kind, detail=detail[:4000]))
+
+    def _on_watchdog(self, reason: str) -> None:
+        self._watchdog_reason = reason
+        self._event("watchdog", reason)
+
+    def _safety(self, dev: DeviceStatus, sen: DeviceStatus, sample: ForceSample) -> tuple[str, str]:
+        """(kind, text) of the reason to hold zero force, ('', '') if force is allowed."""
+        if self._stopping:
+            return "stopping", "server stopping"
+        if self._watchdog_reason:
+            return "watchdog", f"watchdog: {self._watchdog_reason}"
+        if dev.state is not DeviceState.OK:
+            kind = "device_fault" if dev.state in (DeviceState.FAULT, DeviceState.DISCONNECTED) else "device_stale"
+            return kind, f"device {_status_text(dev)}"
+        if sen.state is DeviceState.FAULT:
+            return "sensor_fault", f"force sensor {_status_text(sen)}"
+        if sample.seq == 0:
+            return "sensor_waiting", "force sensor: no sample yet"
+        if sen.state is not DeviceState.OK or sample.age_s > self.config.stale_sensor_s:
+            return "sensor_stale", (f"force sensor stale: sample {sample.age_s * 1e3:.0f} ms old "
+                                    f"(limit {self.config.stale_sensor_s * 1e3:.0f} ms)")
+        return "", ""
+
+    def _tick(self, index: int, t_s: float) -> None:
+        while self._inbox:
+            self._inbox.popleft()()
+        device, sensor, stack = self._device, self._sensor, self._stack
+        assert device is not None and sensor is not None and stack is not None
+        reading = device.read()
+        sample = sensor.latest()
+        dev_status, sen_status = device.state, sensor.state
+        kind, reason = self._safety(dev_status, sen_status, sample)
+        out = stack.step(reading.position_m, sample.force_n if kind in ("", "watchdog", "stopping") else 0.0)
+        u_max = stack.design.params.controller.u_max_n
+        dt = min(t_s - self._last_t_s, 0.1) if self._last_t_s is not None else 0.0
+        self._last_t_s = t_s
+        slope = u_max * dt / self.config.ramp_s
+        if kind:
+            if kind != self._safety_kind:
+                self._allowed_n = min(self._allowed_n, abs(self._last_cmd_n))  # ramp starts from the output now
+            self._allowed_n = max(self._allowed_n - slope, 0.0)
+        else:
+            self._allowed_n = min(self._allowed_n + slope, u_max)
+        cmd = min(max(float(out.u_n), -self._allowed_n), self._allowed_n)
+        device.command_force(cmd)
+        self._last_cmd_n = cmd
+        if kind != self._safety_kind:
+            self._on_safety_change(kind, reason, t_s)
+        trial = self._trial
+        t_rel = t_s - trial.t0_s if trial is not None else None
+        self._solve_ms[index % self._solve_ms.shape[0]] = out.solve_ms
+        self._snapshot = RuntimeSnapshot(
+            tick=index, t_s=t_s, position_m=float(out.position_m), reference_m=float(out.reference_m),
+            reference_velocity_m_s=float(out.reference_velocity_m_s), force_n=float(out.force_n), u_n=cmd,
+            u_requested_n=float(out.u_requested_n), region=int(out.region), phase=out.phase.value,
+            fracture=out.phase.value == "fractured", fracture_just_happened=out.fracture_just_happened,
+            tissue_force_n=float(out.tissue_force_n), solve_ms=float(out.solve_ms), status=out.status,
+            trial_id=trial.id if trial is not None else None, trial_t_s=t_rel, safety=reason,
+            device_state=dev_status.state.value, sensor_state=sen_status.state.value, sensor_age_s=sample.age_s,
+        )
+        if trial is not None and t_rel is not None:
+            self.writer.append_sample(trial.id, (
+                t_rel, float(out.position_m), float(out.reference_m), float(out.force_n), cmd,
+                float(out.u_requested_n), int(out.region), out.phase.value, float(out.tissue_force_n),
+                float(out.solve_ms), out.status,
+            ))
+            if out.fracture_just_happened:
+                self._event("fracture", f"tissue fractured at {out.position_m * 1e3:.2f} mm", t_s=t_s)
+
+    def _on_safety_change(self, kind: str, reason: str, t_s: float) -> None:
+        previous = self._safety_kind
+        self._safety_kind = kind
+        if kind:
+            log.warning("force held at zero: %s", reason)
+        elif previous:
+            log.info("force allowed again (was: %s)", previous)
+        self._event("safety", reason or f"cleared ({previous})", t_s=t_s)
+        trial = self._trial
+        if trial is not None and kind in ("sensor_fault", "device_fault"):
+            self._trial = None  # stop recording now; the store is updated off the loop thread
+            self._finalize_pool.submit(self._finalize, trial, "aborted", "fault", reason, t_s)
+
+    # -- trials -----------------------------------------------------------------------
+    def start_trial(self, trial_id: int) -> TrialPublic:
+        """Start recording ``trial_id`` (pending); ``ConflictError`` if another runs."""
+        with self._trial_lock:
+            trial = self.store.get_trial(trial_id)
+            running = self.store.running_trial_id()
+            if running is not None or self._trial is not None:
+                raise ConflictError(f"trial {running if running is not None else self.active_trial_id} is running")
+            if trial.state != "pending":
+                raise ConflictError(f"trial {trial_id} is {trial.state}; only a pending trial can start")
+            params = self._params
+            active = self._call_in_loop(lambda: self._begin(trial_id))
+            self.store.set_trial_state(trial_id, "running", started_at=active.started_at, params=params)
+            self._event("started", f"controller {params.controller.name}, {self.config.rate_hz:g} Hz", trial=active,
+                        t_s=active.t0_s)
+            return self.store.get_trial(trial_id)
+
+    def _begin(self, trial_id: int) -> _ActiveTrial:
+        stack = self._stack
+        assert stack is not None
+        if self.rig is not None:
+            self.rig.reset()
+            if self._params.operator.mode == "profile":
+                self.rig.start_operator()
+            start_m = self._params.operator.start_position_m
+        else:
+            start_m = self._device.read().position_m  # type: ignore[union-attr]
+        stack.reset(start_m)
+        if self._watchdog_reason and self._loop is not None:
+            self._watchdog_reason = ""
+            self._loop.rearm_watchdog()
+        self._allowed_n = 0.0  # ramp in after the reset
+        self._trial = _ActiveTrial(trial_id, time.perf_counter(), utc_now())
+        return self._trial
+
+    def _end(self, trial_id: int) -> _ActiveTrial | None:
+        trial = self._trial
+        if trial is None or trial.id != trial_id:
+            return None
+        self._trial = None
+        if self.rig is not None:
+            self.rig.stop_operator()
+        return trial
+
+    def stop_trial(self, trial_id: int) -> TrialPublic:
+        """Stop the running trial: completed, with metrics."""
+        return self._close_trial(trial_id, "completed", "stopped", "stopped by request")
+
+    def abort_trial(self, trial_id: int, *, detail: str = "aborted by request") -> TrialPublic:
+        """Abort a running or pending trial (samples kept)."""
+        return self._close_trial(trial_id, "aborted", "aborted", detail)
+
+    def _close_trial(self, trial_id: int, state: str, kind: str, detail: str) -> TrialPublic:
+        with self._trial_lock:
+            trial = self.store.get_trial(trial_id)
+            if trial.state == "pending" and state == "aborted":
+                self.store.set_trial_state(trial_id, "aborted", ended_at=utc_now())
+                return self.store.get_trial(trial_id)
+            if trial.state != "running":
+                raise ConflictError(f"trial {trial_id} is {trial.state}, not running")
+            active = self._call_in_loop(lambda: self._end(trial_id))
+            if active is None:  # already detached (fault) or never ours: just settle the record
+                active = _ActiveTrial(trial_id, time.perf_counter(), utc_now())
+            self._finalize(active, state, kind, detail, time.perf_counter(), locked=True)
+            return self.store.get_trial(trial_id)
+
+    def _finalize(self, trial: _ActiveTrial, state: str, kind: str, detail: str, t_s: float, *,
+                  locked: bool = False) -> None:
+        """Flush the recorder, compute the metrics and close the record (never the loop thread)."""
+        if not locked:
+            with self._trial_lock:
+                self._finalize(trial, state, kind, detail, t_s, locked=True)
+            return
+        self._event(kind, detail, trial=trial, t_s=t_s)
+        self.writer.flush()
+        rows = self.store.samples(trial.id)
+        metrics = compute_trial_metrics(rows, self._params, rate_hz=self.config.rate_hz)
+        self.store.set_trial_state(trial.id, state, ended_at=utc_now(), metrics=metrics)
+        log.info("trial %d %s: %d samples", trial.id, state, len(rows))
+
+    # -- parameters -------------------------------------------------------------------
+    def update_group(self, group: str, value: BaseModel) -> str:
+        """Apply one validated group: ``"now"`` (at the next step) or ``"redesigning"``."""
+        with self._params_lock:
+            if group in REDESIGN_GROUPS:
+                base = self._redesign_target if self._redesign_target is not None else self._params
+                self._start_redesign(base.model_copy(update={group: value}))
+                return "redesigning"
+            self._call_in_loop(lambda: self._apply_live(group, value))
+            return "now"
+
+    def apply_params(self, params: RigParams) -> str:
+        """Apply every group that differs from the current ones (e.g. a preset)."""
+        redesign = False
+        for group in type(params).model_fields:
+            value = getattr(params, group)
+            target = self._redesign_target if group in REDESIGN_GROUPS and self._redesign_target else self._params
+            if getattr(target, group) != value:
+                redesign = self.update_group(group, value) == "redesigning" or redesign
+        return "redesigning" if redesign else "now"
+
+    def _apply_live(self, group: str, value: Any) -> None:
+        stack = self._stack
+        assert stack is not None
+        if group == "tissue":
+            stack.venv.tissue.set_params(value)
+        elif group == "virtual_tool":
+            stack.venv.tool = value
+        elif group == "operator" and self.rig is not None:
+            self.rig.set_params(value)
+        elif group != "operator":
+            raise ValueError(f"unknown live parameter group {group!r}")
+        self._params = self._params.model_copy(update={group: value})
+        # Keep the design's copy current, so that a later swap_design does not revert this change.
+        stack.design = dataclasses.replace(stack.design, params=self._params)
+        self._event("params", f"{group}: {value.model_dump_json()}")
+
+    def _start_redesign(self, target: RigParams) -> None:
+        self._redesign_gen += 1
+        self._redesign_target = target
+        self.redesign = RedesignStatus("running", 0.0, "")
+        self._redesign_pool.submit(self._redesign, self._redesign_gen, target)
+
+    def _redesign(self, gen: int, target: RigParams) -> None:
+        if gen != self._redesign_gen:
+            return  # superseded by a newer request
+        self.redesign = RedesignStatus("running", 0.1, "")
+        t0 = time.perf_counter()
+        try:
+            design = design_stack(target, rate_hz=self.config.rate_hz)
+        except Exception as exc:  # noqa: BLE001 - any design failure keeps the old design
+            if gen == self._redesign_gen:
+                self._redesign_target = None
+                self.redesign = RedesignStatus("failed", 1.0, f"{type(exc).__name__}: {exc}"[:500])
+                self._event("redesign_failed", f"{exc}; kept controller {self._params.controller.name}")
+                log.warning("redesign failed, old design kept: %s", exc)
+            return
+        if gen != self._redesign_gen:
+            return
+        self.redesign = RedesignStatus("running", 0.9, "")
+        try:
+            self._call_in_loop(lambda: self._swap(design, time.perf_counter() - t0))
+        except (ConflictError, TimeoutError) as exc:
+            self.redesign = RedesignStatus("failed", 1.0, f"swap failed: {exc}")
+            return
+        if gen == self._redesign_gen:
+            self._redesign_target = None
+            self.redesign = RedesignStatus("idle", 1.0, "")
+
+    def _swap(self, design: StackDesign, design_s: float) -> None:
+        stack = self._stack
+        assert stack is not None
+        params = self._params.model_copy(
+            update={"controller": design.params.controller, "observer": design.params.observer})
+        stack.swap_design(dataclasses.replace(design, params=params))
+        self._params = params
+        self._event("params", f"redesigned in {design_s:.2f} s: controller {params.controller.model_dump_json()}, "
+                              f"observer {params.observer.model_dump_json()}")
+
+    # -- simulated operator -----------------------------------------------------------
+    def set_push(self, push_n: float) -> None:
+        """Interactive push of the simulated operator [N]; ``ConflictError`` without a sim device."""
+        if self.rig is None or isinstance(self.rig, SensorDrivenRig):
+            raise ConflictError(f"the device is {self.config.device!r} with sensor {self.config.force_sensor!r}, "
+                                "not the simulated operator")
+        self.rig.set_push(push_n)

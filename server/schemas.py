@@ -1,0 +1,215 @@
+"""Pydantic schemas of the HTTP/WS API, the stored rows and the exports.
+
+Follows the ``*Base`` / ``*Create`` / ``*Public`` ladder: ``Base`` holds the
+fields a client may set, ``Create`` is the request body (unknown fields
+rejected), ``Public`` what the server returns and stores. Parameters are
+the models of :mod:`controller.params`, never redefined here.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from controller.params import RigParams
+
+TrialState = Literal["pending", "running", "completed", "aborted"]
+TRIAL_STATES: tuple[str, ...] = ("pending", "running", "completed", "aborted")
+
+#: One stored sample per control step, in this column order (also the CSV and WS order).
+SAMPLE_FIELDS: tuple[str, ...] = (
+    "t", "position_m", "reference_m", "force_n", "u_n", "u_requested_n",
+    "region", "phase", "tissue_force_n", "solve_ms", "status",
+)
+#: Unit of each ``SAMPLE_FIELDS`` column ("-" = dimensionless or text).
+SAMPLE_UNITS: tuple[str, ...] = ("s", "m", "m", "N", "N", "N", "-", "-", "N", "ms", "-")
+
+SampleRow = tuple[float, float, float, float, float, float, int, str, float, float, str]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+# -- events -----------------------------------------------------------------------
+class EventBase(_Strict):
+    t: float = Field(description="Time since the trial started [s].")
+    kind: str = Field(min_length=1, max_length=64, description="Event kind, e.g. started, params, fault.")
+    detail: str = Field("", max_length=4000, description="Human-readable detail.")
+
+
+class EventCreate(EventBase):
+    """An event to store for one trial."""
+
+    trial_id: int
+
+
+class EventPublic(EventBase):
+    """An event as returned in a trial."""
+
+
+# -- metrics ----------------------------------------------------------------------
+class TrialMetrics(BaseModel):
+    """Metrics of one trial, computed from its stored samples."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    rmsd_percent: float | None = Field(description="100 RMS(position - reference) / reference range [%].")
+    max_abs_u: float = Field(description="Largest |u| commanded [N].")
+    u_max: float = Field(description="Motor force bound u_max [N].")
+    constraint_violations: int = Field(description="Steps with |u_requested| > u_max.")
+    fracture_detected: bool
+    fracture_time_s: float | None = Field(description="Time of the first fractured sample [s].")
+    fracture_force_n: float | None = Field(description="Operator force at the first fractured sample [N].")
+    plunge_depth_mm: float | None = Field(description="Tool travel in the 300 ms after fracture [mm].")
+    peak_force_n: float = Field(description="Largest operator force [N].")
+    solve_ms_median: float = Field(description="Median controller solve time [ms].")
+    solve_ms_p99: float = Field(description="99th percentile controller solve time [ms].")
+    fallbacks: int = Field(description="Steps where the MPC fell back to the last feasible law.")
+    controller: str
+    model: str
+    rate_hz: float = Field(description="Control rate [Hz].")
+
+
+# -- trials -----------------------------------------------------------------------
+class TrialBase(_Strict):
+    subject: str = Field("", max_length=200, description="Subject identifier.")
+    condition: str = Field("", max_length=200, description="Experimental condition label.")
+    notes: str = Field("", max_length=4000, description="Free notes.")
+
+
+class TrialCreate(TrialBase):
+    """Body of ``POST /api/trials``."""
+
+
+class TrialPublic(TrialBase):
+    """A trial as returned and exported."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    id: int
+    state: TrialState
+    created_at: datetime
+    started_at: datetime | None = None
+    ended_at: datetime | None = None
+    params: RigParams
+    events: list[EventPublic] = Field(default_factory=list)
+    metrics: TrialMetrics | None = None
+    sample_count: int = 0
+
+
+class TrialsPublic(BaseModel):
+    """A page of trials."""
+
+    items: list[TrialPublic]
+    total: int
+
+
+class SamplesPublic(BaseModel):
+    """Decimated samples of one trial: ``rows[i]`` follows ``fields``."""
+
+    fields: list[str]
+    units: list[str]
+    rows: list[list[Any]]
+
+
+# -- presets ------------------------------------------------------------------------
+class PresetPublic(BaseModel):
+    name: str
+    created_at: datetime
+
+
+# -- params ------------------------------------------------------------------------
+class ParamsUpdatePublic(BaseModel):
+    """Answer to ``PUT /api/params/{group}``."""
+
+    group: str
+    applied: Literal["now", "redesigning"]
+    params: dict[str, Any]
+
+
+# -- simulated operator --------------------------------------------------------------
+class PushBase(_Strict):
+    push_n: float = Field(ge=0, le=8, description="Push of the simulated operator [N].")
+
+
+class PushCreate(PushBase):
+    """Body of ``POST /api/sim/push``."""
+
+
+class PushPublic(PushBase):
+    """The push now targeted."""
+
+
+# -- health -------------------------------------------------------------------------
+class WatchdogPublic(BaseModel):
+    tripped: bool
+    reason: str
+
+
+class LoopHealth(BaseModel):
+    rate_hz: float
+    period_p99_ms: float = Field(description="99th percentile start lateness of a tick [ms].")
+    compute_p99_ms: float = Field(description="99th percentile tick compute time [ms].")
+    deadline_misses: int
+    consecutive_misses: int
+    watchdog: WatchdogPublic
+
+
+class DeviceHealth(BaseModel):
+    kind: str
+    state: str
+    reason: str
+
+
+class SensorHealth(DeviceHealth):
+    age_ms: float | None = Field(description="Age of the latest force sample [ms]; null before the first.")
+
+
+class ControllerHealth(BaseModel):
+    name: str
+    model: str
+    solves: int
+    fallbacks: int
+    solve_ms_p99: float
+    last_status: str
+
+
+class RedesignHealth(BaseModel):
+    state: Literal["idle", "running", "failed"]
+    progress: float = Field(ge=0, le=1)
+    error: str
+
+
+class TrialRef(BaseModel):
+    id: int
+    state: TrialState
+
+
+class HealthPublic(BaseModel):
+    status: Literal["ok", "degraded", "fault"]
+    loop: LoopHealth
+    device: DeviceHealth
+    sensor: SensorHealth
+    controller: ControllerHealth
+    redesign: RedesignHealth
+    trial: TrialRef | None
+    safety: str = Field(description="Why the force is held at zero, empty when it is not.")
+    viser_url: str | None
+
+
+# -- telemetry --------------------------------------------------------------------
+FRAME_FIELDS: tuple[str, ...] = (
+    "seq", "t", "force_n", "reference_m", "position_m", "u_n", "region", "phase",
+    "fracture", "solve_ms", "trial_id",
+)
+
+
+class TelemetryHello(BaseModel):
+    type: Literal["hello"] = "hello"
+    schema_version: int = 1
+    rate_hz: float
+    frame_rate_hz: float
+    fields: list[str]

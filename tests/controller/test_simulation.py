@@ -1,0 +1,75 @@
+"""True plant, load cell and closed loop: signs, energy, switching, rate limits."""
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.params import ControllerParams, OperatorParams, RigParams
+from controller.plant import ArmParams
+from controller.profiles import load_profile
+from controller.simulation import LoadCell, TruePlant, simulate
+
+
+def test_plant_at_rest_stays_at_rest():
+    p = TruePlant(ArmParams(), substep_s=5e-4)
+    p.reset(-0.015)
+    for _ in range(2000):
+        p.substep(0.0)
+    assert p.position_m == pytest.approx(-0.015, abs=1e-15) and p.velocity_m_s == 0.0
+
+
+def test_positive_force_moves_the_tool_forward():
+    p = TruePlant(ArmParams(), substep_s=5e-4)
+    p.reset(0.0)
+    for _ in range(200):
+        p.substep(1.0)
+    assert p.velocity_m_s > 0 and p.position_m > 0
+    q = TruePlant(ArmParams(), substep_s=5e-4)
+    q.reset(0.0)
+    for _ in range(200):
+        q.substep(-1.0)
+    assert q.position_m == pytest.approx(-p.position_m, rel=1e-12)
+
+
+def test_unforced_plant_is_dissipative():
+    p = TruePlant(ArmParams(), substep_s=5e-4)
+    p.reset(0.0)
+    p.x[:2] = [0.05, 0.05]  # device and hand moving at 50 mm/s
+    speeds = []
+    for _ in range(4000):
+        p.substep(0.0)
+        speeds.append(abs(p.x[0]) + abs(p.x[1]))
+    assert speeds[-1] < 1e-3 * speeds[0]
+    # The device velocity decays exactly like exp(-a t) of eq (3) while no force acts on it.
+    assert p.x[0] == pytest.approx(0.05 * math.exp(-22.0 * 2.0), rel=1e-6)
+
+
+def test_plant_switches_region_on_the_true_position():
+    p = TruePlant(ArmParams(), substep_s=5e-4)
+    p.reset(-0.0101)
+    assert p.region() == 0
+    p.x[3] = 0.0
+    assert p.region() == 1
+    p.x[3] = 0.0101
+    assert p.region() == 2
+
+
+def test_load_cell_holds_between_samples_and_quantises():
+    cell = LoadCell(OperatorParams(sensor_rate_hz=100.0, sensor_noise_n=0.0, sensor_quantum_n=0.05))
+    readings = [cell.read(k * 0.001, 1.234 + k * 0.001) for k in range(50)]
+    changes = sum(1 for a, b in zip(readings, readings[1:]) if a != b)
+    assert changes <= 5  # 100 Hz over 50 ms: at most 5 new samples
+    assert all(abs(r / 0.05 - round(r / 0.05)) < 1e-9 for r in readings)
+
+
+@pytest.mark.parametrize("model", ["derived", "paper"])
+def test_short_closed_loop_run_tracks_and_stays_finite(model):
+    prof = load_profile("fast")
+    params = RigParams(controller=ControllerParams(name="pd", model=model))
+    res = simulate(prof.force_at, 4.0, params=params)
+    assert np.all(np.isfinite(res.position_m)) and np.all(np.isfinite(res.u_n))
+    assert np.all(np.abs(res.u_n) <= params.controller.u_max_n + 1e-12)
+    err = res.position_m - res.reference_m
+    assert np.sqrt(np.mean(err**2)) < 1e-3
+    assert {0, 1} <= set(res.region.tolist())  # crosses the -10 mm boundary on the way in

@@ -1,0 +1,337 @@
+// Instructor view: sign-in, parameter panels, presets, trial table, overlays.
+
+import { api, errorText, query, token } from "./api.js";
+import { clearErrors, fillForm, groupForm, readForm, showErrors } from "./params.js";
+import { xyPlot } from "./plots.js";
+
+const GROUPS = ["tissue", "controller", "observer", "operator", "virtual_tool"];
+const EXPORT_FORMATS = ["csv", "json", "mcap", "zip"];
+const OVERLAY_POINTS = 2000;
+
+const $ = (sel) => document.querySelector(sel);
+
+/** Ask for confirmation in the page's <dialog>; resolves true on "ok". */
+function confirmDialog(text) {
+  const dialog = $("#confirm-dialog");
+  $("#confirm-text").textContent = text;
+  dialog.showModal();
+  return new Promise((resolve) => dialog.addEventListener("close", () => resolve(dialog.returnValue === "ok"), { once: true }));
+}
+
+// -- sign-in ----------------------------------------------------------------------
+
+async function validToken(value) {
+  try {
+    await api("/api/auth/check", { authToken: value });
+    return true;
+  } catch {
+    return false;
+  }
+}
+
+function showSignedIn(signedIn, ctx) {
+  $("#login-card").hidden = signedIn;
+  $("#instructor-body").hidden = !signedIn;
+  ctx.onAuthChange(signedIn);
+}
+
+function wireLogin(ctx) {
+  $("#login-form").addEventListener("submit", async (event) => {
+    event.preventDefault();
+    const value = $("#token-input").value.trim();
+    if (!(await validToken(value))) {
+      $("#login-error").textContent = "That token was not accepted.";
+      return;
+    }
+    token.set(value);
+    $("#login-error").textContent = "";
+    $("#token-input").value = "";
+    showSignedIn(true, ctx);
+    await refreshAll();
+  });
+  $("#btn-signout").addEventListener("click", () => {
+    token.clear();
+    showSignedIn(false, ctx);
+  });
+}
+
+// -- parameters -------------------------------------------------------------------
+
+const forms = {};
+
+function selectGroup(group) {
+  for (const [name, form] of Object.entries(forms)) form.hidden = name !== group;
+  document.querySelectorAll("#param-tabs button").forEach((b) => b.setAttribute("aria-selected", String(b.dataset.group === group)));
+}
+
+async function submitGroup(event, ctx) {
+  event.preventDefault();
+  const form = event.currentTarget;
+  const group = form.dataset.group;
+  clearErrors(form);
+  try {
+    const result = await api(`/api/params/${group}`, { method: "PUT", body: readForm(form), auth: true });
+    fillForm(form, result.params);
+    form.querySelector(".form-msg").textContent = result.applied === "now" ? "Applied." : "Applied; the controller is being redesigned.";
+    ctx.onParams(group, result.params);
+  } catch (error) {
+    if (error.status === 422) showErrors(form, error.detail);
+    else form.querySelector(".form-msg").textContent = errorText(error);
+  }
+}
+
+async function buildParamForms(ctx) {
+  const schema = await api("/api/params/schema");
+  const tabs = $("#param-tabs");
+  for (const group of GROUPS.filter((g) => schema.properties[g])) {
+    const form = groupForm(schema, group);
+    form.addEventListener("submit", (event) => submitGroup(event, ctx));
+    forms[group] = form;
+    $("#param-forms").append(form);
+    const tab = document.createElement("button");
+    tab.type = "button";
+    tab.role = "tab";
+    tab.dataset.group = group;
+    tab.textContent = group.replace("_", " ");
+    tab.addEventListener("click", () => selectGroup(group));
+    tabs.append(tab);
+  }
+  selectGroup(GROUPS[0]);
+}
+
+async function refreshParams() {
+  const params = await api("/api/params");
+  for (const [group, form] of Object.entries(forms)) {
+    clearErrors(form);
+    fillForm(form, params[group]);
+  }
+  return params;
+}
+
+// -- presets ----------------------------------------------------------------------
+
+function presetMsg(text) {
+  $("#preset-msg").textContent = text;
+}
+
+async function presetAction(name, action, ctx) {
+  try {
+    if (action === "load") {
+      await api(`/api/presets/${encodeURIComponent(name)}/load`, { method: "POST", auth: true });
+      ctx.onParamsReplaced(await refreshParams());
+      presetMsg(`Loaded “${name}”.`);
+    } else if (await confirmDialog(`Delete preset “${name}”?`)) {
+      await api(`/api/presets/${encodeURIComponent(name)}`, { method: "DELETE", auth: true });
+      presetMsg(`Deleted “${name}”.`);
+    }
+  } catch (error) {
+    presetMsg(errorText(error));
+  }
+  await refreshPresets(ctx);
+}
+
+async function refreshPresets(ctx) {
+  const list = $("#preset-list");
+  const presets = await api("/api/presets");
+  list.replaceChildren(
+    ...presets.map(({ name, created_at: created }) => {
+      const li = document.createElement("li");
+      li.dataset.preset = name;
+      const label = document.createElement("span");
+      label.textContent = `${name} `;
+      const when = document.createElement("small");
+      when.className = "muted";
+      when.textContent = new Date(created).toLocaleString();
+      label.append(when);
+      const load = Object.assign(document.createElement("button"), { type: "button", textContent: "Load", className: "small" });
+      load.addEventListener("click", () => presetAction(name, "load", ctx));
+      const del = Object.assign(document.createElement("button"), { type: "button", textContent: "Delete", className: "small danger" });
+      del.addEventListener("click", () => presetAction(name, "delete", ctx));
+      li.append(label, load, del);
+      return li;
+    }),
+  );
+}
+
+async function savePreset(event, ctx) {
+  event.preventDefault();
+  const name = $("#preset-name").value.trim();
+  try {
+    await api(`/api/presets/${encodeURIComponent(name)}`, { method: "PUT", auth: true });
+    presetMsg(`Saved “${name}”.`);
+  } catch (error) {
+    presetMsg(errorText(error));
+  }
+  await refreshPresets(ctx);
+}
+
+/** PUT the paper defaults for every group that differs from the current params. */
+async function resetDefaults(ctx) {
+  try {
+    const [defaults, current] = await Promise.all([api("/api/params/defaults"), api("/api/params")]);
+    const changed = GROUPS.filter((g) => JSON.stringify(defaults[g]) !== JSON.stringify(current[g]));
+    for (const group of changed) await api(`/api/params/${group}`, { method: "PUT", body: defaults[group], auth: true });
+    ctx.onParamsReplaced(await refreshParams());
+    presetMsg(changed.length ? `Reset ${changed.join(", ")} to the paper defaults.` : "Already at the paper defaults.");
+  } catch (error) {
+    presetMsg(errorText(error));
+  }
+}
+
+// -- trials -----------------------------------------------------------------------
+
+const selected = new Set();
+let overlayPlots = null;
+
+function cell(text) {
+  const td = document.createElement("td");
+  td.textContent = text;
+  return td;
+}
+
+function exportCell(id) {
+  const td = document.createElement("td");
+  td.className = "exports";
+  for (const format of EXPORT_FORMATS) {
+    const a = document.createElement("a");
+    a.href = `/api/trials/${id}/export?format=${format}`;
+    a.download = `trial-${id}.${format}`;
+    a.textContent = format;
+    a.dataset.format = format;
+    td.append(a);
+  }
+  return td;
+}
+
+function overlayCell(trial) {
+  const td = document.createElement("td");
+  const box = Object.assign(document.createElement("input"), { type: "checkbox", checked: selected.has(trial.id) });
+  box.setAttribute("aria-label", `overlay trial ${trial.id}`);
+  box.addEventListener("change", () => toggleOverlay(trial.id, box.checked));
+  td.append(box);
+  return td;
+}
+
+function deleteCell(trial) {
+  const td = document.createElement("td");
+  const button = Object.assign(document.createElement("button"), { type: "button", textContent: "Delete", className: "small danger" });
+  button.disabled = trial.state === "running";
+  button.addEventListener("click", () => deleteTrial(trial.id));
+  td.append(button);
+  return td;
+}
+
+function trialRow(trial) {
+  const tr = document.createElement("tr");
+  tr.dataset.trial = trial.id;
+  tr.append(
+    overlayCell(trial),
+    cell(trial.id),
+    cell(trial.subject),
+    cell(trial.condition),
+    cell(trial.state),
+    cell(new Date(trial.created_at).toLocaleString()),
+    cell(trial.sample_count),
+    cell(trial.metrics?.peak_force_n?.toFixed(2) ?? "–"),
+    exportCell(trial.id),
+    deleteCell(trial),
+  );
+  return tr;
+}
+
+async function refreshTrials() {
+  const form = $("#filter-form");
+  const filters = { subject: form.subject.value.trim(), state: form.state.value, limit: 100 };
+  try {
+    const page = await api(`/api/trials${query(filters)}`);
+    $("#trial-table tbody").replaceChildren(...page.items.map(trialRow));
+    $("#table-msg").textContent = `${page.items.length} of ${page.total} trials`;
+  } catch (error) {
+    $("#table-msg").textContent = errorText(error);
+  }
+}
+
+async function deleteTrial(id) {
+  if (!(await confirmDialog(`Delete trial ${id} and its samples?`))) return;
+  try {
+    await api(`/api/trials/${id}`, { method: "DELETE", auth: true });
+    selected.delete(id);
+    $("#table-msg").textContent = `Deleted trial ${id}.`;
+  } catch (error) {
+    $("#table-msg").textContent = errorText(error);
+  }
+  await refreshTrials();
+}
+
+// -- overlay ----------------------------------------------------------------------
+
+function toggleOverlay(id, on) {
+  if (on) selected.add(id);
+  else selected.delete(id);
+  while (selected.size > 2) selected.delete(selected.values().next().value);
+  refreshTrials();
+  drawOverlay();
+}
+
+/** [time, force, position mm] columns of one trial's decimated samples. */
+async function trialCurves(id) {
+  const trial = await api(`/api/trials/${id}`);
+  const every = Math.max(1, Math.ceil((trial.sample_count || 1) / OVERLAY_POINTS));
+  const { fields, rows } = await api(`/api/trials/${id}/samples?every=${every}`);
+  const col = (name) => rows.map((r) => r[fields.indexOf(name)]);
+  return { t: col("t"), force: col("force_n"), pos: col("position_m").map((x) => (x == null ? null : x * 1000)) };
+}
+
+function ensureOverlayPlots() {
+  const series = [{ label: "trial A" }, { label: "trial B" }];
+  overlayPlots ??= {
+    force: xyPlot($("#plot-ov-force"), { xLabel: "t [s]", yLabel: "force [N]", series }),
+    disp: xyPlot($("#plot-ov-disp"), { xLabel: "t [s]", yLabel: "position [mm]", series }),
+  };
+  return overlayPlots;
+}
+
+async function drawOverlay() {
+  const ids = [...selected];
+  $("#overlay-ids").textContent = ids.length === 2 ? `trials ${ids[0]} and ${ids[1]}` : "tick two trials";
+  if (ids.length !== 2) return;
+  try {
+    const [a, b] = await Promise.all(ids.map(trialCurves));
+    const plots = ensureOverlayPlots();
+    ids.forEach((id, i) => {
+      plots.force.series[i + 1].label = `trial ${id}`;
+      plots.disp.series[i + 1].label = `trial ${id}`;
+    });
+    plots.force.setData([null, [a.t, a.force], [b.t, b.force]]);
+    plots.disp.setData([null, [a.t, a.pos], [b.t, b.pos]]);
+  } catch (error) {
+    $("#overlay-ids").textContent = errorText(error);
+  }
+}
+
+// -- entry ------------------------------------------------------------------------
+
+let refreshAll = async () => {};
+
+/**
+ * Set up the instructor view. `ctx` has onAuthChange(signedIn), onParams(group, params)
+ * and onParamsReplaced(allParams), so the trainee view can follow the changes.
+ * Returns `refreshTrials` for the caller to run when a trial changes.
+ */
+export async function initInstructor(ctx) {
+  wireLogin(ctx);
+  $("#preset-form").addEventListener("submit", (event) => savePreset(event, ctx));
+  $("#btn-defaults").addEventListener("click", () => resetDefaults(ctx));
+  $("#filter-form").addEventListener("submit", (event) => {
+    event.preventDefault();
+    refreshTrials();
+  });
+  await buildParamForms(ctx);
+  refreshAll = () => Promise.all([refreshParams(), refreshPresets(ctx), refreshTrials()]);
+  const stored = token.get();
+  const signedIn = Boolean(stored) && (await validToken(stored));
+  if (stored && !signedIn) token.clear();
+  showSignedIn(signedIn, ctx);
+  if (signedIn) await refreshAll();
+  return () => (token.get() ? refreshTrials() : undefined);
+}

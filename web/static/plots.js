@@ -1,0 +1,47 @@
+// uPlot charts (vendored at /static/vendor/uplot, global `uPlot`) sized to their container.
+
+const COLORS = ["#d9482b", "#3b7dd8", "#2a9d5b", "#8a8f98", "#b25ec9"];
+const PLOT_HEIGHT = 200;
+
+/** Keep `plot` as wide as `el`. */
+function fitWidth(plot, el, height) {
+  const resize = () => plot.setSize({ width: Math.max(200, el.clientWidth), height });
+  new ResizeObserver(resize).observe(el);
+  resize();
+}
+
+function seriesOpts(s, i) {
+  return { label: s.label, stroke: s.color ?? COLORS[i % COLORS.length], width: s.width ?? 1.5, dash: s.dash, points: { show: s.points ?? false } };
+}
+
+/** A plot of series against a shared x (seconds or an index): data = [x, y1, y2, ...]. */
+export function linePlot(el, { xLabel, yLabel, series, height = PLOT_HEIGHT }) {
+  const opts = {
+    width: el.clientWidth || 400,
+    height,
+    scales: { x: { time: false } },
+    axes: [{ label: xLabel }, { label: yLabel }],
+    series: [{ label: xLabel }, ...series.map(seriesOpts)],
+    legend: { live: false },
+  };
+  const plot = new uPlot(opts, [[], ...series.map(() => [])], el);
+  fitWidth(plot, el, height);
+  return plot;
+}
+
+/** A plot where each series has its own x (uPlot mode 2): data = [null, [xs, ys], ...]. */
+export function xyPlot(el, { xLabel, yLabel, series, height = PLOT_HEIGHT }) {
+  const opts = {
+    mode: 2,
+    width: el.clientWidth || 400,
+    height,
+    scales: { x: { time: false, auto: true }, y: { auto: true } },
+    axes: [{ label: xLabel }, { label: yLabel }],
+    series: [{}, ...series.map((s, i) => ({ ...seriesOpts(s, i), facets: [{ scale: "x", auto: true }, { scale: "y", auto: true }] }))],
+    legend: { live: false },
+    cursor: { drag: { x: false, y: false } },
+  };
+  const plot = new uPlot(opts, [null, ...series.map(() => [[], []])], el);
+  fitWidth(plot, el, height);
+  return plot;
+}
