@@ -7,7 +7,8 @@ force against the tissue law:
 
 Its position r is the reference the device must track (Fig. 5). When the
 tissue fractures, F_tissue falls along the cutting slope a(v) < 0 and the
-tool plunges, as the real one does.
+tool plunges, as the real one does. In the cut, F_2 acts as a resistance
+(it opposes advance and holds a tool at rest, but does not push it back).
 """
 
 from __future__ import annotations
@@ -69,9 +70,14 @@ class VirtualEnvironment:
         for _ in range(steps):
             ts = self.tissue.step(self.r, self.r_dot, h)
             fractured_now = fractured_now or ts.fracture_just_happened
-            self.tissue_force_n = ts.force_n
+            f_t = ts.force_n
+            if ts.phase is TissuePhase.FRACTURED and self.r_dot <= 0.0:
+                # Cutting resistance is dissipative: it holds a tool that is not
+                # advancing (up to F_2) but never pushes it back out of the cut.
+                f_t = min(max(f_in, 0.0), f_t)
+            self.tissue_force_n = f_t
             # Implicit in the damper so that large b_v stays stable at any h.
-            self.r_dot = (self.r_dot + h * (f_in - ts.force_n) / m) / (1.0 + h * b / m)
+            self.r_dot = (self.r_dot + h * (f_in - f_t) / m) / (1.0 + h * b / m)
             self.r += h * self.r_dot
             if abs(self.r) > lim:
                 self.r = math.copysign(lim, self.r)

@@ -40,6 +40,7 @@ import numpy as np
 from pydantic import BaseModel
 
 from controller.params import REDESIGN_GROUPS, OperatorParams, RigParams
+from controller.profiles import load_profile
 from controller.stack import ControlStack, StackDesign, design_stack
 from devices.base import DeviceState, DeviceStatus, ForceSample, ForceSensor, HapticDevice
 from devices.factory import make_force_sensor, make_haptic_device, parse_force_sensor_spec, parse_haptic_spec
@@ -178,6 +179,7 @@ class Runtime:
         self._allowed_n = 0.0
         self._last_cmd_n = 0.0
         self._last_t_s: float | None = None
+        self._tick_t_s = 0.0
         self._safety_kind = "starting"
         self._solve_ms = np.zeros(2048)
         self._snapshot: RuntimeSnapshot | None = None
@@ -317,6 +319,7 @@ class Runtime:
         return "", ""
 
     def _tick(self, index: int, t_s: float) -> None:
+        self._tick_t_s = t_s
         while self._inbox:
             self._inbox.popleft()()
         device, sensor, stack = self._device, self._sensor, self._stack
@@ -386,6 +389,15 @@ class Runtime:
             if trial.state != "pending":
                 raise ConflictError(f"trial {trial_id} is {trial.state}; only a pending trial can start")
             params = self._params
+            if self.rig is not None:
+                # Slow (plant build, profile file): here, not in the loop thread; the rig locks itself.
+                try:
+                    profile = load_profile(params.operator.profile) if params.operator.mode == "profile" else None
+                except ValueError as exc:
+                    raise ConflictError(f"operator profile {params.operator.profile!r}: {exc}") from exc
+                self.rig.reset()
+                if profile is not None:
+                    self.rig.start_operator(profile)
             active = self._call_in_loop(lambda: self._begin(trial_id))
             self.store.set_trial_state(trial_id, "running", started_at=active.started_at, params=params)
             self._event("started", f"controller {params.controller.name}, {self.config.rate_hz:g} Hz", trial=active,
@@ -395,19 +407,14 @@ class Runtime:
     def _begin(self, trial_id: int) -> _ActiveTrial:
         stack = self._stack
         assert stack is not None
-        if self.rig is not None:
-            self.rig.reset()
-            if self._params.operator.mode == "profile":
-                self.rig.start_operator()
-            start_m = self._params.operator.start_position_m
-        else:
-            start_m = self._device.read().position_m  # type: ignore[union-attr]
+        start_m = (self._params.operator.start_position_m if self.rig is not None
+                   else self._device.read().position_m)  # type: ignore[union-attr]
         stack.reset(start_m)
         if self._watchdog_reason and self._loop is not None:
             self._watchdog_reason = ""
             self._loop.rearm_watchdog()
         self._allowed_n = 0.0  # ramp in after the reset
-        self._trial = _ActiveTrial(trial_id, time.perf_counter(), utc_now())
+        self._trial = _ActiveTrial(trial_id, self._tick_t_s, utc_now())
         return self._trial
 
     def _end(self, trial_id: int) -> _ActiveTrial | None:

@@ -82,6 +82,15 @@ def _number(snapshot: Snapshot, name: str) -> float:
     return value if math.isfinite(value) else 0.0
 
 
+def snapshot_time(snapshot: Snapshot) -> float:
+    """Time of a snapshot [s]: ``t`` (docs/API.md), else the runtime's ``trial_t_s`` or ``t_s``."""
+    for name in ("t", "trial_t_s", "t_s"):
+        value = field(snapshot, name)
+        if value is not None and math.isfinite(float(value)):
+            return float(value)
+    return 0.0
+
+
 @dataclass(frozen=True)
 class SceneHandle:
     """A running scene: its URL, and ``stop()`` to end the thread and the server."""
@@ -230,7 +239,7 @@ class _Scene:
 
     def record(self, snap: Snapshot) -> None:
         """Append the snapshot to the plots' rolling window."""
-        t = _number(snap, "t")
+        t = snapshot_time(snap)
         if self.window and t < self.window[-1][0]:
             self.window.clear()  # a new trial restarted the clock
         row = (t, _number(snap, "force_n"), _number(snap, "u_n"), _number(snap, "reference_m"), _number(snap, "position_m"))

@@ -10,6 +10,7 @@ const PARAMS_EVERY_POLLS = 5;
 const PUSH_STEP_KEYS_N = 0.25;
 const PUSH_SEND_MS = 50;
 const TREND_TRIALS = 10;
+const SOLVER_OK = new Set(["", "ok", "optimal", "solved"]);
 const PHASE_TEXT = { no_contact: "no contact", loading: "loading", fractured: "fractured" };
 
 const $ = (sel) => document.querySelector(sel);
@@ -55,7 +56,7 @@ function renderHealth(h) {
   setStatus("sensor", `${h.sensor.kind} ${h.sensor.state}${h.sensor.age_ms == null ? "" : ` (${fmt(h.sensor.age_ms, 0)} ms)`}`, h.sensor.state === "ok" ? "ok" : "warn");
   const c = h.controller;
   const redesign = h.redesign.state === "running" ? ` · redesign ${Math.round(h.redesign.progress * 100)}%` : "";
-  setStatus("solver", `${c.name} ${c.last_status} · p99 ${fmt(c.solve_ms_p99, 2)} ms · fb ${c.fallbacks}${redesign}`, c.last_status === "ok" || c.last_status === "" ? "ok" : "warn");
+  setStatus("solver", `${c.name} ${c.last_status} · p99 ${fmt(c.solve_ms_p99, 2)} ms · fb ${c.fallbacks}${redesign}`, SOLVER_OK.has(c.last_status) ? "ok" : "warn");
 }
 
 function renderScene(url) {
@@ -161,8 +162,9 @@ async function refreshTrend(subject) {
   const page = await api(`/api/trials${query({ subject, state: "completed", limit: TREND_TRIALS })}`);
   const trials = page.items.filter((t) => t.metrics).sort((a, b) => new Date(a.created_at) - new Date(b.created_at));
   trendPlot ??= linePlot($("#plot-trend"), {
-    xLabel: "trial",
+    xLabel: "trial id",
     yLabel: "N · % · mm",
+    integerX: true,
     series: [
       { label: "peak force [N]", points: true },
       { label: "fracture force [N]", points: true },

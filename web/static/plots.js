@@ -14,13 +14,15 @@ function seriesOpts(s, i) {
   return { label: s.label, stroke: s.color ?? COLORS[i % COLORS.length], width: s.width ?? 1.5, dash: s.dash, points: { show: s.points ?? false } };
 }
 
-/** A plot of series against a shared x (seconds or an index): data = [x, y1, y2, ...]. */
-export function linePlot(el, { xLabel, yLabel, series, height = PLOT_HEIGHT }) {
+const INTEGER_INCRS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000];
+
+/** A plot of series against a shared x (seconds, or integers with `integerX`): data = [x, y1, y2, ...]. */
+export function linePlot(el, { xLabel, yLabel, series, height = PLOT_HEIGHT, integerX = false }) {
   const opts = {
     width: el.clientWidth || 400,
     height,
     scales: { x: { time: false } },
-    axes: [{ label: xLabel }, { label: yLabel }],
+    axes: [{ label: xLabel, ...(integerX ? { incrs: INTEGER_INCRS } : {}) }, { label: yLabel }],
     series: [{ label: xLabel }, ...series.map(seriesOpts)],
     legend: { live: false },
   };
@@ -29,13 +31,20 @@ export function linePlot(el, { xLabel, yLabel, series, height = PLOT_HEIGHT }) {
   return plot;
 }
 
+/** A padded scale range that is never empty (uPlot mode 2 fails on min == max). */
+function padRange(u, min, max) {
+  if (min == null || max == null) return [0, 1];
+  if (min === max) return [min - 1, max + 1];
+  return uPlot.rangeNum(min, max, 0.05, true);
+}
+
 /** A plot where each series has its own x (uPlot mode 2): data = [null, [xs, ys], ...]. */
 export function xyPlot(el, { xLabel, yLabel, series, height = PLOT_HEIGHT }) {
   const opts = {
     mode: 2,
     width: el.clientWidth || 400,
     height,
-    scales: { x: { time: false, auto: true }, y: { auto: true } },
+    scales: { x: { time: false, auto: true, range: padRange }, y: { auto: true, range: padRange } },
     axes: [{ label: xLabel }, { label: yLabel }],
     series: [{}, ...series.map((s, i) => ({ ...seriesOpts(s, i), facets: [{ scale: "x", auto: true }, { scale: "y", auto: true }] }))],
     legend: { live: false },

@@ -1,0 +1,93 @@
+"""qmm-du-fast: same optimum as the cvxpy reference, fallback semantics, registration."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.fast_qmm import FastQmmController, design_fast_qmm
+from controller.mpc import MpcParams, QmmController, design_qmm
+from controller.params import ControllerParams, RigParams
+from controller.plant import model_set
+from controller.stack import design_stack
+from controller.tracking import TrackingModel, build_tracking_model
+
+PARAMS = MpcParams()
+
+
+@pytest.fixture(scope="module")
+def tm() -> TrackingModel:
+    return build_tracking_model(model_set("derived"))
+
+
+@pytest.fixture(scope="module")
+def pair(tm: TrackingModel) -> tuple[QmmController, FastQmmController]:
+    return design_qmm("qmm-du", tm, PARAMS), design_fast_qmm(tm, PARAMS)
+
+
+def _random_inputs(rng: np.random.Generator, tm: TrackingModel) -> dict[str, object]:
+    """A state of closed-loop size: position error within 1 mm, rates within 10 mm/s, forces within 1 N."""
+    nz = tm.n_states
+    xi = np.concatenate([rng.uniform(-10, 10, nz - 1), rng.uniform(-1, 1, 1), rng.uniform(-1, 1, 1)])
+    xi[2] = rng.uniform(-1, 1)  # spring force state [N]
+    offset = float(rng.uniform(-3, 3))
+    return {
+        "xi": xi,
+        "innovation": rng.normal(0, 0.01, nz),
+        "u_offset_n": offset,
+        "tail_bound_n": PARAMS.u_max_n - abs(offset),
+    }
+
+
+@pytest.mark.parametrize("region", [0, 1, 2])
+def test_agrees_with_reference(pair: tuple[QmmController, FastQmmController], tm: TrackingModel, region: int) -> None:
+    ref, fast = pair
+    rng = np.random.default_rng(100 + region)
+    for _ in range(4):
+        kw = _random_inputs(rng, tm)
+        xi = kw.pop("xi")
+        a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
+        b = fast.step(xi, region, **kw)  # type: ignore[arg-type]
+        assert a.status == "optimal" and b.status == "optimal"
+        # gamma to solver tolerance (1e-6 gap/feasibility; the optimum is flat, so ~1e-4 relative).
+        assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-3)
+        assert b.du == pytest.approx(a.du, abs=2e-3)
+        assert np.allclose(b.psi, a.psi, rtol=0.05, atol=0.05 * np.abs(a.psi).max())
+
+
+def test_forced_solver_failure_falls_back_clamped(tm: TrackingModel, monkeypatch: pytest.MonkeyPatch) -> None:
+    fast = design_fast_qmm(tm, PARAMS)
+    xi = np.zeros(fast.n)
+    xi[tm.n_states - 1] = 0.5
+    ok = fast.step(xi, 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=PARAMS.u_max_n)
+    assert ok.status == "optimal"
+
+    class Broken:
+        def update(self, **_kw: object) -> None:
+            raise RuntimeError("solver crashed")
+
+    monkeypatch.setattr(fast, "_solvers", [Broken()] * len(fast._solvers))
+    offset = 9.5
+    big = xi * 1e3  # the last law would ask for far more than the bound allows
+    res = fast.step(big, 1, innovation=np.zeros(tm.n_states), u_offset_n=offset, tail_bound_n=0.5)
+    assert res.fallback and "solver crashed" in res.status
+    assert math.isfinite(res.du) and math.isnan(res.cost_bound)
+    assert -PARAMS.u_max_n - 1e-12 <= offset + res.du <= PARAMS.u_max_n + 1e-12
+    assert np.array_equal(res.psi, ok.psi)  # the last feasible law
+    assert fast.fallbacks == 1 and fast.solves == 1
+    fast.reset()
+    assert fast.fallbacks == 0 and fast.solves == 0 and not fast.last_psi.any()
+
+
+def test_non_finite_input_falls_back(tm: TrackingModel) -> None:
+    fast = design_fast_qmm(tm, PARAMS)
+    xi = np.full(fast.n, np.nan)
+    res = fast.step(xi, 0, innovation=np.zeros(tm.n_states), u_offset_n=1.0, tail_bound_n=9.0)
+    assert res.fallback and math.isfinite(res.du) and fast.fallbacks == 1
+
+
+def test_registered_in_stack() -> None:
+    d = design_stack(RigParams(controller=ControllerParams(name="qmm-du-fast")))
+    assert isinstance(d.controller, FastQmmController) and d.controller.augmented

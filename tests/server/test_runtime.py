@@ -1,0 +1,145 @@
+"""Runtime safety (watchdog, stale and faulty sensor), parameter changes and trial recording."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from controller.params import ControllerParams, ObserverParams, RigParams
+from controller.tissue import TissueParams
+from devices.base import DeviceState, DeviceStatus, ForceSample
+from server.runtime import ConflictError, Runtime, RuntimeConfig
+from server.schemas import TrialCreate
+from server.storage import open_store
+from tests.server.conftest import wait_until
+
+
+class ControlledSensor:
+    """Wraps the sim sensor; the test can make it stale or faulty."""
+
+    def __init__(self, inner) -> None:  # type: ignore[no-untyped-def]
+        self.inner = inner
+        self.age_s: float | None = None
+        self.status: DeviceStatus | None = None
+
+    @property
+    def state(self) -> DeviceStatus:
+        return self.status or self.inner.state
+
+    def open(self) -> None:
+        self.inner.open()
+
+    def close(self) -> None:
+        self.inner.close()
+
+    def latest(self) -> ForceSample:
+        s = self.inner.latest()
+        return s._replace(age_s=self.age_s) if self.age_s is not None else s
+
+
+@pytest.fixture
+def runtime(tmp_path: Path) -> Iterator[Runtime]:
+    params = RigParams(controller=ControllerParams(name="pd"))
+    rt = Runtime(RuntimeConfig(params=params, data_dir=tmp_path, miss_threshold=10),
+                 open_store(f"sqlite:///{tmp_path}/t.db"))
+    rt.start()
+    rt.rig.set_params(params.operator.model_copy(update={"mode": "interactive"}))  # type: ignore[union-attr]
+    rt.set_push(2.0)
+    assert wait_until(lambda: rt.snapshot() is not None and abs(rt.snapshot().u_n) > 0.05)  # type: ignore[union-attr]
+    yield rt
+    rt.stop()
+
+
+def _motor_n(rt: Runtime) -> float:
+    return rt.rig.haptic.output_force_n  # type: ignore[union-attr]
+
+
+def test_watchdog_trips_on_slow_steps_and_ramps_force_to_zero(runtime: Runtime) -> None:
+    stack = runtime._stack
+    real_step = stack.step  # type: ignore[union-attr]
+
+    def slow_step(position_m: float, force_n: float):  # type: ignore[no-untyped-def]
+        time.sleep(0.012)
+        return real_step(position_m, force_n)
+
+    stack.step = slow_step  # type: ignore[method-assign,union-attr]
+    assert wait_until(lambda: runtime.loop_stats().watchdog_tripped, 3.0)  # type: ignore[union-attr]
+    tripped_at = time.monotonic()
+    assert wait_until(lambda: _motor_n(runtime) == 0.0 and runtime.snapshot().u_n == 0.0, 1.0)  # type: ignore[union-attr]
+    assert time.monotonic() - tripped_at < 0.6  # ramp_s = 0.3 s, plus a slow tick or two
+    assert runtime.snapshot().safety.startswith("watchdog")  # type: ignore[union-attr]
+    stack.step = real_step  # type: ignore[method-assign,union-attr]
+    time.sleep(0.3)
+    assert runtime.snapshot().u_n == 0.0  # latched until a trial start re-arms it  # type: ignore[union-attr]
+    trial = runtime.store.create_trial(TrialCreate(), runtime.params)
+    runtime.start_trial(trial.id)
+    assert wait_until(lambda: not runtime.loop_stats().watchdog_tripped and abs(runtime.snapshot().u_n) > 0, 2.0)  # type: ignore[union-attr]
+    runtime.stop_trial(trial.id)
+
+
+def test_stale_sensor_zeroes_force_and_fault_aborts_the_trial(runtime: Runtime) -> None:
+    sensor = ControlledSensor(runtime._sensor)
+    runtime._sensor = sensor  # type: ignore[assignment]
+    trial = runtime.store.create_trial(TrialCreate(subject="safety"), runtime.params)
+    runtime.start_trial(trial.id)
+    time.sleep(0.4)
+    sensor.age_s = 0.5
+    assert wait_until(lambda: _motor_n(runtime) == 0.0, 1.0)
+    assert "stale" in runtime.snapshot().safety and runtime.active_trial_id == trial.id  # type: ignore[union-attr]
+    sensor.age_s = None
+    assert wait_until(lambda: abs(runtime.snapshot().u_n) > 0.05, 2.0)  # type: ignore[union-attr]
+    sensor.status = DeviceStatus(DeviceState.FAULT, "unplugged")
+    assert wait_until(lambda: runtime.store.get_trial(trial.id).state == "aborted", 2.0)
+    assert wait_until(lambda: _motor_n(runtime) == 0.0, 1.0)
+    record = runtime.store.get_trial(trial.id)
+    kinds = [e.kind for e in record.events]
+    assert record.sample_count > 50 and record.metrics is not None
+    assert kinds[0] == "started" and "fault" in kinds and kinds.count("safety") >= 3
+    assert any("unplugged" in e.detail for e in record.events)
+    with pytest.raises(ConflictError):
+        runtime.stop_trial(trial.id)
+
+
+def test_live_change_and_redesign_are_events_of_the_running_trial(runtime: Runtime) -> None:
+    trial = runtime.store.create_trial(TrialCreate(), runtime.params)
+    runtime.start_trial(trial.id)
+    assert runtime.update_group("tissue", TissueParams(surface_position_mm=-4.0)) == "now"
+    assert runtime._stack.venv.tissue.params.surface_position_mm == -4.0  # type: ignore[union-attr]
+    assert runtime.params.tissue.surface_position_mm == -4.0
+    old_design = runtime._stack.design  # type: ignore[union-attr]
+    new_ctl = runtime.params.controller.model_copy(update={"u_max_n": 5.0})
+    assert runtime.update_group("controller", new_ctl) == "redesigning"
+    assert wait_until(lambda: runtime.redesign.state == "idle", 10.0)
+    assert runtime._stack.design is not old_design and runtime.params.controller.u_max_n == 5.0  # type: ignore[union-attr]
+    # the live change made before the redesign survives the swap
+    assert runtime._stack.design.params.tissue.surface_position_mm == -4.0  # type: ignore[union-attr]
+    assert runtime.update_group("observer", ObserverParams(decay_rate=0.06)) == "redesigning"
+    assert wait_until(lambda: runtime.redesign.state == "failed", 10.0)
+    assert "infeasible" in runtime.redesign.error and runtime.params.observer.decay_rate == 0.9
+    done = runtime.stop_trial(trial.id)
+    details = [(e.kind, e.detail) for e in done.events]
+    assert any(k == "params" and d.startswith("tissue:") for k, d in details)
+    assert any(k == "params" and "redesigned" in d for k, d in details)
+    assert any(k == "redesign_failed" for k, _ in details)
+    assert done.state == "completed" and done.metrics is not None and done.metrics.u_max == 5.0
+
+
+def test_second_trial_conflicts_and_push_needs_the_sim(runtime: Runtime) -> None:
+    a = runtime.store.create_trial(TrialCreate(), runtime.params)
+    b = runtime.store.create_trial(TrialCreate(), runtime.params)
+    runtime.start_trial(a.id)
+    with pytest.raises(ConflictError):
+        runtime.start_trial(b.id)
+    runtime.abort_trial(a.id)
+    with pytest.raises(ConflictError):
+        runtime.start_trial(a.id)
+    assert runtime.abort_trial(b.id).state == "aborted"
+
+
+def test_sim_sensor_needs_the_sim_device(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="needs --device sim"):
+        Runtime(RuntimeConfig(params=RigParams(), data_dir=tmp_path, device="falcon"),
+                open_store(f"sqlite:///{tmp_path}/x.db"))
