@@ -67,7 +67,7 @@ def rig_params(controller: str, profile: str, *, rate_hz: float = 200.0) -> RigP
     spec = SHIPPED_PROFILES[profile]
     return RigParams(
         controller=ControllerParams(name=controller),  # type: ignore[arg-type]
-        operator=OperatorParams(arm=ArmParams().scaled(spec.arm_scale), profile=profile),
+        operator=OperatorParams(arm=ArmParams().scaled(spec.arm_factors), profile=profile),
         observer=ObserverParams(decay_rate=ObserverParams().decay_rate ** (200.0 / rate_hz)),
     )
 
@@ -181,6 +181,7 @@ def bench_loop(rate_hz: float, controller: str, duration_s: float, *, gil_bursts
         "deadline_misses": st.deadline_misses,
         "miss_percent": 100.0 * st.deadline_misses / max(1, st.ticks),
         "controller_fallbacks": fallbacks[0],
+        "load_avg_1min": os.getloadavg()[0],
     }
 
 
@@ -261,14 +262,14 @@ def format_report(res: dict[str, Any]) -> str:
         "",
         "### Control loop (ControlLoop + ControlStack + SimRig)",
         "",
-        "| rate Hz | controller | GIL bursts | s | ticks | period err p50 ms | p99 ms | compute p50 ms | p99 ms | misses (%) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| rate Hz | controller | GIL bursts | s | ticks | period err p50 ms | p99 ms | compute p50 ms | p99 ms | misses (%) | load |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["loop"]:
         lines.append(
             f"| {r['rate_hz']:g} | {r['controller']} | {'yes' if r['gil_bursts'] else 'no'} | {r['duration_s']:g} | {r['ticks']} "
             f"| {r['period_error_p50_ms']:.3f} | {r['period_error_p99_ms']:.3f} | {r['compute_p50_ms']:.3f} "
-            f"| {r['compute_p99_ms']:.3f} | {r['deadline_misses']} ({r['miss_percent']:.1f}) |"
+            f"| {r['compute_p99_ms']:.3f} | {r['deadline_misses']} ({r['miss_percent']:.1f}) | {r.get('load_avg_1min', math.nan):.1f} |"
         )
     lines += [
         "",

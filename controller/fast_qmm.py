@@ -9,13 +9,19 @@ chordal decomposition, and the KKT pattern never changes.
 Exact reductions against the reference (each proved in the docstring of
 ``_cone_slacks``):
 
+* the three 16x16 vertex LMIs share their cost block: with one symmetric
+  slack W, they become one 11x11 LMI W >= (Phi Q Phi + r Y'Y) / gamma and
+  three 10x10 LMIs [Phi - W, S_j'; S_j, Phi] >= 0 (Clarabel's cost grows with
+  the cube of each cone's n(n+1)/2: 3 x 136 -> 66 + 3 x 55);
 * the tail bound's slack X <= u_tail^2 is eliminated (X = u_tail^2);
 * the 8x8 LMI (11) is split, with one scalar tau, into a 6x6 LMI
   [tau, xi1'; xi1, Phi] >= 0 and a 4-dim second-order cone
   (1 - tau) gamma >= stage + r du^2.
 
-The three 16x16 vertex LMIs stay: Q is diagonal but full rank (every state,
-including u(k-1), is weighted), so no block of Q^{1/2} Phi is redundant.
+Q is diagonal but full rank (every state, including u(k-1), is weighted), so
+no row of Q^{1/2} Phi can be dropped. As in the reference, the data are
+divided by |T xi|^2 before the solve (all LMIs are homogeneous of degree 2
+in the state) so that gamma is of order one.
 """
 
 from __future__ import annotations
@@ -54,13 +60,12 @@ class FastQmmController(QmmController):
     Attributes
     ----------
     nx : int
-        Number of decision variables: Phi (n(n+1)/2), Y (n), gamma, du, tau.
+        Number of decision variables: Phi and W (n(n+1)/2 each), Y (n), gamma, du, tau.
     iterations : int
         Interior-point iterations of the last solve.
     """
 
-    def __init__(self, tm: TrackingModel, params: MpcParams, *, direct_solve_method: str = "qdldl") -> None:
-        self._method = direct_solve_method
+    def __init__(self, tm: TrackingModel, params: MpcParams) -> None:
         super().__init__("qmm-du", tm, params)
 
     # -- offline --------------------------------------------------------------
@@ -89,7 +94,7 @@ class FastQmmController(QmmController):
         settings.tol_gap_rel = p.solver_tol
         settings.tol_feas = p.solver_tol
         settings.time_limit = p.solver_time_limit_s
-        settings.direct_solve_method = self._method
+        settings.direct_solve_method = "qdldl"  # faer (supernodal) measured 10-40 % slower at this size
         # Measured on recorded states: ~15 % faster, same optimum; dropping equilibration
         # as well was faster still but moved gamma by up to 1e-3 (docs/BENCHMARKS.md).
         settings.iterative_refinement_enable = False
@@ -126,6 +131,10 @@ class FastQmmController(QmmController):
 
         Equivalences with the reference (Phi > 0, gamma > 0 at any feasible point):
 
+        * Vertex LMI j iff Phi - S_j' Phi^-1 S_j - C'C / gamma >= 0 (Schur; C = [Q^1/2 Phi; sqrt(r) Y],
+          S_j = A_j Phi + B_j Y). Given it, W = C'C / gamma satisfies [W, C'; C, gamma I] >= 0 and
+          Phi - W - S_j' Phi^-1 S_j >= 0, i.e. [Phi - W, S_j'; S_j, Phi] >= 0; conversely
+          Phi - S_j' Phi^-1 S_j >= W >= C'C / gamma.
         * [X, g; g', Phi] >= 0 with X <= u2 holds for some X iff it holds with X = u2.
         * [1, xi1', v'; xi1, Phi, 0; v, 0, gamma I] >= 0 (eq 11, v = [sqrt(stage); sqrt(r) du])
           iff 1 - xi1' Phi^-1 xi1 >= v'v / gamma (Schur). With tau >= xi1' Phi^-1 xi1
@@ -265,9 +274,9 @@ class FastQmmController(QmmController):
             return self._fallback(xi, base, u_offset_n, f"fallback:{exc}"[:80], t0)
 
 
-def design_fast_qmm(tm: TrackingModel, params: MpcParams | None = None, *, direct_solve_method: str = "qdldl") -> FastQmmController:
-    """Build the per-region Clarabel solvers offline (may raise)."""
-    ctl = FastQmmController(tm, params if params is not None else MpcParams(), direct_solve_method=direct_solve_method)
+def design_fast_qmm(tm: TrackingModel, params: MpcParams | None = None) -> FastQmmController:
+    """Build the per-region Clarabel solvers offline (may raise RuntimeError or ValueError)."""
+    ctl = FastQmmController(tm, params if params is not None else MpcParams())
     ctl.step(np.zeros(ctl.n), 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=1.0)
     ctl.reset()
     return ctl

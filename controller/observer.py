@@ -202,6 +202,11 @@ def smallest_certified_rho(
     return best
 
 
+def decay_rate_at(rho: float, ts: float) -> float:
+    """A decay rate given per paper sample (5 ms) as the same decay per second at ``ts`` [s]."""
+    return positive("rho", rho) ** (positive("ts", ts) / paper.SAMPLE_TIME_S)
+
+
 def paper_observer_gains() -> dict[str, NDArray[np.float64]]:
     """Eq (38): the printed L_p and the gain P_e^-1 Y_e from the same equation."""
     p = np.array(paper.PAPER_OBSERVER_P)

@@ -36,7 +36,7 @@ class ObserverParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     decay_rate: float = Field(
-        0.9, gt=0.05, le=0.9999, description="Decay rate rho of the closed-loop (position-output) observer; see docs/CONTROLLER.md."
+        0.9, gt=0.05, le=0.9999, description="Decay rate rho per 5 ms (the paper's Ts) of the closed-loop position observer; the same decay per second at other rates (docs/CONTROLLER.md)."
     )
 
 
@@ -47,7 +47,7 @@ class OperatorParams(BaseModel):
 
     arm: ArmParams = Field(default_factory=ArmParams, description="The true arm of the simulated operator (Table 3 by default).")
     mode: Literal["profile", "interactive"] = Field(
-        "profile", description="Follow a force profile, or the push set from the dashboard."
+        "interactive", description="Follow the push set from the dashboard, or replay a force profile from trial start."
     )
     profile: str = Field("medium", min_length=1, max_length=200, description="Shipped profile name or path to a t,force CSV.")
     push_n: float = Field(0.0, ge=0, le=8, description="Interactive push of the simulated operator [N].")

@@ -41,10 +41,18 @@ class ArmParams(BaseModel):
     b1_n_s_per_m: float = Field(paper.ARM_B1_N_S_PER_M, gt=0, le=1e4, description="Grip damping b_h1 [N s/m] (Table 3).")
     b2_n_s_per_m: float = Field(paper.ARM_B2_N_S_PER_M, gt=0, le=1e4, description="Arm damping b_h2 [N s/m] (Table 3).")
 
-    def scaled(self, factor: float) -> "ArmParams":
-        """All five parameters multiplied by ``factor`` (an arm that differs from the mean)."""
-        positive("factor", factor)
-        return ArmParams(**{k: v * factor for k, v in self.model_dump().items()})
+    def scaled(self, factors: tuple[float, float, float, float, float]) -> "ArmParams":
+        """An arm that differs from this one: (m, k1, k2, b1, b2) multiplied by ``factors``.
+
+        A common factor on all five leaves eq (33) unchanged (only ratios enter
+        it), so differing arms need differing factors.
+        """
+        if len(factors) != 5:
+            raise ValueError(f"factors must have 5 entries (m, k1, k2, b1, b2), got {len(factors)}")
+        for i, f in enumerate(factors):
+            positive(f"factors[{i}]", f)
+        names = ("mass_kg", "k1_n_per_m", "k2_n_per_m", "b1_n_s_per_m", "b2_n_s_per_m")
+        return ArmParams(**{n: getattr(self, n) * f for n, f in zip(names, factors)})
 
 
 class DeviceParams(BaseModel):

@@ -50,17 +50,18 @@ class ProfileSpec:
     """How a shipped profile is generated and replayed."""
 
     indentation_rate_mm_min: float
-    arm_scale: float
+    arm_factors: tuple[float, float, float, float, float]
     seed: int
 
 
-#: Slow, medium and fast indentation; the arm scale multiplies Table 3. The
+#: Slow, medium and fast indentation; the arm factors multiply (m, k1, k2, b1, b2)
+#: of Table 3, so the three simulated operators differ (eq 33 sees only ratios). The
 #: rates stay within 40-100 mm/min, where F_f(v) <= F_1(x_f(v)) and the
 #: force drops at fracture (docs/REPRODUCTION.md, D6).
 SHIPPED_PROFILES: dict[str, ProfileSpec] = {
-    "slow": ProfileSpec(indentation_rate_mm_min=45.0, arm_scale=0.85, seed=1),
-    "medium": ProfileSpec(indentation_rate_mm_min=70.0, arm_scale=1.0, seed=2),
-    "fast": ProfileSpec(indentation_rate_mm_min=100.0, arm_scale=1.2, seed=3),
+    "slow": ProfileSpec(indentation_rate_mm_min=45.0, arm_factors=(1.15, 0.85, 1.1, 0.9, 1.15), seed=1),
+    "medium": ProfileSpec(indentation_rate_mm_min=70.0, arm_factors=(1.0, 1.0, 1.0, 1.0, 1.0), seed=2),
+    "fast": ProfileSpec(indentation_rate_mm_min=100.0, arm_factors=(0.85, 1.2, 0.9, 1.15, 0.85), seed=3),
 }
 
 
@@ -68,43 +69,60 @@ class ProfileError(ValueError):
     """A profile file that cannot be used; the message names the problem."""
 
 
-def load_profile(source: str | Path) -> Profile:
-    """Load a shipped profile by name or any ``t,force`` CSV by path."""
-    path = Path(source)
-    name = str(source)
-    if str(source) in SHIPPED_PROFILES:
-        path = DATA_DIR / f"{source}.csv"
-    elif not path.exists():
-        raise ProfileError(f"no profile {name!r}: not a shipped name ({', '.join(SHIPPED_PROFILES)}) nor a file")
+def read_force_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Read and validate a ``t,force`` CSV (the one reader for profiles and replay).
+
+    The header names the columns ``t`` [s] and ``force`` [N] in any order;
+    other columns and blank lines are ignored; values must be finite and
+    ``t`` strictly increasing. ``ProfileError`` names the file and line.
+    """
+    path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise ProfileError(f"cannot read profile {path}: {exc.strerror}") from None
-    rows = list(csv.reader(text.splitlines()))
-    if not rows:
-        raise ProfileError(f"profile {path} is empty")
-    header = [h.strip().lower() for h in rows[0]]
-    if header[:2] != ["t", "force"]:
-        raise ProfileError(f"profile {path}: header must be 't,force', got {','.join(rows[0])!r}")
-    t, f = [], []
-    for line_no, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
+        raise ProfileError(f"{path}: cannot read the file: {exc.strerror or exc}") from None
+    reader = csv.reader(text.splitlines())
+    header = next(reader, None)
+    if header is None:
+        raise ProfileError(f"{path}: empty file (expected a 't,force' header and rows)")
+    names = [h.strip().lower() for h in header]
+    if "t" not in names or "force" not in names:
+        raise ProfileError(f"{path}: line 1: header must name columns 't' and 'force', got {','.join(header)!r}")
+    t_col, f_col = names.index("t"), names.index("force")
+    times: list[float] = []
+    forces: list[float] = []
+    for line_no, row in enumerate(reader, start=2):
+        if not row or all(not cell.strip() for cell in row):
             continue
-        if len(row) < 2:
-            raise ProfileError(f"profile {path}, line {line_no}: expected 2 columns, got {len(row)}")
         try:
-            tv, fv = float(row[0]), float(row[1])
-        except ValueError:
-            raise ProfileError(f"profile {path}, line {line_no}: not a number: {','.join(row)!r}") from None
-        if not (math.isfinite(tv) and math.isfinite(fv)):
-            raise ProfileError(f"profile {path}, line {line_no}: NaN or infinite value")
-        if t and tv <= t[-1]:
-            raise ProfileError(f"profile {path}, line {line_no}: time {tv} does not increase (previous {t[-1]})")
-        t.append(tv)
-        f.append(fv)
-    if len(t) < 2:
-        raise ProfileError(f"profile {path} has fewer than 2 samples")
-    return Profile(path.stem if str(source) not in SHIPPED_PROFILES else str(source), np.array(t), np.array(f))
+            t_s, force_n = float(row[t_col]), float(row[f_col])
+        except (IndexError, ValueError):
+            raise ProfileError(f"{path}: line {line_no}: expected numbers t,force, got {','.join(row)!r}") from None
+        if not (math.isfinite(t_s) and math.isfinite(force_n)):
+            raise ProfileError(f"{path}: line {line_no}: non-finite value (t={t_s}, force={force_n})")
+        if times and t_s <= times[-1]:
+            raise ProfileError(f"{path}: line {line_no}: time {t_s} s is not after the previous {times[-1]} s")
+        times.append(t_s)
+        forces.append(force_n)
+    if not times:
+        raise ProfileError(f"{path}: no data rows after the header")
+    return np.array(times), np.array(forces)
+
+
+def load_profile(source: str | Path) -> Profile:
+    """Load a shipped profile by name or any ``t,force`` CSV by path (>= 2 samples)."""
+    name = str(source)
+    if name in SHIPPED_PROFILES:
+        path = DATA_DIR / f"{name}.csv"
+    else:
+        path = Path(source)
+        if not path.exists():
+            raise ProfileError(f"no profile {name!r}: not a shipped name ({', '.join(SHIPPED_PROFILES)}) nor a file")
+        name = path.stem
+    t, f = read_force_csv(path)
+    if t.size < 2:
+        raise ProfileError(f"{path}: fewer than 2 samples, so no duration")
+    return Profile(name, t, f)
 
 
 def save_profile(profile: Profile, path: Path) -> None:

@@ -2,7 +2,8 @@
 
 Offline, the qmm-du LMIs (solved by ``FastQmmController.solve_lmi``, so the
 same vertices, weights, eq (13) and tail bound) at a design state with no
-first move give one robust pair (P = gamma Phi^-1, Psi = Y Phi^-1). The
+first move and no stage cost (Kothare's problem: the design state inside the
+ellipsoid, the cost bound minimised) give one robust pair (P = gamma Phi^-1, Psi = Y Phi^-1). The
 vertex LMIs are homogeneous in (Phi, Y, gamma), so every level set
 {xi : xi' P xi <= alpha} is robustly invariant under the tail law
 du = Psi xi, and the tail's deviation input h xi (h = e_u + Psi) stays
@@ -31,8 +32,10 @@ from controller.fast_qmm import FastQmmController
 from controller.mpc import MpcParams, MpcStep, QmmController
 from controller.tracking import TrackingModel
 
-#: Design state: 1 mm position error, the rest at target [mm].
-DESIGN_POSITION_ERROR_MM = 1.0
+#: Design state: this error in every z state (mm, mm/s or N), none in u(k-1). With the
+#: position error alone the ellipsoid is 0.07-0.3 N thin along the arm's spring force
+#: and the 1 kHz loop left it on most ticks; with 1 it holds the recorded runs.
+DESIGN_STATE_ERROR = 1.0
 
 
 class RtQmmController(QmmController):
@@ -58,7 +61,7 @@ class RtQmmController(QmmController):
         n, nz = self.n, self.tm.n_states
         lmi = FastQmmController(self.tm, self.params)
         x0 = np.zeros(n)
-        x0[nz - 1] = DESIGN_POSITION_ERROR_MM
+        x0[:nz] = DESIGN_STATE_ERROR
         region = len(self.A_v) // 2
         try:
             phi, y, gamma, _ = lmi.solve_lmi(
@@ -141,9 +144,9 @@ class RtQmmController(QmmController):
             return self._fallback(xi, base, u_offset_n, f"fallback:{exc}"[:80], t0)
 
     def in_invariant_set(self, xi: NDArray[np.float64], tail_bound_n: float) -> bool:
-        """Whether xi' P xi <= alpha for the tail bound ``tail_bound_n`` [N] (for checks)."""
+        """Whether xi' P xi <= alpha for the tail bound ``tail_bound_n`` [N], to rounding (for checks)."""
         u_t = max(tail_bound_n, self.params.tail_bound_min_n)
-        return bool(xi @ self.P @ xi <= self.level_per_n2 * u_t * u_t)
+        return bool(xi @ self.P @ xi <= (1.0 + 1e-9) * self.level_per_n2 * u_t * u_t)
 
 
 def design_rt_qmm(tm: TrackingModel, params: MpcParams | None = None) -> RtQmmController:

@@ -20,7 +20,7 @@ import numpy as np
 
 from controller.fast_qmm import design_fast_qmm
 from controller.mpc import MpcParams, MpcStep, QmmController, design_qmm
-from controller.observer import ObserverDesign, design_observer
+from controller.observer import ObserverDesign, decay_rate_at, design_observer
 from controller.params import RigParams
 from controller.pd import PdController, design_pd
 from controller.rt_qmm import design_rt_qmm
@@ -77,7 +77,7 @@ def design_stack(params: RigParams, *, rate_hz: float = 200.0, arm: ArmParams | 
     cp = params.controller
     ms = model_set(cp.model, ts=1.0 / rate_hz, arm=arm)
     tm = build_tracking_model(ms)
-    obs = design_observer(list(tm.A), list(tm.C), rho=params.observer.decay_rate)
+    obs = design_observer(list(tm.A), list(tm.C), rho=decay_rate_at(params.observer.decay_rate, ms.ts))
     if cp.name == "pd":
         ctl: Controller = design_pd(tm, u_max_n=cp.u_max_n)
     else:

@@ -2,8 +2,8 @@
 
 File format: CSV with a header row naming the columns ``t`` and ``force``
 (time [s], force [N]; other columns are ignored), at least one data row, finite
-values and strictly increasing ``t``. Any violation raises ``ValueError``
-naming the file and the line number (the header is line 1).
+values and strictly increasing ``t``, read by ``controller.profiles.read_force_csv``;
+any violation raises a ``ValueError`` naming the file and the line (the header is line 1).
 
 Playback is real time from :meth:`ReplayForceSensor.open` on the injected
 clock (default ``time.monotonic``): the first row plays at ``open()`` and row
@@ -18,57 +18,13 @@ growing from the last row's time, so a caller that bounds the age sees it.
 from __future__ import annotations
 
 import bisect
-import csv
 import math
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+from controller.profiles import read_force_csv
 from devices.base import DeviceState, DeviceStatus, ForceSample
-
-
-def load_force_csv(path: Path) -> tuple[list[float], list[float]]:
-    """Read and validate a ``t,force`` CSV; returns times [s] and forces [N].
-
-    Raises
-    ------
-    ValueError
-        Missing file, missing header or columns, no data rows, unparsable or
-        non-finite values, or non-increasing time (message names the line).
-    """
-    path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ValueError(f"{path}: cannot read replay file: {exc.strerror or exc}") from exc
-    reader = csv.reader(text.splitlines())
-    header = next(reader, None)
-    if header is None:
-        raise ValueError(f"{path}: empty file (expected a 't,force' header and rows)")
-    names = [h.strip().lower() for h in header]
-    if "t" not in names or "force" not in names:
-        raise ValueError(f"{path}: line 1: header must name columns 't' and 'force', got {header!r}")
-    t_col, f_col = names.index("t"), names.index("force")
-    times: list[float] = []
-    forces: list[float] = []
-    for line_no, row in enumerate(reader, start=2):
-        if not row or all(not cell.strip() for cell in row):
-            continue
-        try:
-            t_s, force_n = float(row[t_col]), float(row[f_col])
-        except (IndexError, ValueError) as exc:
-            raise ValueError(f"{path}: line {line_no}: expected numbers t,force, got {row!r}") from exc
-        if not (math.isfinite(t_s) and math.isfinite(force_n)):
-            raise ValueError(f"{path}: line {line_no}: non-finite value (t={t_s}, force={force_n})")
-        if times and t_s <= times[-1]:
-            raise ValueError(
-                f"{path}: line {line_no}: time {t_s} s is not after the previous {times[-1]} s"
-            )
-        times.append(t_s)
-        forces.append(force_n)
-    if not times:
-        raise ValueError(f"{path}: no data rows after the header")
-    return times, forces
 
 
 class ReplayForceSensor:
@@ -94,7 +50,8 @@ class ReplayForceSensor:
         self.path = Path(path)
         self.interpolate = interpolate
         self._clock = clock
-        self._times, self._forces = load_force_csv(self.path)
+        times, forces = read_force_csv(self.path)
+        self._times, self._forces = times.tolist(), forces.tolist()
         self._t_open: float | None = None
 
     @property

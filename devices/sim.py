@@ -1,9 +1,12 @@
 """The simulated rig: true plant, simulated operator and load cell behind the device interfaces.
 
-``SimRig`` owns the physics from ``controller.simulation`` and advances it
-lazily to the current clock time whenever the device is read or commanded,
-holding the last motor force (zero-order hold), at >= 2 kHz substeps. Its
-``haptic`` and ``sensor`` attributes implement ``HapticDevice`` and
+``SimRig`` owns the physics from ``controller.simulation`` and runs in
+lockstep with the control loop: each force command holds for one control
+period ``step_s`` of simulated time, integrated at >= 2 kHz substeps, exactly
+as ``controller.simulation.simulate`` does. A late tick on a busy host thus
+slows the simulation down instead of feeding the controller a plant that
+jumped by an unmodelled interval (which destabilises any discrete design).
+Its ``haptic`` and ``sensor`` attributes implement ``HapticDevice`` and
 ``ForceSensor``, so the control loop cannot tell it from hardware.
 
 The operator either replays a force profile from ``start_operator()`` on,
@@ -13,17 +16,14 @@ slider and arrow keys), at a bounded rate.
 
 from __future__ import annotations
 
+import math
 import threading
-import time
-from collections.abc import Callable
 
 from controller.params import OperatorParams
 from controller.profiles import Profile, load_profile
 from controller.simulation import LoadCell, TruePlant
 from devices.base import DeviceReading, DeviceState, DeviceStatus, ForceLimiter, ForceSample
 
-#: Largest stretch of physics caught up in one call [s]; a stalled loop does not replay minutes.
-MAX_CATCH_UP_S = 0.1
 SUBSTEP_S = 5e-4
 
 
@@ -34,27 +34,29 @@ class SimRig:
     ----------
     params : OperatorParams
         The simulated operator, arm and load cell.
+    step_s : float
+        Control period [s]: the simulated time one force command holds for.
     force_limit_n : float
         The simulated device's own force clamp [N].
-    clock : callable
-        Monotonic time source [s].
     """
 
-    def __init__(self, params: OperatorParams | None = None, *, force_limit_n: float = 10.0,
-                 ramp_s: float = 0.3, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, params: OperatorParams | None = None, *, step_s: float = 0.005,
+                 force_limit_n: float = 10.0, ramp_s: float = 0.3) -> None:
+        if not (math.isfinite(step_s) and 0 < step_s <= 0.1):
+            raise ValueError(f"step_s must be a control period within (0, 0.1] s, got {step_s!r}")
         self.params = params if params is not None else OperatorParams()
-        self.clock = clock
+        self.step_s = float(step_s)
+        self._substeps = max(1, math.ceil(self.step_s / SUBSTEP_S - 1e-9))
         self.limiter = ForceLimiter(force_limit_n, ramp_s=ramp_s)
         self._lock = threading.Lock()
-        self.plant = TruePlant(self.params.arm, substep_s=SUBSTEP_S)
+        self.plant = TruePlant(self.params.arm, substep_s=self.step_s / self._substeps)
         self.cell = LoadCell(self.params)
         self._profile: Profile | None = None
         self._profile_t0: float | None = None
         self._push_target_n = self.params.push_n
         self._push_n = 0.0
         self._motor_n = 0.0
-        self._t = clock()
-        self._cell_t0 = self._t
+        self._t = 0.0  # simulated time [s]
         self.haptic = SimHapticDevice(self)
         self.sensor = SimForceSensor(self)
         self.reset()
@@ -78,7 +80,7 @@ class SimRig:
         prof = profile if isinstance(profile, Profile) else load_profile(profile or self.params.profile)
         with self._lock:
             self._profile = prof
-            self._profile_t0 = self.clock()
+            self._profile_t0 = self._t
 
     def stop_operator(self) -> None:
         with self._lock:
@@ -88,16 +90,15 @@ class SimRig:
     @property
     def profile_finished(self) -> bool:
         p, t0 = self._profile, self._profile_t0
-        return p is not None and t0 is not None and self.clock() - t0 > p.t[-1]
+        return p is not None and t0 is not None and self._t - t0 > p.t[-1]
 
     def reset(self) -> None:
         """Tool at rest at the start position; new arm; operator idle."""
         with self._lock:
-            self.plant = TruePlant(self.params.arm, substep_s=SUBSTEP_S)
+            self.plant = TruePlant(self.params.arm, substep_s=self.step_s / self._substeps)
             self.plant.reset(self.params.start_position_m)
             self._push_n = 0.0
             self._motor_n = 0.0
-            self._t = self.clock()
 
     def operator_force_n(self, t: float) -> float:
         if self.params.mode == "profile":
@@ -107,34 +108,32 @@ class SimRig:
         return self._push_n
 
     # -- physics ----------------------------------------------------------------
-    def _advance(self) -> None:
-        now = self.clock()
-        span = min(now - self._t, MAX_CATCH_UP_S)
-        n = int(span / SUBSTEP_S)
-        for i in range(n):
-            t = self._t + i * SUBSTEP_S
-            if self.params.mode == "interactive":
-                step = self.params.push_rate_n_per_s * SUBSTEP_S
-                self._push_n += min(max(self._push_target_n - self._push_n, -step), step)
-            self.plant.substep(self._motor_n + self.operator_force_n(t))
-        self._t = now if now - self._t > MAX_CATCH_UP_S else self._t + n * SUBSTEP_S
+    def clock(self) -> float:
+        """Simulated time [s]."""
+        return self._t
 
     def read(self) -> DeviceReading:
         with self._lock:
-            self._advance()
             return DeviceReading(self._t, self.plant.position_m, self.plant.velocity_m_s)
 
     def command(self, newtons: float) -> None:
+        """Hold ``newtons`` (clamped, ramped) for one control period and integrate it."""
         with self._lock:
-            self._advance()
             self._motor_n = self.limiter.apply(newtons, self._t)
+            h = self.step_s / self._substeps
+            for i in range(self._substeps):
+                t = self._t + i * h
+                if self.params.mode == "interactive":
+                    step = self.params.push_rate_n_per_s * h
+                    self._push_n += min(max(self._push_target_n - self._push_n, -step), step)
+                self.plant.substep(self._motor_n + self.operator_force_n(t))
+            self._t += self.step_s
 
     def measured_force(self) -> ForceSample:
         with self._lock:
-            self._advance()
-            value = self.cell.read(self._t - self._cell_t0, self.operator_force_n(self._t))
-            t_meas = self.cell.sample_t + self._cell_t0
-            return ForceSample(t_meas, value, self._t - t_meas, int(self.cell.next_t / self.cell.period))
+            value = self.cell.read(self._t, self.operator_force_n(self._t))
+            return ForceSample(self.cell.sample_t, value, self._t - self.cell.sample_t,
+                               int(round(self.cell.next_t / self.cell.period)))
 
 
 class SimHapticDevice:

@@ -13,13 +13,16 @@ import asyncio
 import importlib
 import importlib.util
 import logging
+import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any, Literal
 
-from fastapi import FastAPI
-from fastapi.responses import FileResponse
+from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -64,6 +67,22 @@ class Settings(BaseModel):
         return self.database_url or f"sqlite:///{(self.data_dir / 'sinusim.db').resolve()}"
 
 
+def _finite_json(value: Any) -> Any:
+    """``value`` with NaN/inf (e.g. echoed in a validation error's ``input``) as strings: JSON has none."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, dict):
+        return {k: _finite_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite_json(v) for v in value]
+    return value
+
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    errors = exc.errors() if isinstance(exc, RequestValidationError) else []
+    return JSONResponse({"detail": _finite_json(jsonable_encoder(errors))}, status_code=422)
+
+
 def _start_scene(runtime: Runtime, port: int | None) -> tuple[Any, str | None]:
     """Start ``web.scene`` if the web engineer's module exists; (handle, url) or (None, None)."""
     if port is None or importlib.util.find_spec("web.scene") is None:
@@ -74,7 +93,7 @@ def _start_scene(runtime: Runtime, port: int | None) -> tuple[Any, str | None]:
     except Exception:  # noqa: BLE001 - the scene is optional; the rig runs without it
         log.exception("viser scene failed to start; continuing without it")
         return None, None
-    return handle, f"http://127.0.0.1:{port}"
+    return handle, str(getattr(handle, "url", f"http://127.0.0.1:{port}"))
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -111,6 +130,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(title="SinuSim", version="0.1.0", lifespan=lifespan,
                   description="Haptic training simulator for endoscopic sinus surgery: rig, trials, telemetry.")
+    app.add_exception_handler(RequestValidationError, _validation_error)
     for module in (health, params, presets, trials, sim, telemetry, auth):
         app.include_router(module.router)
     if (STATIC_DIR / "index.html").is_file():

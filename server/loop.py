@@ -10,8 +10,9 @@ holding the last command it was given (zero-order hold).
 Garbage collection stays out of the tick: while the loop runs, the
 automatic collector is disabled (``gc`` is process-wide in CPython), the
 heap that exists after warm-up is frozen (``gc.freeze``) and the loop
-thread runs ``gc.collect(0)`` / ``gc.collect(1)`` / ``gc.collect(2)`` itself,
-only when the rest of the slot is long enough. ``sys.setswitchinterval`` is
+thread runs ``gc.collect(0)`` / ``gc.collect(1)`` / ``gc.collect(2)`` itself
+every 20 / 400 / 12000 ticks when the rest of the slot is long enough (or
+at 4x that interval regardless, so that a loop without slack still collects). ``sys.setswitchinterval`` is
 lowered while running so that the loop thread gets the GIL back quickly
 from the web threads; both are restored by ``stop``. The loop thread asks
 the OS for a higher priority (niceness -10, Linux, best effort).
@@ -122,6 +123,7 @@ class ControlLoop:
         self._consecutive = 0
         self._tripped = False
         self._reason = ""
+        self._gc_last = [0, 0, 0]  # tick of the last collection, per generation
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._saved_switch_s = sys.getswitchinterval()
@@ -202,8 +204,12 @@ class ControlLoop:
     def _collect_if_slack(self, next_deadline: float) -> None:
         slack = next_deadline - time.perf_counter()
         for gen in (2, 1, 0):
-            if self._n % GC_EVERY_TICKS[gen] == 0 and slack > GC_SLACK_S[gen]:
+            since = self._n - self._gc_last[gen]
+            # Overdue collections run anyway, so that a loop without slack cannot grow the heap forever.
+            if since >= GC_EVERY_TICKS[gen] and (slack > GC_SLACK_S[gen] or since >= 4 * GC_EVERY_TICKS[gen]):
                 gc.collect(gen)
+                for younger in range(gen + 1):
+                    self._gc_last[younger] = self._n
                 return
 
     def _trip(self) -> None:
@@ -261,6 +267,6 @@ class ControlLoop:
                 slot += 1
                 if self._n == WARMUP_TICKS:
                     gc.freeze()
-                self._collect_if_slack(t0 + slot * period)
+            self._collect_if_slack(t0 + slot * period)
             if self._n % self._publish_every == 0:
                 self._stats = self._compute_stats()

@@ -39,6 +39,7 @@ from typing import Any, TypeVar
 import numpy as np
 from pydantic import BaseModel
 
+from controller.metrics import compute_metrics
 from controller.params import REDESIGN_GROUPS, OperatorParams, RigParams
 from controller.profiles import load_profile
 from controller.stack import ControlStack, StackDesign, design_stack
@@ -46,8 +47,7 @@ from devices.base import DeviceState, DeviceStatus, ForceSample, ForceSensor, Ha
 from devices.factory import make_force_sensor, make_haptic_device, parse_force_sensor_spec, parse_haptic_spec
 from devices.sim import SimRig
 from server.loop import ControlLoop, LoopStats
-from server.metrics_adapter import compute_trial_metrics
-from server.schemas import EventCreate, TrialPublic
+from server.schemas import SAMPLE_FIELDS, EventCreate, SampleRow, TrialMetrics, TrialPublic
 from server.storage import NotFoundError, SampleWriter, Store, utc_now
 
 log = logging.getLogger(__name__)
@@ -123,15 +123,29 @@ class _ActiveTrial:
 class SensorDrivenRig(SimRig):
     """A simulated rig whose operator force is what a real force sensor measures."""
 
-    def __init__(self, params: OperatorParams, sensor: ForceSensor, *, stale_after_s: float) -> None:
+    def __init__(self, params: OperatorParams, sensor: ForceSensor, *, stale_after_s: float, step_s: float) -> None:
         self._external = sensor
         self._stale_after_s = stale_after_s
-        super().__init__(params)
+        super().__init__(params, step_s=step_s)
 
     def operator_force_n(self, t: float) -> float:
         s: ForceSample = self._external.latest()
         ok = s.seq > 0 and s.age_s <= self._stale_after_s and math.isfinite(s.force_n)
         return s.force_n if ok else 0.0
+
+
+def trial_metrics(rows: list[SampleRow], params: RigParams, *, rate_hz: float) -> TrialMetrics | None:
+    """``controller.metrics.compute_metrics`` of stored samples; ``None`` without samples."""
+    if not rows:
+        return None
+    col = dict(zip(SAMPLE_FIELDS, zip(*rows)))
+    metrics = compute_metrics(
+        t=col["t"], position_m=col["position_m"], reference_m=col["reference_m"], force_n=col["force_n"],
+        u_n=col["u_n"], u_requested_n=col["u_requested_n"], phase=col["phase"], solve_ms=col["solve_ms"],
+        status=col["status"], u_max=params.controller.u_max_n, controller=params.controller.name,
+        model=params.controller.model, rate_hz=rate_hz,
+    )
+    return TrialMetrics.model_validate(metrics.to_dict())
 
 
 def _status_text(status: DeviceStatus) -> str:
@@ -193,8 +207,9 @@ class Runtime:
         external = make_force_sensor(cfg.force_sensor, data_dir=cfg.data_dir, stale_after_s=cfg.stale_sensor_s)
         if haptic is None:
             op = self._params.operator
-            self.rig = (SensorDrivenRig(op, external, stale_after_s=cfg.stale_sensor_s)
-                        if external is not None else SimRig(op))
+            step_s = 1.0 / cfg.rate_hz
+            self.rig = (SensorDrivenRig(op, external, stale_after_s=cfg.stale_sensor_s, step_s=step_s)
+                        if external is not None else SimRig(op, step_s=step_s))
             haptic = self.rig.haptic
         self._device = haptic
         self._sensor = external if external is not None else self.rig.sensor  # type: ignore[union-attr]
@@ -458,7 +473,7 @@ class Runtime:
         self._event(kind, detail, trial=trial, t_s=t_s)
         self.writer.flush()
         rows = self.store.samples(trial.id)
-        metrics = compute_trial_metrics(rows, self._params, rate_hz=self.config.rate_hz)
+        metrics = trial_metrics(rows, self._params, rate_hz=self.config.rate_hz)
         self.store.set_trial_state(trial.id, state, ended_at=utc_now(), metrics=metrics)
         log.info("trial %d %s: %d samples", trial.id, state, len(rows))
 

@@ -52,7 +52,7 @@ class EventPublic(EventBase):
 
 # -- metrics ----------------------------------------------------------------------
 class TrialMetrics(BaseModel):
-    """Metrics of one trial, computed from its stored samples."""
+    """Metrics of one trial (``controller.metrics.compute_metrics`` of its stored samples; null where undefined)."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -65,8 +65,8 @@ class TrialMetrics(BaseModel):
     fracture_force_n: float | None = Field(description="Operator force at the first fractured sample [N].")
     plunge_depth_mm: float | None = Field(description="Tool travel in the 300 ms after fracture [mm].")
     peak_force_n: float = Field(description="Largest operator force [N].")
-    solve_ms_median: float = Field(description="Median controller solve time [ms].")
-    solve_ms_p99: float = Field(description="99th percentile controller solve time [ms].")
+    solve_ms_median: float | None = Field(description="Median controller solve time [ms].")
+    solve_ms_p99: float | None = Field(description="99th percentile controller solve time [ms].")
     fallbacks: int = Field(description="Steps where the MPC fell back to the last feasible law.")
     controller: str
     model: str
@@ -203,7 +203,7 @@ class HealthPublic(BaseModel):
 # -- telemetry --------------------------------------------------------------------
 FRAME_FIELDS: tuple[str, ...] = (
     "seq", "t", "force_n", "reference_m", "position_m", "u_n", "region", "phase",
-    "fracture", "solve_ms", "trial_id",
+    "fracture", "solve_ms", "trial_id", "trial_t", "tissue_force_n", "safety",
 )
 
 

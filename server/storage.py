@@ -14,7 +14,6 @@ loses at most the last ~``flush_every_s`` of samples.
 from __future__ import annotations
 
 import collections
-import json
 import logging
 import sqlite3
 import threading

@@ -93,10 +93,11 @@ def snapshot_time(snapshot: Snapshot) -> float:
 
 @dataclass(frozen=True)
 class SceneHandle:
-    """A running scene: its URL, and ``stop()`` to end the thread and the server."""
+    """A running scene: its URL, its nodes, and ``stop()`` to end the thread and the server."""
 
     url: str
     server: viser.ViserServer
+    nodes: SceneNodes
     _stop_event: threading.Event
     _thread: threading.Thread
 
@@ -149,12 +150,13 @@ def crack_segments(radius: float = HOLE_RADIUS, rays: int = 7, seed: int = 8) ->
     return np.asarray(segments, dtype=np.float32)
 
 
-class _Scene:
+class SceneNodes:
     """The scene's nodes and GUI plots, created once and then updated in place."""
 
     def __init__(self, server: viser.ViserServer) -> None:
         self.server = server
         scene, gui = server.scene, server.gui
+        gui.configure_theme(control_width="small", show_share_button=False, brand_color=(47, 111, 214))
         server.initial_camera.position = (6.0, -7.0, 4.5)
         server.initial_camera.look_at = (0.0, 0.0, 0.0)
         self.flat, self.faces = plate_grid()
@@ -170,7 +172,7 @@ class _Scene:
         self.arrow = scene.add_arrows(
             "/tool/force", np.zeros((1, 2, 3), np.float32), (40, 110, 230), shaft_radius=0.05, head_radius=0.12, head_length=0.25
         )
-        self.phase_label = scene.add_label("/labels/phase", "no contact", position=(-PLATE_HALF, -PLATE_HALF, 0.3))
+        self.phase_label = scene.add_label("/labels/phase", "no contact", position=(-PLATE_HALF, PLATE_HALF, 2.0))
         self.force_label = scene.add_label("/labels/force", "F = 0.00 N", position=(0.4, 0.0, 1.0))
         self.status = gui.add_markdown("**Waiting for the control loop…**")
         self.window: deque[tuple[float, float, float, float, float]] = deque()
@@ -262,7 +264,7 @@ class _Scene:
         )
 
 
-def _run(scene: _Scene, snapshot_fn: SnapshotFn, stop: threading.Event) -> None:
+def _run(scene: SceneNodes, snapshot_fn: SnapshotFn, stop: threading.Event) -> None:
     """The update loop: poll the snapshot, update the scene, and the plots at a lower rate."""
     period = 1.0 / SCENE_RATE_HZ
     plot_every = max(1, round(SCENE_RATE_HZ / PLOT_RATE_HZ))
@@ -285,8 +287,8 @@ def _run(scene: _Scene, snapshot_fn: SnapshotFn, stop: threading.Event) -> None:
 def start_scene(snapshot_fn: SnapshotFn, *, port: int, host: str = "127.0.0.1") -> SceneHandle:
     """Start the viser server on ``host:port`` and the daemon thread that animates it."""
     server = viser.ViserServer(host=host, port=port, label="SinuSim", verbose=False)
-    scene = _Scene(server)
+    nodes = SceneNodes(server)
     stop = threading.Event()
-    thread = threading.Thread(target=_run, args=(scene, snapshot_fn, stop), name="sinusim-scene", daemon=True)
+    thread = threading.Thread(target=_run, args=(nodes, snapshot_fn, stop), name="sinusim-scene", daemon=True)
     thread.start()
-    return SceneHandle(url=f"http://{host}:{server.get_port()}", server=server, _stop_event=stop, _thread=thread)
+    return SceneHandle(url=f"http://{host}:{server.get_port()}", server=server, nodes=nodes, _stop_event=stop, _thread=thread)

@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from controller import paper
-from controller.observer import design_observer
+from controller.observer import decay_rate_at, design_observer
 from controller.plant import ModelSet, model_set
 from server.commands import CliError
 
@@ -39,14 +39,9 @@ def describe_model_set(ms: ModelSet) -> dict[str, Any]:
     }
 
 
-def observer_rate_for(ts: float) -> float:
-    """The paper's rho = sqrt(0.7) per 5 ms step, as the same decay per second at ``ts``."""
-    return paper.OBSERVER_DECAY_RATE ** (ts / paper.SAMPLE_TIME_S)
-
-
 def describe_observer(ms: ModelSet) -> dict[str, Any]:
     """The eq (6) observer of this set at the paper's decay rate, with its numpy certificate."""
-    rho = observer_rate_for(ms.ts)
+    rho = decay_rate_at(paper.OBSERVER_DECAY_RATE, ms.ts)
     a = [r.A for r in ms.regions]
     c = [r.C for r in ms.regions]
     try:

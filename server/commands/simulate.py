@@ -31,7 +31,7 @@ def progress_bar(label: str) -> "callable":
 def rig_params_for(profile: str, *, controller: str, model: str) -> RigParams:
     """Defaults, with the simulated arm of a shipped profile (Table 3 for a CSV)."""
     spec = SHIPPED_PROFILES.get(profile)
-    arm = ArmParams().scaled(spec.arm_scale) if spec else ArmParams()
+    arm = ArmParams().scaled(spec.arm_factors) if spec else ArmParams()
     return RigParams(
         controller=ControllerParams(name=controller, model=model),
         operator=OperatorParams(arm=arm, profile=profile),

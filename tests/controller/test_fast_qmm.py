@@ -43,6 +43,8 @@ def _random_inputs(rng: np.random.Generator, tm: TrackingModel) -> dict[str, obj
 
 @pytest.mark.parametrize("region", [0, 1, 2])
 def test_agrees_with_reference(pair: tuple[QmmController, FastQmmController], tm: TrackingModel, region: int) -> None:
+    """At the shipped tolerance (1e-6 gap and feasibility) gamma agrees to ~1e-4; the optimum is
+    flat in du, so both solvers stop up to ~1e-2 N from the exact first move (see the tight test)."""
     ref, fast = pair
     rng = np.random.default_rng(100 + region)
     for _ in range(4):
@@ -51,10 +53,23 @@ def test_agrees_with_reference(pair: tuple[QmmController, FastQmmController], tm
         a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
         b = fast.step(xi, region, **kw)  # type: ignore[arg-type]
         assert a.status == "optimal" and b.status == "optimal"
-        # gamma to solver tolerance (1e-6 gap/feasibility; the optimum is flat, so ~1e-4 relative).
-        assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-3)
-        assert b.du == pytest.approx(a.du, abs=2e-3)
-        assert np.allclose(b.psi, a.psi, rtol=0.05, atol=0.05 * np.abs(a.psi).max())
+        assert b.cost_bound == pytest.approx(a.cost_bound, rel=2e-4)
+        assert b.du == pytest.approx(a.du, abs=2e-2)
+
+
+def test_agrees_with_reference_tight_tolerance(tm: TrackingModel) -> None:
+    tight = MpcParams(solver_tol=1e-9, solver_max_iter=300)
+    ref, fast = design_qmm("qmm-du", tm, tight), design_fast_qmm(tm, tight)
+    rng = np.random.default_rng(7)
+    for region in (0, 2):
+        kw = _random_inputs(rng, tm)
+        xi = kw.pop("xi")
+        a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
+        b = fast.step(xi, region, **kw)  # type: ignore[arg-type]
+        assert a.status == "optimal" and b.status == "optimal"
+        assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-5)
+        assert b.du == pytest.approx(a.du, abs=1e-3)
+        assert np.allclose(b.psi, a.psi, rtol=1e-2, atol=1e-2 * np.abs(a.psi).max())
 
 
 def test_forced_solver_failure_falls_back_clamped(tm: TrackingModel, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -8,7 +8,8 @@ from pathlib import Path
 import pytest
 
 from devices.base import DeviceState, ForceSensor
-from devices.replay import ReplayForceSensor, load_force_csv
+from controller.profiles import read_force_csv
+from devices.replay import ReplayForceSensor
 
 
 class FakeClock:
@@ -44,13 +45,13 @@ def test_validation_names_the_row(tmp_path, text, match):
 
 
 def test_missing_file(tmp_path):
-    with pytest.raises(ValueError, match="cannot read replay file"):
-        load_force_csv(tmp_path / "absent.csv")
+    with pytest.raises(ValueError, match="cannot read the file"):
+        read_force_csv(tmp_path / "absent.csv")
 
 
 def test_extra_columns_and_blank_lines_are_accepted(tmp_path):
-    times, forces = load_force_csv(_csv(tmp_path, "force, t ,note\n1.5,0,a\n\n2.5,0.5,b\n"))
-    assert times == [0.0, 0.5] and forces == [1.5, 2.5]
+    times, forces = read_force_csv(_csv(tmp_path, "force, t ,note\n1.5,0,a\n\n2.5,0.5,b\n"))
+    assert times.tolist() == [0.0, 0.5] and forces.tolist() == [1.5, 2.5]
 
 
 def test_hold_playback_and_end(tmp_path):

@@ -16,9 +16,9 @@ def run(*args):
     [
         ("", "empty"),
         ("time,f\n0,1\n1,2\n", "header"),
-        ("t,force\n0,1\n0,2\n", "does not increase"),
-        ("t,force\n0,1\n0.1,nan\n", "NaN"),
-        ("t,force\n0,1\n0.1,abc\n", "not a number"),
+        ("t,force\n0,1\n0,2\n", "is not after"),
+        ("t,force\n0,1\n0.1,nan\n", "non-finite"),
+        ("t,force\n0,1\n0.1,abc\n", "expected numbers"),
         ("t,force\n0,1\n", "fewer than 2"),
     ],
 )

@@ -55,8 +55,12 @@ function renderHealth(h) {
   setStatus("device", `${h.device.kind} ${h.device.state}`, h.device.state === "ok" ? "ok" : "warn");
   setStatus("sensor", `${h.sensor.kind} ${h.sensor.state}${h.sensor.age_ms == null ? "" : ` (${fmt(h.sensor.age_ms, 0)} ms)`}`, h.sensor.state === "ok" ? "ok" : "warn");
   const c = h.controller;
-  const redesign = h.redesign.state === "running" ? ` · redesign ${Math.round(h.redesign.progress * 100)}%` : "";
-  setStatus("solver", `${c.name} ${c.last_status} · p99 ${fmt(c.solve_ms_p99, 2)} ms · fb ${c.fallbacks}${redesign}`, SOLVER_OK.has(c.last_status) ? "ok" : "warn");
+  const redesign = {
+    running: ` · redesign ${Math.round(h.redesign.progress * 100)}%`,
+    failed: ` · redesign failed: ${h.redesign.error}`,
+  }[h.redesign.state] ?? "";
+  const solverOk = SOLVER_OK.has(c.last_status) && h.redesign.state !== "failed";
+  setStatus("solver", `${c.name} ${c.last_status} · p99 ${fmt(c.solve_ms_p99, 2)} ms · fb ${c.fallbacks}${redesign}`, solverOk ? "ok" : "warn");
 }
 
 function renderScene(url) {
@@ -88,13 +92,11 @@ async function pollHealth() {
 
 // -- trial ------------------------------------------------------------------------
 
-/** Adopt the server's current trial, or refresh ours when its state changed. */
+/** Adopt the server's running trial; refresh ours when it stopped running elsewhere. */
 async function followServerTrial(ref) {
-  if (ref && (ref.id !== state.trial?.id || ref.state !== state.trial?.state)) {
-    setTrial(await api(`/api/trials/${ref.id}`));
-  } else if (!ref && state.trial && ["pending", "running"].includes(state.trial.state)) {
-    setTrial(await api(`/api/trials/${state.trial.id}`));
-  }
+  const ours = state.trial;
+  if (ref && (ref.id !== ours?.id || ref.state !== ours?.state)) setTrial(await api(`/api/trials/${ref.id}`));
+  else if (!ref && ours?.state === "running") setTrial(await api(`/api/trials/${ours.id}`));
 }
 
 function setTrial(trial) {
@@ -127,6 +129,7 @@ async function trialAction(action) {
       const body = { subject: form.subject.value.trim(), condition: form.condition.value.trim(), notes: form.notes.value.trim() };
       localStorage.setItem("sinusim.subject", body.subject);
       setTrial(await api("/api/trials", { method: "POST", body }));
+      refreshTrend(body.subject);
     } else {
       setTrial(await api(`/api/trials/${state.trial.id}/${action}`, { method: "POST" }));
     }
@@ -158,7 +161,7 @@ function renderScore(trial) {
 let trendPlot = null;
 
 async function refreshTrend(subject) {
-  $("#trend-subject").textContent = subject ? `of ${subject}` : "(no subject)";
+  $("#trend-subject").textContent = subject ? `of ${subject}` : "(all subjects)";
   const page = await api(`/api/trials${query({ subject, state: "completed", limit: TREND_TRIALS })}`);
   const trials = page.items.filter((t) => t.metrics).sort((a, b) => new Date(a.created_at) - new Date(b.created_at));
   trendPlot ??= linePlot($("#plot-trend"), {
@@ -172,6 +175,7 @@ async function refreshTrend(subject) {
       { label: "plunge [mm]", points: true },
     ],
   });
+  $("#trend-empty").hidden = trials.length > 0;
   const m = (key) => trials.map((t) => t.metrics[key] ?? null);
   trendPlot.setData([trials.map((t) => t.id), m("peak_force_n"), m("fracture_force_n"), m("rmsd_percent"), m("plunge_depth_mm")]);
 }

@@ -195,7 +195,7 @@ function exportCell(id) {
   for (const format of EXPORT_FORMATS) {
     const a = document.createElement("a");
     a.href = `/api/trials/${id}/export?format=${format}`;
-    a.download = `trial-${id}.${format}`;
+    a.download = ""; // keep the server's file name
     a.textContent = format;
     a.dataset.format = format;
     td.append(a);
@@ -282,9 +282,12 @@ async function trialCurves(id) {
   return { t: col("t"), force: col("force_n"), pos: col("position_m").map((x) => (x == null ? null : x * 1000)) };
 }
 
-function ensureOverlayPlots() {
-  const series = [{ label: "trial A" }, { label: "trial B" }];
-  overlayPlots ??= {
+/** (Re)build the two overlay plots with one series per trial (uPlot cannot relabel a series). */
+function overlayPlotsFor(ids) {
+  overlayPlots?.force.destroy();
+  overlayPlots?.disp.destroy();
+  const series = ids.map((id) => ({ label: `trial ${id}` }));
+  overlayPlots = {
     force: xyPlot($("#plot-ov-force"), { xLabel: "t [s]", yLabel: "force [N]", series }),
     disp: xyPlot($("#plot-ov-disp"), { xLabel: "t [s]", yLabel: "position [mm]", series }),
   };
@@ -297,11 +300,7 @@ async function drawOverlay() {
   if (ids.length !== 2) return;
   try {
     const [a, b] = await Promise.all(ids.map(trialCurves));
-    const plots = ensureOverlayPlots();
-    ids.forEach((id, i) => {
-      plots.force.series[i + 1].label = `trial ${id}`;
-      plots.disp.series[i + 1].label = `trial ${id}`;
-    });
+    const plots = overlayPlotsFor(ids);
     plots.force.setData([null, [a.t, a.force], [b.t, b.force]]);
     plots.disp.setData([null, [a.t, a.pos], [b.t, b.pos]]);
   } catch (error) {

@@ -45,7 +45,7 @@ function scalarInput(path, f) {
 }
 
 function fieldRow(path, name, f, control) {
-  const unit = unitOf(f.description);
+  const unit = ["number", "integer", "array"].includes(f.type) ? unitOf(f.description) : "";
   const range = rangeText(f);
   const meta = [unit && `[${unit}]`, range].filter(Boolean).join(" ");
   return el(

@@ -3,10 +3,16 @@
 const COLORS = ["#d9482b", "#3b7dd8", "#2a9d5b", "#8a8f98", "#b25ec9"];
 const PLOT_HEIGHT = 200;
 
-/** Keep `plot` as wide as `el`. */
+/** Keep `plot` as wide as `el` until it is destroyed. */
 function fitWidth(plot, el, height) {
   const resize = () => plot.setSize({ width: Math.max(200, el.clientWidth), height });
-  new ResizeObserver(resize).observe(el);
+  const observer = new ResizeObserver(resize);
+  observer.observe(el);
+  const destroy = plot.destroy.bind(plot);
+  plot.destroy = () => {
+    observer.disconnect();
+    destroy();
+  };
   resize();
 }
 

@@ -19,14 +19,15 @@ class RollingWindow {
     this.trialId = undefined;
   }
 
-  /** Append a frame; a new trial or a clock that went back starts a new window. */
+  /** Append a frame (x: trial time when in a trial); a new trial or a clock that went back starts a new window. */
   push(frame) {
+    const t = frame.trial_t ?? frame.t;
     const last = this.t[this.t.length - 1];
-    if (frame.trial_id !== this.trialId || (last !== undefined && frame.t < last)) {
+    if (frame.trial_id !== this.trialId || (last !== undefined && t < last)) {
       this.clear();
       this.trialId = frame.trial_id;
     }
-    this.t.push(frame.t);
+    this.t.push(t);
     this.force.push(frame.force_n);
     this.u.push(frame.u_n);
     this.ref.push(frame.reference_m == null ? null : frame.reference_m * 1000);

@@ -1,0 +1,77 @@
+"""The simulated rig behind the device interfaces, in lockstep with the loop."""
+
+import numpy as np
+import pytest
+
+from controller.params import ControllerParams, OperatorParams, RigParams
+from controller.stack import ControlStack, design_stack
+from devices.base import DeviceState, ForceSensor, HapticDevice
+from devices.sim import SimRig
+
+
+def test_implements_the_interfaces_and_advances_one_period_per_command():
+    rig = SimRig(OperatorParams(), step_s=0.005)
+    assert isinstance(rig.haptic, HapticDevice) and isinstance(rig.sensor, ForceSensor)
+    assert rig.haptic.state.state is DeviceState.DISCONNECTED
+    rig.haptic.open()
+    rig.sensor.open()
+    t0 = rig.haptic.read().t
+    for _ in range(10):
+        rig.haptic.command_force(0.0)
+    assert rig.haptic.read().t == pytest.approx(t0 + 0.05)
+    assert rig.haptic.read().position_m == pytest.approx(OperatorParams().start_position_m)
+
+
+def test_interactive_push_moves_the_tool_and_is_measured():
+    rig = SimRig(OperatorParams(mode="interactive", sensor_noise_n=0.0, sensor_quantum_n=0.0), step_s=0.005)
+    rig.haptic.open()
+    rig.set_push(2.0)
+    for _ in range(200):  # 1 s: the hand reaches 2 N at 4 N/s
+        rig.haptic.command_force(0.0)
+    assert rig.sensor.latest().force_n == pytest.approx(2.0, abs=1e-9)
+    assert rig.haptic.read().position_m > OperatorParams().start_position_m + 0.01
+    rig.set_push(float("nan"))
+    assert rig._push_target_n == 0.0
+
+
+def test_force_is_clamped_and_ramped_in():
+    rig = SimRig(OperatorParams(), step_s=0.005, force_limit_n=10.0, ramp_s=0.3)
+    rig.haptic.open()
+    rig.haptic.command_force(50.0)
+    assert rig.haptic.output_force_n == 0.0  # the ramp starts at engagement
+    rig.haptic.command_force(50.0)
+    assert rig.haptic.output_force_n == pytest.approx(10.0 * 0.005 / 0.3)  # 5 ms into a 300 ms ramp
+    for _ in range(100):
+        rig.haptic.command_force(50.0)
+    assert rig.haptic.output_force_n == 10.0
+    rig.haptic.command_force(float("nan"))
+    assert rig.haptic.output_force_n == 0.0
+    rig.haptic.close()
+    rig.haptic.command_force(5.0)
+    assert rig.haptic.output_force_n == 0.0
+
+
+def test_profile_replay_starts_at_start_operator():
+    rig = SimRig(OperatorParams(mode="profile", sensor_noise_n=0.0), step_s=0.005)
+    rig.haptic.open()
+    assert rig.operator_force_n(rig.clock()) == 0.0
+    rig.start_operator("fast")
+    for _ in range(400):
+        rig.haptic.command_force(0.0)
+    assert rig.operator_force_n(rig.clock()) > 0.3
+    assert not rig.profile_finished
+
+
+@pytest.mark.parametrize("controller", ["pd", "qmm-du-rt"])
+def test_closed_loop_on_the_rig_at_rest_commands_no_force(controller):
+    params = RigParams(controller=ControllerParams(name=controller))
+    rig = SimRig(params.operator, step_s=0.005)
+    rig.haptic.open()
+    stack = ControlStack(design_stack(params, rate_hz=200.0), start_m=params.operator.start_position_m)
+    u = []
+    for _ in range(400):
+        out = stack.step(rig.haptic.read().position_m, rig.sensor.latest().force_n)
+        rig.haptic.command_force(out.u_n)
+        u.append(out.u_n)
+    # Nothing touches the tool: the force only follows the load-cell noise (0.01 N), no limit cycle.
+    assert np.max(np.abs(u[100:])) < 1.0 and np.sqrt(np.mean(np.square(u[100:]))) < 0.3

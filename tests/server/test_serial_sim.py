@@ -1,0 +1,33 @@
+"""``--device sim --force-sensor serial:PTY``: the emulated load cell drives the simulated plant."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi.testclient import TestClient
+
+from devices.emulator import FakeArduino
+from server.app import create_app
+from tests.server.conftest import make_settings, wait_until
+
+
+def test_emulated_sensor_force_shows_in_health_and_telemetry(tmp_path: Path) -> None:
+    arduino = FakeArduino(3.0).start()
+    try:
+        settings = make_settings(tmp_path, force_sensor=f"serial:{arduino.path}")
+        with TestClient(create_app(settings)) as c:
+            assert wait_until(lambda: c.get("/api/health").json()["sensor"]["state"] == "ok", 10.0)
+            health = c.get("/api/health").json()
+            assert health["sensor"]["kind"] == "serial" and health["sensor"]["age_ms"] < 100
+            with c.websocket_connect("/ws/telemetry") as ws:
+                ws.receive_json()
+                for _ in range(200):  # the first frames may predate the first good line
+                    if abs(ws.receive_json()["force_n"] - 3.0) < 0.05:
+                        break
+                frames = [ws.receive_json() for _ in range(10)]
+            assert all(abs(f["force_n"] - 3.0) < 0.05 for f in frames), [(f["force_n"], f["safety"]) for f in frames]
+            rt = c.app.state.runtime  # type: ignore[attr-defined]
+            assert abs(rt.rig.operator_force_n(0.0) - 3.0) < 0.05  # the plant feels the measured force
+            assert c.post("/api/sim/push", json={"push_n": 1}).status_code == 409
+    finally:
+        arduino.stop()

@@ -1,0 +1,167 @@
+"""Fixtures for the browser tests: the real ``sinusim serve``, Chromium, a PNG decoder."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import struct
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+SCREENSHOTS = REPO / "artifacts" / "screenshots"
+TOKEN = "browser-test-token"
+CHROMIUM_ARGS = [
+    "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",
+    "--disable-sync", "--no-first-run", "--disable-quic",
+]
+#: How long the server may take to answer /api/health on a loaded 2-core box [s].
+SERVER_START_S = 60.0
+
+
+def free_port() -> int:
+    """A TCP port that is free on 127.0.0.1 right now."""
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@dataclass(frozen=True)
+class Server:
+    """A running ``sinusim serve``: its base URL and the instructor token."""
+
+    base: str
+    token: str
+
+    def request(self, method: str, path: str, body: Any = None, *, auth: bool = False) -> Any:
+        """One JSON API call; returns the parsed answer (None for 204)."""
+        headers = {"Content-Type": "application/json"}
+        if auth:
+            headers["Authorization"] = f"Bearer {self.token}"
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.base + path, data=data, method=method, headers=headers)
+        with urllib.request.urlopen(req, timeout=10) as resp:
+            raw = resp.read()
+        return json.loads(raw) if raw else None
+
+    def status_of(self, method: str, path: str) -> int:
+        """The HTTP status of a call (errors included)."""
+        try:
+            with urllib.request.urlopen(urllib.request.Request(self.base + path, method=method), timeout=10) as resp:
+                return int(resp.status)
+        except urllib.error.HTTPError as exc:
+            return int(exc.code)
+
+
+def _wait_healthy(server: Server, proc: subprocess.Popen[bytes], log: Path) -> None:
+    deadline = time.monotonic() + SERVER_START_S
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            pytest.fail(f"sinusim serve exited with {proc.returncode}:\n{log.read_text()[-3000:]}")
+        try:
+            server.request("GET", "/api/health")
+            return
+        except OSError:
+            time.sleep(0.3)
+    pytest.fail(f"sinusim serve did not answer within {SERVER_START_S} s:\n{log.read_text()[-3000:]}")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """The real server on free ports with a temporary data dir, the sim device and the PD controller."""
+    data_dir = tmp_path_factory.mktemp("data")
+    port, viser_port = free_port(), free_port()
+    log = data_dir / "serve.log"
+    env = {**os.environ, "SINUSIM_INSTRUCTOR_TOKEN": TOKEN}
+    cmd = [
+        sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--viser-port", str(viser_port),
+        "--controller", "pd", "--data-dir", str(data_dir),
+    ]
+    with log.open("wb") as out:
+        proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
+    srv = Server(f"http://127.0.0.1:{port}", TOKEN)
+    try:
+        _wait_healthy(srv, proc, log)
+        yield srv
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def browser() -> Iterator[Any]:
+    """Debian's Chromium driven by Playwright (skips when it is not installed)."""
+    executable = shutil.which("chromium")
+    if executable is None:
+        pytest.skip("chromium is not on PATH (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as pw:
+        chromium = pw.chromium.launch(executable_path=executable, args=CHROMIUM_ARGS)
+        yield chromium
+        chromium.close()
+
+
+@pytest.fixture(scope="session")
+def screenshots() -> Path:
+    """``artifacts/screenshots/`` (gitignored)."""
+    SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    return SCREENSHOTS
+
+
+def decode_png(data: bytes) -> tuple[int, int, int, bytes]:
+    """(width, height, channels, raw pixel bytes) of an 8-bit RGB/RGBA, non-interlaced PNG."""
+    assert data[:8] == b"\x89PNG\r\n\x1a\n", "not a PNG"
+    pos, idat, header = 8, bytearray(), b""
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos : pos + 4])
+        kind, body = data[pos + 4 : pos + 8], data[pos + 8 : pos + 8 + length]
+        if kind == b"IHDR":
+            header = body
+        elif kind == b"IDAT":
+            idat += body
+        pos += 12 + length
+    width, height, depth, color_type, _, _, interlace = struct.unpack(">IIBBBBB", header)
+    assert depth == 8 and color_type in (2, 6) and interlace == 0, "unsupported PNG format"
+    channels = 3 if color_type == 2 else 4
+    raw, stride = zlib.decompress(bytes(idat)), width * channels
+    out, prev = bytearray(), bytearray(stride)
+    for y in range(height):
+        filt, line = raw[y * (stride + 1)], bytearray(raw[y * (stride + 1) + 1 : (y + 1) * (stride + 1)])
+        for i in range(stride):
+            a = line[i - channels] if i >= channels else 0
+            b, c = prev[i], prev[i - channels] if i >= channels else 0
+            if filt == 1:
+                line[i] = (line[i] + a) & 0xFF
+            elif filt == 2:
+                line[i] = (line[i] + b) & 0xFF
+            elif filt == 3:
+                line[i] = (line[i] + (a + b) // 2) & 0xFF
+            elif filt == 4:
+                p = a + b - c
+                pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+                line[i] = (line[i] + (a if pa <= pb and pa <= pc else b if pb <= pc else c)) & 0xFF
+        out += line
+        prev = line
+    return width, height, channels, bytes(out)
+
+
+def pixels(data: bytes) -> list[tuple[int, int, int]]:
+    """The RGB pixels of a PNG, row by row."""
+    width, height, channels, raw = decode_png(data)
+    return [tuple(raw[i : i + 3]) for i in range(0, width * height * channels, channels)]  # type: ignore[misc]

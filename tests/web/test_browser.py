@@ -1,0 +1,281 @@
+"""The dashboard and the viser scene in a real Chromium against the real ``sinusim serve``.
+
+One module-scoped server: the trainee test runs a trial to fracture with the
+arrow keys, the instructor tests use it afterwards, the scene test joins late.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import re
+import time
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from tests.web.conftest import REPO, Server, pixels
+
+pytestmark = pytest.mark.browser
+
+#: The docs screenshot and its size limit.
+DOCS_SCREENSHOT = REPO / "docs" / "img" / "dashboard-fracture.png"
+DOCS_SCREENSHOT_MAX_BYTES = 300_000
+#: Arrow-key presses of 0.25 N: a 7 N push, which fractures the default tissue in ~2 s.
+PUSH_PRESSES = 28
+FRACTURE_TIMEOUT_MS = 30_000
+#: Chromium logs an error for every 4xx response; these are the ones the tests provoke on purpose.
+EXPECTED_ERROR = re.compile(r"Failed to load resource: the server responded with a status of (401|422)")
+SUBJECT = "trainee-1"
+
+
+class Console:
+    """Console errors and uncaught exceptions of one page."""
+
+    def __init__(self, page: Any) -> None:
+        self.errors: list[str] = []
+        page.on("console", lambda msg: self.errors.append(msg.text) if msg.type == "error" else None)
+        page.on("pageerror", lambda exc: self.errors.append(f"pageerror: {exc}"))
+
+    def unexpected(self) -> list[str]:
+        """The errors the test did not provoke."""
+        return [e for e in self.errors if not EXPECTED_ERROR.search(e)]
+
+
+@pytest.fixture(scope="module")
+def interactive(server: Server) -> Server:
+    """The simulated operator in interactive mode, so the page's push acts."""
+    operator = server.request("GET", "/api/params")["operator"]
+    server.request("PUT", "/api/params/operator", {**operator, "mode": "interactive", "push_n": 0.0}, auth=True)
+    return server
+
+
+def open_page(browser: Any, server: Server, width: int, height: int) -> tuple[Any, Any, Console]:
+    """A new context and dashboard page with console capture."""
+    context = browser.new_context(viewport={"width": width, "height": height}, accept_downloads=True)
+    page = context.new_page()
+    console = Console(page)
+    page.goto(server.base + "/")
+    page.wait_for_selector('#statusbar [data-key="ws"]:text("connected")')
+    return context, page, console
+
+
+@pytest.fixture()
+def wide(browser: Any, interactive: Server) -> Iterator[tuple[Any, Console]]:
+    """The dashboard at 1280x800."""
+    context, page, console = open_page(browser, interactive, 1280, 800)
+    yield page, console
+    context.close()
+
+
+@pytest.fixture()
+def narrow(browser: Any, interactive: Server) -> Iterator[tuple[Any, Console]]:
+    """The dashboard at 768x1024."""
+    context, page, console = open_page(browser, interactive, 768, 1024)
+    yield page, console
+    context.close()
+
+
+def canvas_png(page: Any, selector: str) -> str:
+    """The data URL of the uPlot canvas inside ``selector``."""
+    return str(page.eval_on_selector(f"{selector} canvas", "c => c.toDataURL()"))
+
+
+def sign_in(page: Any, token: str) -> None:
+    """Open the instructor view and sign in with ``token``."""
+    page.click("#tab-instructor")
+    if page.is_visible("#login-form"):
+        page.fill("#token-input", token)
+        page.click("#login-form button[type=submit]")
+    page.wait_for_selector("#instructor-body:not([hidden])")
+    assert page.is_hidden("#view-trainee") and page.is_hidden("#login-card")
+
+
+def no_horizontal_overflow(page: Any) -> bool:
+    """True when the page is not wider than the viewport."""
+    return bool(page.evaluate("document.documentElement.scrollWidth <= window.innerWidth"))
+
+
+def test_trial_to_fracture_with_keys_then_export(
+    wide: tuple[Any, Console], interactive: Server, screenshots: Path, tmp_path: Path
+) -> None:
+    page, console = wide
+    page.fill("#trial-subject", SUBJECT)
+    page.click("#btn-create")
+    page.wait_for_selector('#trial-info[data-state="pending"]')
+    page.click("#btn-start")
+    page.wait_for_selector('#trial-info[data-state="running"]')
+    assert page.get_attribute("#phase-badge", "data-phase") == "no_contact"
+    before = {sel: canvas_png(page, sel) for sel in ("#plot-force", "#plot-disp", "#plot-fd")}
+
+    page.click("h1")  # focus outside the form fields, so the arrow keys drive the push
+    for _ in range(PUSH_PRESSES):
+        page.keyboard.press("ArrowUp")
+    assert page.input_value("#push") == "7"
+    page.wait_for_selector('#phase-badge[data-phase="fractured"]', timeout=FRACTURE_TIMEOUT_MS)
+    assert page.text_content("#phase-badge") == "fractured"
+    page.wait_for_timeout(600)  # the plunge after the fracture
+    for sel, png in before.items():
+        assert canvas_png(page, sel) != png, f"{sel} did not redraw"
+    page.wait_for_function("() => !document.querySelector('#scene-frame').hidden")
+    page.wait_for_timeout(1500)  # let the embedded scene draw the hole
+    DOCS_SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(DOCS_SCREENSHOT), full_page=True)
+    assert DOCS_SCREENSHOT.stat().st_size < DOCS_SCREENSHOT_MAX_BYTES
+
+    page.click("#btn-stop")
+    page.wait_for_selector('#trial-info[data-state="completed"]')
+    page.wait_for_function("() => document.querySelector('[data-metric=peak_force_n]').textContent.endsWith(' N')")
+    trial_id = int(page.text_content("#score-trial").split()[-1])
+    trial = interactive.request("GET", f"/api/trials/{trial_id}")
+    assert trial["state"] == "completed" and trial["metrics"]["fracture_detected"] is True
+    peak = page.text_content("[data-metric=peak_force_n]")
+    assert peak == f"{trial['metrics']['peak_force_n']:.2f} N"
+    assert page.text_content("[data-metric=fracture_time_s]").endswith(" s")
+    page.wait_for_function("() => document.querySelector('#trend-subject').textContent.includes('trainee-1')")
+    assert no_horizontal_overflow(page)
+
+    sign_in(page, interactive.token)
+    row = page.locator(f'#trial-table tr[data-trial="{trial_id}"]')
+    with page.expect_download() as dl:
+        row.locator('a[data-format="csv"]').click()
+    csv_path = tmp_path / "trial.csv"
+    dl.value.save_as(csv_path)
+    lines = [line for line in csv_path.read_text().splitlines() if line and not line.startswith("#")]
+    header = next(csv.reader(io.StringIO(lines[0])))
+    assert {"t", "position_m", "force_n", "phase"} <= set(header)
+    assert len(lines) - 1 == trial["sample_count"]
+    with page.expect_download() as dl:
+        row.locator('a[data-format="zip"]').click()
+    zip_path = tmp_path / "trial.zip"
+    dl.value.save_as(zip_path)
+    with zipfile.ZipFile(zip_path) as archive:
+        names = archive.namelist()
+    assert {Path(n).suffix for n in names} == {".csv", ".json", ".mcap"}, names
+    assert dl.value.suggested_filename == f"sinusim_trial_{trial_id}.zip"
+    page.screenshot(path=str(screenshots / "instructor-1280.png"), full_page=True)
+    assert console.unexpected() == []
+
+
+def test_instructor_params_validation_and_delete(narrow: tuple[Any, Console], interactive: Server, screenshots: Path) -> None:
+    page, console = narrow
+    page.click("#tab-instructor")
+    page.fill("#token-input", "not-the-token")
+    page.click("#login-form button[type=submit]")
+    page.wait_for_selector("#login-error:text('not accepted')")
+    sign_in(page, interactive.token)
+
+    operator = interactive.request("GET", "/api/params")["operator"]
+    interactive.request("PUT", "/api/params/operator", {**operator, "mode": "profile"}, auth=True)
+    page.reload()
+    page.wait_for_selector("#btn-interactive:not([hidden])")
+    assert "profile" in page.text_content("#push-hint")
+    page.click("#btn-interactive")
+    page.wait_for_selector("#btn-interactive[hidden]", state="attached")
+    assert interactive.request("GET", "/api/params")["operator"]["mode"] == "interactive"
+    assert page.is_hidden("#push-hint")
+    sign_in(page, interactive.token)
+
+    page.click('#param-tabs button[data-group="tissue"]')
+    form = page.locator('form[data-group="tissue"]')
+    assert form.is_visible() and page.is_hidden('form[data-group="controller"]')
+    k = form.locator('[data-path="relaxation_k"]')
+    new_k = interactive.request("GET", "/api/params")["tissue"]["relaxation_k"] + 1.5
+    k.fill(str(new_k))
+    form.locator("button[type=submit]").click()
+    page.wait_for_selector('form[data-group="tissue"] .form-msg:text("Applied")')
+    assert interactive.request("GET", "/api/params")["tissue"]["relaxation_k"] == pytest.approx(new_k)
+
+    k.fill("-5")
+    form.locator("button[type=submit]").click()
+    error = form.locator('.field[data-field="relaxation_k"] .ferror')
+    error.wait_for()
+    page.wait_for_function("() => document.querySelector('.field[data-field=relaxation_k] .ferror').textContent !== ''")
+    assert "greater than 0" in error.text_content()
+    assert "invalid" in (form.locator('.field[data-field="relaxation_k"]').get_attribute("class") or "")
+    assert interactive.request("GET", "/api/params")["tissue"]["relaxation_k"] == pytest.approx(new_k)
+    page.screenshot(path=str(screenshots / "instructor-768-validation.png"), full_page=True)
+
+    doomed = interactive.request("POST", "/api/trials", {"subject": "to-delete", "condition": "", "notes": ""})
+    page.fill('#filter-form [name="subject"]', "to-delete")
+    page.click("#filter-form button[type=submit]")
+    row = page.locator(f'#trial-table tr[data-trial="{doomed["id"]}"]')
+    row.locator("button:text('Delete')").click()
+    page.click("#confirm-ok")
+    row.wait_for(state="detached")
+    assert interactive.status_of("GET", f"/api/trials/{doomed['id']}") == 404
+    assert no_horizontal_overflow(page)
+    page.click("#tab-trainee")
+    page.wait_for_timeout(300)
+    assert no_horizontal_overflow(page)
+    assert page.eval_on_selector("#plot-force canvas", "c => c.getBoundingClientRect().right") <= 768
+    page.screenshot(path=str(screenshots / "dashboard-768.png"), full_page=True)
+    assert console.unexpected() == []
+
+
+def test_viser_scene_renders_for_a_late_client(browser: Any, interactive: Server, screenshots: Path) -> None:
+    url = interactive.request("GET", "/api/health")["viser_url"]
+    assert url, "the server started no viser scene"
+    context = browser.new_context(viewport={"width": 960, "height": 640})
+    page = context.new_page()
+    sockets: list[str] = []
+    page.on("websocket", lambda ws: sockets.append(ws.url))
+    page.goto(url)
+    # The status line is only written by the scene thread: seeing it proves a late client gets the state.
+    page.wait_for_selector("text=tissue force", timeout=30_000)
+    page.wait_for_selector("canvas")
+    page.wait_for_timeout(1500)
+    shot = page.screenshot(clip={"x": 200, "y": 150, "width": 400, "height": 350})
+    (screenshots / "viser-scene.png").write_bytes(page.screenshot())
+    context.close()
+    assert any(s.startswith("ws://127.0.0.1") for s in sockets), sockets
+    px = pixels(shot)
+    assert len(set(px)) > 30, "the 3D canvas looks blank"
+    tissue = sum(1 for r, g, b in px if r > g + 40 and r > b + 40)
+    assert tissue > len(px) // 50, "no tissue plate visible"
+
+
+def run_trial(server: Server, subject: str, push_n: float) -> int:
+    """Create, start, push and stop one trial through the API; its id."""
+    trial = server.request("POST", "/api/trials", {"subject": subject, "condition": "overlay", "notes": ""})
+    server.request("POST", f"/api/trials/{trial['id']}/start")
+    server.request("POST", "/api/sim/push", {"push_n": push_n})
+    deadline = time.monotonic() + FRACTURE_TIMEOUT_MS / 1000
+    while server.request("GET", f"/api/trials/{trial['id']}")["sample_count"] < 400 and time.monotonic() < deadline:
+        time.sleep(0.2)
+    server.request("POST", "/api/sim/push", {"push_n": 0.0})
+    server.request("POST", f"/api/trials/{trial['id']}/stop")
+    return int(trial["id"])
+
+
+def test_overlay_presets_and_paper_defaults(wide: tuple[Any, Console], interactive: Server, screenshots: Path) -> None:
+    page, console = wide
+    ids = [run_trial(interactive, "overlay", 8.0), run_trial(interactive, "overlay", 5.0)]
+    sign_in(page, interactive.token)
+    page.fill('#filter-form [name="subject"]', "overlay")
+    page.click("#filter-form button[type=submit]")
+    for trial_id in ids:
+        page.locator(f'#trial-table tr[data-trial="{trial_id}"] input[type=checkbox]').check()
+    page.wait_for_selector(f'#overlay-ids:text("trials {ids[0]} and {ids[1]}")')
+    page.wait_for_selector(f'#plot-ov-force .u-legend :text("trial {ids[1]}")')
+    page.wait_for_selector(f'#plot-ov-disp .u-legend :text("trial {ids[0]}")')
+    page.screenshot(path=str(screenshots / "overlay-1280.png"), full_page=True)
+
+    tissue = interactive.request("GET", "/api/params")["tissue"]
+    page.fill("#preset-name", "browser-preset")
+    page.click("#preset-form button[type=submit]")
+    page.wait_for_selector('#preset-list li[data-preset="browser-preset"]')
+    interactive.request("PUT", "/api/params/tissue", {**tissue, "relaxation_k": tissue["relaxation_k"] + 3}, auth=True)
+    page.click('#preset-list li[data-preset="browser-preset"] button:text("Load")')
+    page.wait_for_selector('#preset-msg:text("Loaded")')
+    assert interactive.request("GET", "/api/params")["tissue"] == tissue
+    assert float(page.input_value('form[data-group="tissue"] [data-path="relaxation_k"]')) == pytest.approx(tissue["relaxation_k"])
+
+    page.click("#btn-defaults")
+    page.wait_for_selector('#preset-msg:text("paper defaults")', timeout=60_000)
+    defaults = interactive.request("GET", "/api/params/defaults")
+    assert interactive.request("GET", "/api/params")["tissue"] == defaults["tissue"]
+    assert console.unexpected() == []
