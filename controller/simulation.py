@@ -19,7 +19,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controller.params import OperatorParams, RigParams
-from controller.plant import ArmParams, DeviceParams, continuous_region_model, zoh
+from controller.plant import (
+    ArmParams,
+    DeviceParams,
+    continuous_from_discrete,
+    continuous_region_model,
+    paper_model_set,
+    zoh,
+)
 from controller.stack import ControlStack, StackDesign, design_stack
 from controller.tracking import with_position_state
 
@@ -32,19 +39,32 @@ class TruePlant:
     Parameters
     ----------
     arm : ArmParams
-        The operator's true arm.
+        The operator's true arm (the ``derived`` plant only).
     substep_s : float
         Integration step [s] (<= 1 ms); inputs are held over it.
+    model : {"derived", "paper"}
+        ``derived``: eq (3) with eq (33) and ``arm``. ``paper``: the continuous
+        equivalent of eqs (35)-(37) (matrix logarithm), its arm baked in; it
+        lets the controller be checked on the paper's own model.
     """
 
-    def __init__(self, arm: ArmParams, *, substep_s: float, device: DeviceParams | None = None) -> None:
+    def __init__(self, arm: ArmParams, *, substep_s: float, device: DeviceParams | None = None,
+                 model: str = "derived") -> None:
         self.device = device if device is not None else DeviceParams()
         self.h = substep_s
+        if model == "derived":
+            cont = [continuous_region_model(a, b, arm) for a, b in zip(self.device.damping_per_s, self.device.gain_per_kg)]
+        elif model == "paper":
+            cont = [continuous_from_discrete(r) for r in paper_model_set().regions]
+        else:
+            raise ValueError(f"unknown plant {model!r}: expected 'derived' or 'paper'")
         self._ad, self._bd = [], []
-        for a, b in zip(self.device.damping_per_s, self.device.gain_per_kg):
-            d = zoh(with_position_state(continuous_region_model(a, b, arm)), substep_s)
+        for c in cont:
+            d = zoh(with_position_state(c), substep_s)
             self._ad.append(d.A.copy())
             self._bd.append(d.B[:, 0].copy())
+        # The velocity output of eq (34) (hand velocity), padded for the position state.
+        self._c_vel = np.append(cont[0].C[0], 0.0)
         self.x = np.zeros(4)
 
     def reset(self, position_m: float) -> None:
@@ -58,7 +78,7 @@ class TruePlant:
 
     @property
     def velocity_m_s(self) -> float:
-        return float(self.x[1])
+        return float(self._c_vel @ self.x)
 
     def region(self) -> int:
         lo, hi = self.device.region_bounds_m
@@ -69,10 +89,6 @@ class TruePlant:
         """Advance one substep under the total device force ``force_n`` [N]."""
         j = self.region()
         self.x = self._ad[j] @ self.x + self._bd[j] * force_n
-
-    def energy_j(self) -> float:
-        """Kinetic energy of the hand plus spring energy proxy (w^2 / 2(k1+k2)) [J]; for checks."""
-        return float(self.x[1] ** 2)
 
 
 class LoadCell:
@@ -103,6 +119,7 @@ class SimResult:
 
     controller: str
     model: str
+    plant: str
     rate_hz: float
     t: NDArray[np.float64]
     position_m: NDArray[np.float64]
@@ -131,19 +148,21 @@ def simulate(
     rate_hz: float = 200.0,
     design: StackDesign | None = None,
     seed: int = 0,
+    plant: str = "derived",
     progress: Callable[[float], None] | None = None,
 ) -> SimResult:
     """Run the closed loop for ``duration_s`` [s] under ``operator_force(t)`` [N].
 
-    ``design`` (from ``design_stack``) may be passed to reuse an offline design.
+    ``design`` (from ``design_stack``) may be passed to reuse an offline design;
+    ``plant`` chooses the true plant (see ``TruePlant``).
     """
     params = params if params is not None else RigParams()
     design = design if design is not None else design_stack(params, rate_hz=rate_hz)
     ts = design.ts
     n_sub = max(1, math.ceil(ts * MIN_PLANT_RATE_HZ * 2 - 1e-9))  # >= 2 kHz
-    plant = TruePlant(params.operator.arm, substep_s=ts / n_sub)
+    true_plant = TruePlant(params.operator.arm, substep_s=ts / n_sub, model=plant)
     start = params.operator.start_position_m
-    plant.reset(start)
+    true_plant.reset(start)
     cell = LoadCell(params.operator, seed=seed)
     stack = ControlStack(design, start_m=start)
     steps = int(math.floor(duration_s / ts + 1e-9))
@@ -155,9 +174,9 @@ def simulate(
         t = k * ts
         f_true = operator_force(t)
         f_meas = cell.read(t, f_true)
-        s = stack.step(plant.position_m, f_meas)
+        s = stack.step(true_plant.position_m, f_meas)
         for i in range(n_sub):
-            plant.substep(s.u_n + operator_force(t + i * plant.h))
+            true_plant.substep(s.u_n + operator_force(t + i * true_plant.h))
         out["t"][k], out["y"][k], out["r"][k] = t, s.position_m, s.reference_m
         out["fm"][k], out["ft"][k], out["u"][k], out["ureq"][k] = f_meas, f_true, s.u_n, s.u_requested_n
         out["tf"][k], out["solve"][k], out["cost"][k] = s.tissue_force_n, s.solve_ms, s.cost_bound
@@ -169,6 +188,7 @@ def simulate(
     return SimResult(
         controller=params.controller.name,
         model=params.controller.model,
+        plant=plant,
         rate_hz=design.rate_hz,
         t=out["t"],
         position_m=out["y"],

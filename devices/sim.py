@@ -136,8 +136,8 @@ class SimRig:
                                int(round(self.cell.next_t / self.cell.period)))
 
 
-class SimHapticDevice:
-    """``HapticDevice`` view of a ``SimRig``."""
+class _RigView:
+    """What both device views share: an open flag and its state."""
 
     def __init__(self, rig: SimRig) -> None:
         self._rig = rig
@@ -149,12 +149,22 @@ class SimHapticDevice:
 
     def open(self) -> None:
         self._open = True
+
+    def close(self) -> None:
+        self._open = False
+
+
+class SimHapticDevice(_RigView):
+    """``HapticDevice`` view of a ``SimRig``; opening it engages the force ramp."""
+
+    def open(self) -> None:
+        super().open()
         self._rig.limiter.engage(self._rig.clock())
 
     def close(self) -> None:
         self._rig.limiter.disengage()
         self._rig.command(0.0)
-        self._open = False
+        super().close()
 
     def read(self) -> DeviceReading:
         return self._rig.read()
@@ -167,22 +177,8 @@ class SimHapticDevice:
         return self._rig._motor_n
 
 
-class SimForceSensor:
+class SimForceSensor(_RigView):
     """``ForceSensor`` view of a ``SimRig``."""
-
-    def __init__(self, rig: SimRig) -> None:
-        self._rig = rig
-        self._open = False
-
-    @property
-    def state(self) -> DeviceStatus:
-        return DeviceStatus(DeviceState.OK) if self._open else DeviceStatus(DeviceState.DISCONNECTED, "closed")
-
-    def open(self) -> None:
-        self._open = True
-
-    def close(self) -> None:
-        self._open = False
 
     def latest(self) -> ForceSample:
         return self._rig.measured_force()

@@ -333,12 +333,17 @@ class Runtime:
                                     f"(limit {self.config.stale_sensor_s * 1e3:.0f} ms)")
         return "", ""
 
+    def _require_stack(self) -> ControlStack:
+        """The stack, which exists from ``start()`` on (loop-thread callers only)."""
+        if self._stack is None or self._device is None or self._sensor is None:
+            raise RuntimeError("the runtime is not started")
+        return self._stack
+
     def _tick(self, index: int, t_s: float) -> None:
         self._tick_t_s = t_s
         while self._inbox:
             self._inbox.popleft()()
-        device, sensor, stack = self._device, self._sensor, self._stack
-        assert device is not None and sensor is not None and stack is not None
+        device, sensor, stack = self._device, self._sensor, self._require_stack()
         reading = device.read()
         sample = sensor.latest()
         dev_status, sen_status = device.state, sensor.state
@@ -420,8 +425,7 @@ class Runtime:
             return self.store.get_trial(trial_id)
 
     def _begin(self, trial_id: int) -> _ActiveTrial:
-        stack = self._stack
-        assert stack is not None
+        stack = self._require_stack()
         start_m = (self._params.operator.start_position_m if self.rig is not None
                    else self._device.read().position_m)  # type: ignore[union-attr]
         stack.reset(start_m)
@@ -499,8 +503,7 @@ class Runtime:
         return "redesigning" if redesign else "now"
 
     def _apply_live(self, group: str, value: Any) -> None:
-        stack = self._stack
-        assert stack is not None
+        stack = self._require_stack()
         if group == "tissue":
             stack.venv.tissue.set_params(value)
         elif group == "virtual_tool":
@@ -547,8 +550,7 @@ class Runtime:
             self.redesign = RedesignStatus("idle", 1.0, "")
 
     def _swap(self, design: StackDesign, design_s: float) -> None:
-        stack = self._stack
-        assert stack is not None
+        stack = self._require_stack()
         params = self._params.model_copy(
             update={"controller": design.params.controller, "observer": design.params.observer})
         stack.swap_design(dataclasses.replace(design, params=params))

@@ -23,8 +23,9 @@ def _run(args: argparse.Namespace) -> int:
         if c not in CONTROLLER_NAMES:
             raise CliError(f"unknown controller {c!r}: expected one of {', '.join(CONTROLLER_NAMES)}")
     for m in models:
-        if m not in ("paper", "derived"):
-            raise CliError(f"unknown model set {m!r}: expected paper or derived")
+        name, _, plant = m.partition("@")
+        if name not in ("paper", "derived") or plant not in ("", "paper", "derived"):
+            raise CliError(f"unknown model set {m!r}: expected MODEL[@PLANT] with paper or derived")
     for p in profiles:
         if p not in SHIPPED_PROFILES and not Path(p).exists():
             raise CliError(f"no profile {p!r}")
@@ -49,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--profiles", default=",".join(SHIPPED_PROFILES), help="comma-separated profiles")
     p.add_argument("--controllers", default="qmm-du,qmm-u,kothare,pd", help="comma-separated controllers")
-    p.add_argument("--models", default="derived,paper", help="comma-separated model sets")
+    p.add_argument("--models", default="derived,paper,paper@paper",
+                   help="comma-separated MODEL[@PLANT]: the controller's model set and the true plant (default derived)")
     p.add_argument("--rate", type=float, default=200.0, help="control rate [Hz]")
     p.add_argument("--jobs", type=int, default=None, help="worker processes (default: min(2, cores))")
     p.add_argument("--reuse", action="store_true", help="reuse cached runs in OUT/runs")

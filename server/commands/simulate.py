@@ -50,12 +50,12 @@ def _run(args: argparse.Namespace) -> int:
     params = rig_params_for(args.profile, controller=args.controller, model=args.model)
     bar = None if args.json else progress_bar(f"{prof.name} {args.controller}")
     try:
-        res = simulate(prof.force_at, prof.duration_s, params=params, rate_hz=args.rate, progress=bar)
+        res = simulate(prof.force_at, prof.duration_s, params=params, rate_hz=args.rate, plant=args.plant, progress=bar)
     except ValueError as exc:
         raise CliError(f"design failed: {exc}") from None
     if bar is not None:
         bar(1.0)
-    m = metrics_of(res).to_dict()
+    m = metrics_of(res).to_dict() | {"plant": res.plant}
     if args.json:
         print(json.dumps(m))
     else:
@@ -70,5 +70,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--controller", default="qmm-du", help=f"one of {', '.join(CONTROLLER_NAMES)}")
     p.add_argument("--model", choices=["paper", "derived"], default="derived")
     p.add_argument("--rate", type=float, default=200.0, help="control rate [Hz] (default 200)")
+    p.add_argument("--plant", choices=["derived", "paper"], default="derived",
+                   help="true plant: eq 3 + eq 33 with the profile's arm (default), or the paper's eqs 35-37")
     p.add_argument("--json", action="store_true", help="print the metrics as one JSON object, no progress bar")
     p.set_defaults(func=_run)

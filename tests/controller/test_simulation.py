@@ -73,3 +73,16 @@ def test_short_closed_loop_run_tracks_and_stays_finite(model):
     err = res.position_m - res.reference_m
     assert np.sqrt(np.mean(err**2)) < 1e-3
     assert {0, 1} <= set(res.region.tolist())  # crosses the -10 mm boundary on the way in
+
+
+def test_paper_plant_reproduces_eqs_35_to_37_at_5ms():
+    from controller.plant import paper_model_set
+
+    ms = paper_model_set()
+    p = TruePlant(ArmParams(), substep_s=0.005, model="paper")
+    p.reset(0.0)
+    p.substep(1.0)
+    # One 5 ms step from rest under 1 N: the velocity states follow B_2 of eq (36).
+    assert p.x[:3] == pytest.approx(ms.regions[1].B[:, 0], rel=1e-6)
+    with pytest.raises(ValueError, match="unknown plant"):
+        TruePlant(ArmParams(), substep_s=0.005, model="matlab")
