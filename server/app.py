@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import importlib
+import os
 import importlib.util
 import logging
 import math
@@ -55,6 +56,9 @@ class Settings(BaseModel):
     instructor_token: str | None = Field(None, description="Token; default env SINUSIM_INSTRUCTOR_TOKEN or the file.")
     stale_sensor_s: float = Field(0.1, gt=0, le=5, description="Largest force-sample age that allows force [s].")
     frame_rate_hz: float = Field(60.0, ge=50, le=100, description="Telemetry frame rate [Hz].")
+    exit_on_startup_error: bool = Field(
+        False, description="Exit the process with code 2 and a one-line error when the rig cannot start (the CLI)."
+    )
 
     def initial_params(self) -> RigParams:
         params = RigParams()
@@ -113,7 +117,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                                         device=settings.device, force_sensor=settings.force_sensor,
                                         rate_hz=float(settings.rate), stale_sensor_s=settings.stale_sensor_s),
                           store)
-        await asyncio.to_thread(runtime.start)  # design_stack is slow; keep the event loop free
+        try:
+            await asyncio.to_thread(runtime.start)  # design_stack is slow; keep the event loop free
+        except Exception as exc:  # noqa: BLE001 - one line that names the fix, not a traceback
+            store.close()
+            if not settings.exit_on_startup_error:
+                raise
+            log.error("cannot start the rig: %s", exc)
+            logging.shutdown()
+            os._exit(2)  # uvicorn would print a traceback for any exception raised here
         hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz)
         hub.start()
         scene, viser_url = _start_scene(runtime, settings.viser_port)

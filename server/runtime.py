@@ -384,6 +384,10 @@ class Runtime:
             ))
             if out.fracture_just_happened:
                 self._event("fracture", f"tissue fractured at {out.position_m * 1e3:.2f} mm", t_s=t_s)
+            if self.rig is not None and self._params.operator.mode == "profile" and self.rig.profile_finished:
+                # A replayed profile has ended: the trial is complete, as if stopped.
+                self._trial = None
+                self._finalize_pool.submit(self._finalize, trial, "completed", "stopped", "operator profile ended", t_s)
 
     def _on_safety_change(self, kind: str, reason: str, t_s: float) -> None:
         previous = self._safety_kind

@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
 
     settings = Settings(host=args.host, port=args.port, viser_port=None if args.viser_port == 0 else args.viser_port,
                         device=args.device, force_sensor=args.force_sensor, rate=args.rate,
-                        controller=args.controller, data_dir=args.data_dir)
+                        controller=args.controller, data_dir=args.data_dir, exit_on_startup_error=True)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log.info("dashboard http://%s:%d/  API docs http://%s:%d/docs  telemetry ws://%s:%d/ws/telemetry",
              args.host, args.port, args.host, args.port, args.host, args.port)

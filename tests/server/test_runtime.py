@@ -143,3 +143,21 @@ def test_sim_sensor_needs_the_sim_device(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="needs --device sim"):
         Runtime(RuntimeConfig(params=RigParams(), data_dir=tmp_path, device="falcon"),
                 open_store(f"sqlite:///{tmp_path}/x.db"))
+
+
+def test_a_replayed_profile_completes_its_trial(tmp_path: Path) -> None:
+    short = tmp_path / "short.csv"
+    short.write_text("t,force\n0,0\n0.5,1.0\n1.0,0.0\n")
+    op = RigParams().operator.model_copy(update={"mode": "profile", "profile": str(short)})
+    params = RigParams(controller=ControllerParams(name="pd"), operator=op)
+    rt = Runtime(RuntimeConfig(params=params, data_dir=tmp_path), open_store(f"sqlite:///{tmp_path}/t.db"))
+    rt.start()
+    try:
+        trial = rt.store.create_trial(TrialCreate(subject="s", condition="", notes=""), params)
+        rt.start_trial(trial.id)
+        assert wait_until(lambda: rt.store.get_trial(trial.id).state == "completed", timeout_s=20.0)
+        done = rt.store.get_trial(trial.id)
+        assert any(e.detail == "operator profile ended" for e in done.events)
+        assert done.sample_count >= 150  # ~1 s at 200 Hz
+    finally:
+        rt.stop()

@@ -79,3 +79,15 @@ def test_kill_9_mid_trial_keeps_samples_and_restart_aborts_it(tmp_path: Path) ->
             proc.wait(10)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def test_missing_falcon_exits_2_naming_the_fix(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "server.cli", "serve", "--device", "falcon", "--force-sensor", "replay:controller/data/fast.csv",
+         "--port", str(free_port()), "--viser-port", "0", "--data-dir", str(tmp_path)],
+        capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parents[2],
+    )
+    assert proc.returncode == 2
+    errors = [line for line in proc.stderr.splitlines() if "ERROR" in line]
+    assert len(errors) == 1 and "no Novint Falcon found" in errors[0] and "udev" in errors[0]
+    assert "Traceback" not in proc.stderr
