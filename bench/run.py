@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from controller.params import ControllerParams, ObserverParams, OperatorParams, RigParams
+from controller.params import ControllerParams, OperatorParams, RigParams
 from controller.plant import ArmParams
 from controller.profiles import SHIPPED_PROFILES, load_profile
 from controller.simulation import simulate
@@ -58,17 +58,12 @@ class StepInput:
     tail_bound_n: float
 
 
-def rig_params(controller: str, profile: str, *, rate_hz: float = 200.0) -> RigParams:
-    """Rig parameters of a shipped profile (its arm) with ``controller`` at ``rate_hz``.
-
-    The observer's per-step decay rate is the default's per-second decay
-    (0.9 per 5 ms) at the new rate: 0.9 per 1 ms is infeasible.
-    """
+def rig_params(controller: str, profile: str) -> RigParams:
+    """Rig parameters of a shipped profile (its arm) with ``controller``."""
     spec = SHIPPED_PROFILES[profile]
     return RigParams(
         controller=ControllerParams(name=controller),  # type: ignore[arg-type]
         operator=OperatorParams(arm=ArmParams().scaled(spec.arm_factors), profile=profile),
-        observer=ObserverParams(decay_rate=ObserverParams().decay_rate ** (200.0 / rate_hz)),
     )
 
 
@@ -139,9 +134,9 @@ def bench_loop(rate_hz: float, controller: str, duration_s: float, *, gil_bursts
     from server.loop import ControlLoop
 
     profile = "fast"
-    params = rig_params(controller, profile, rate_hz=rate_hz)
+    params = rig_params(controller, profile)
     stack = ControlStack(design_stack(params, rate_hz=rate_hz), start_m=params.operator.start_position_m)
-    rig = SimRig(params.operator)
+    rig = SimRig(params.operator, step_s=1.0 / rate_hz)
     rig.haptic.open()
     rig.sensor.open()
     rig.start_operator(profile)

@@ -26,7 +26,7 @@ CONTROLLER_NAMES: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-rt", "qmm-
 class ControllerParams(MpcParams):
     """Which controller runs, on which model set, with the MPC settings."""
 
-    name: ControllerName = Field("qmm-du", description="Controller: qmm-du (the paper), qmm-u, kothare or pd.")
+    name: ControllerName = Field("qmm-du", description="Controller: qmm-du (the paper, cvxpy reference), qmm-du-fast (same problem, direct Clarabel), qmm-du-rt (same LMIs, closed-form first move, 1 kHz), qmm-u, kothare or pd.")
     model: Literal["paper", "derived"] = Field("derived", description="Model set the controller and observer use.")
 
 

@@ -77,17 +77,15 @@ class RtQmmController(QmmController):
         h[n - 1] += 1.0  # the tail bounds the applied deviation u(k-1) - u_s + du
         self.level_per_n2 = 1.0 / float(h @ np.linalg.solve(self.P, h))
         self.design_gamma = gamma
-        # Per region: xi1 = M_p xi + N innovation + b_p du, all in xi coordinates.
+        # Per region: xi1 = M_p xi + [innovation; 0] + b_p du, all in xi coordinates.
         t_inv = np.linalg.inv(self.T)
         self._m = [t_inv @ a @ self.T for a in self.A_v]
         self._bx = [t_inv @ b[:, 0] for b in self.B_v]
-        self._pb = [self.P @ b for b in self._bx]
-        self._c2 = [float(b @ pb) for b, pb in zip(self._bx, self._pb)]
+        self._c2 = [float(b @ self.P @ b) for b in self._bx]
         self._f = np.zeros(n)
         self._pf = np.zeros(n)
         self._qx = np.zeros(n)
         self._qdiag = np.ascontiguousarray(np.diag(self._q_orig))
-        self.last_inside: bool = True
 
     def reset(self) -> None:
         """Counters cleared; the fallback law is the robust tail law."""
@@ -125,15 +123,12 @@ class RtQmmController(QmmController):
             u_t = max(tail_bound_n, p.tail_bound_min_n)
             disc = c1 * c1 - c2 * (c0 - self.level_per_n2 * u_t * u_t)
             if disc < 0.0:
-                self.last_inside = False
                 raise ValueError("outside ellipsoid")
             root = math.sqrt(disc)
             lo = max(-p.u_max_n - u_offset_n - base, (-c1 - root) / c2)
             hi = min(p.u_max_n - u_offset_n - base, (-c1 + root) / c2)
             if lo > hi:
-                self.last_inside = False
                 raise ValueError("bound and ellipsoid disjoint")
-            self.last_inside = True
             du = min(max(-c1 / (self.r + c2), lo), hi)
             np.multiply(self._qdiag, xi, out=self._qx)
             cost = float(xi @ self._qx) + self.r * du * du + c0 + du * (2.0 * c1 + c2 * du)
