@@ -47,7 +47,7 @@ class MpcParams(BaseModel):
         1000.0,
         gt=0,
         le=1e6,
-        description="Weight on the position error [1/mm^2] (our tuning; with the paper's 1.5 the paper set tracks at 5.2 % RMSD, see docs/REPRODUCTION.md D13).",
+        description="Weight on the position error [1/mm^2]; our tuning, the paper's 1.5 is too weak here (REPRODUCTION.md D13).",
     )
     input_weight: float = Field(paper.MPC_INPUT_WEIGHT, gt=0, le=1e6, description="R on u or delta-u [1/N^2] (Section 4.2).")
     epsilon: float = Field(paper.MPC_EPSILON, ge=0, le=1, description="Lower bound on Gamma = gamma Phi^-1, eq (13).")
