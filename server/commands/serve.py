@@ -51,7 +51,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     parser.add_argument("--device", default="sim", help=f"haptic device: {HAPTIC_DEVICE_FORMS} (default sim)")
     parser.add_argument("--force-sensor", default="sim", help=f"force sensor: {FORCE_SENSOR_FORMS} (default sim)")
     parser.add_argument("--rate", type=int, choices=(200, 1000), default=200, help="control rate [Hz] (default 200)")
-    parser.add_argument("--controller", choices=CONTROLLER_NAMES, default="qmm-du-rt",
-                        help="controller at start (default qmm-du-rt: the only QMM variant that fits a 5 ms tick here)")
+    parser.add_argument("--controller", choices=CONTROLLER_NAMES, default=None,
+                        help="controller at start (default: the parameters' default, qmm-du-rt)")
     parser.add_argument("--data-dir", type=Path, default=Path("data"), help="trials database, token (default ./data)")
     parser.set_defaults(func=run)

@@ -38,7 +38,7 @@ def test_params_read_schema_defaults(client: TestClient) -> None:
     assert set(params) == {"tissue", "controller", "observer", "operator", "virtual_tool"}
     schema = client.get("/api/params/schema").json()
     assert {"TissueParams", "ObserverParams"} <= set(schema["$defs"])
-    assert client.get("/api/params/defaults").json()["controller"]["name"] == "qmm-du"
+    assert client.get("/api/params/defaults").json()["controller"]["name"] == "qmm-du-rt"
 
 
 @pytest.mark.parametrize(
