@@ -9,9 +9,13 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import ArrayLike
+
+if TYPE_CHECKING:  # the simulator imports the stack; metrics must not
+    from controller.simulation import SimResult
 
 PLUNGE_WINDOW_S = 0.3
 #: A requested force above the bound by more than this counts as a violation [N].
@@ -112,7 +116,7 @@ def compute_metrics(
     )
 
 
-def metrics_of(result: "SimResult") -> TrialMetrics:  # noqa: F821 - avoids importing the simulator
+def metrics_of(result: SimResult) -> TrialMetrics:
     """Metrics of a ``controller.simulation.SimResult``."""
     return compute_metrics(
         t=result.t,

@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Callable
 
 from controller.metrics import metrics_of
 from controller.params import CONTROLLER_NAMES, ControllerParams, OperatorParams, RigParams
@@ -15,7 +16,7 @@ from controller.simulation import simulate
 from server.commands import CliError
 
 
-def progress_bar(label: str) -> "callable":
+def progress_bar(label: str) -> Callable[[float], None]:
     """A one-line progress bar on stderr."""
 
     def show(frac: float) -> None:
