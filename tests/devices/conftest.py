@@ -5,7 +5,6 @@ from __future__ import annotations
 import os
 import threading
 import types
-import time
 import tty
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -17,6 +16,7 @@ from devices.base import DeviceState
 from devices.calibration import Calibration
 from devices.emulator import FakeArduino
 from devices.serial_sensor import SerialForceSensor
+from tests import helpers
 
 #: Emulator calibration used by the tests (not the default, so a mix-up shows).
 TEST_CALIBRATION = Calibration(512.0, 0.004)
@@ -25,13 +25,8 @@ SOON_S = 3.0
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float = SOON_S) -> bool:
-    """Poll ``predicate`` every 2 ms until true or ``timeout_s`` passes."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.002)
-    return predicate()
+    """``tests.helpers.wait_until`` polling every 2 ms, with this suite's bound."""
+    return helpers.wait_until(predicate, timeout_s, every_s=0.002)
 
 
 def wait_state(sensor: Any, state: DeviceState, timeout_s: float = SOON_S) -> None:

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import socket
 import threading
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -13,6 +11,7 @@ import uvicorn
 from fastapi.testclient import TestClient
 
 from server.app import Settings, create_app
+from tests.helpers import free_port, wait_until
 
 TOKEN = "test-instructor-token"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -36,19 +35,6 @@ def fresh_client(tmp_path: Path) -> Iterator[TestClient]:
         yield c
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_until(predicate, timeout_s: float = 5.0, every_s: float = 0.02) -> bool:  # type: ignore[no-untyped-def]
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(every_s)
-    return bool(predicate())
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,8 @@ import pytest
 from fastapi.testclient import TestClient
 from mcap.reader import make_reader
 
-from tests.server.conftest import AUTH, wait_until
+from tests.helpers import wait_until
+from tests.server.conftest import AUTH
 
 BAD = {"Authorization": "Bearer wrong"}
 

@@ -14,7 +14,7 @@ from devices.base import DeviceState, DeviceStatus, ForceSample
 from server.runtime import ConflictError, Runtime, RuntimeConfig
 from server.schemas import TrialCreate
 from server.storage import open_store
-from tests.server.conftest import wait_until
+from tests.helpers import wait_until
 
 
 class ControlledSensor:

@@ -8,7 +8,8 @@ from fastapi.testclient import TestClient
 
 from devices.emulator import FakeArduino
 from server.app import create_app
-from tests.server.conftest import make_settings, wait_until
+from tests.helpers import wait_until
+from tests.server.conftest import make_settings
 
 
 def test_emulated_sensor_force_shows_in_health_and_telemetry(tmp_path: Path) -> None:

@@ -14,7 +14,7 @@ import httpx
 import pytest
 
 from server.cli import main
-from tests.server.conftest import free_port, wait_until
+from tests.helpers import free_port, wait_until
 
 
 @pytest.mark.parametrize(

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import struct
 import subprocess
 import sys
@@ -18,6 +17,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from tests.helpers import free_port
+
 import pytest
 
 REPO = Path(__file__).resolve().parents[2]
@@ -29,13 +30,6 @@ CHROMIUM_ARGS = [
 ]
 #: How long the server may take to answer /api/health on a loaded 2-core box [s].
 SERVER_START_S = 60.0
-
-
-def free_port() -> int:
-    """A TCP port that is free on 127.0.0.1 right now."""
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
 
 
 @dataclass(frozen=True)

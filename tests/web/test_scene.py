@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from tests.web.conftest import free_port
+from tests import helpers
+from tests.helpers import free_port
 from web.scene import SCENE_UNITS_PER_M, SceneHandle, field, start_scene
 
 #: Generous bound for the 30 Hz thread to pick a change up on a loaded box [s].
@@ -19,13 +20,8 @@ SOON_S = 3.0
 
 
 def wait_until(predicate: Callable[[], bool], timeout_s: float = SOON_S) -> bool:
-    """Poll ``predicate`` until true or ``timeout_s`` passes."""
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.02)
-    return predicate()
+    """``tests.helpers.wait_until`` with this suite's bound."""
+    return helpers.wait_until(predicate, timeout_s)
 
 
 class Feed:
