@@ -326,7 +326,7 @@ class SampleWriter:
     thread commits what accumulated every ``flush_every_s``.
     """
 
-    def __init__(self, store: Store, *, flush_every_s: float = 0.025) -> None:
+    def __init__(self, store: Store, *, flush_every_s: float = 0.01) -> None:
         if not 0 < flush_every_s <= 0.05:
             raise ValueError(f"flush_every_s must be within (0, 0.05] s, got {flush_every_s!r}")
         self._store = store
