@@ -18,21 +18,32 @@ where every derivative is taken through the same state-variable filter
 ``ArmRls`` estimates theta online; ``arm_from_theta`` maps theta back to
 (m, k1, k2, b1, b2) by bounded least squares (bounds keep it physical).
 
-``simulate_calibration`` is the calibration step in the simulator: the
-device (eq 3, middle region) applies a small multisine (<= 2 N) while the
-arm holds the handle; the hand's reaction is felt by the device.
+The RLS equation error is ill-conditioned for arms like Table 3's, whose
+grip zero -k1/b1 nearly cancels the slow pole of eq (33): one parameter
+direction (mostly m against k1) is then hardly seen in F/x. ``identify_arm``
+therefore runs the RLS online (the paper's estimator, and a start point)
+and fits the arm offline as well: the periodic multisine gives the measured
+frequency response x/F at its ten lines, a multi-start fit of that response
+finds every valley of the cost, and an output-error fit of the time record
+refines the chosen one. When two distinct arms explain the data equally
+well the one nearer the prior (Table 3) is kept and the estimate is
+reported as ambiguous, never silently as converged.
+
+``HeldHandlePlant`` is the calibration physics of the simulator: the device
+(eq 3, by region) applies a small multisine (<= 2 N) while the arm holds
+the handle through its grip, so the load cell reads the hand's reaction.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
 import scipy.optimize
 import scipy.signal
+import scipy.stats
 from numpy.typing import NDArray
 
 from controller import paper
@@ -52,13 +63,40 @@ class ExcitationError(ValueError):
 
 @dataclass(frozen=True)
 class ArmEstimate:
-    """An identified arm with its quality indicators."""
+    """An identified arm with its quality indicators.
+
+    Attributes
+    ----------
+    arm : ArmParams
+        The estimate.
+    theta : ndarray
+        The online RLS estimate of the six regression ratios.
+    converged : bool
+        ``fit_percent >= 90``, ``ambiguity <= 0.05`` and every relative
+        standard deviation <= 0.05.
+    rls_relative_change : float
+        Largest relative change of the RLS theta over the last window.
+    fit_percent : float
+        Output-error fit of the handle position [%].
+    relative_std : tuple of float
+        Standard deviation of (m, k1, k2, b1, b2) relative to the estimate,
+        from the Jacobian of the frequency-response fit and its residual variance.
+    ambiguity : float
+        Largest relative parameter difference to another arm that fits the
+        frequency response about as well (0 when none does).
+    alternative : ArmParams or None
+        That other arm.
+    samples : int
+    """
 
     arm: ArmParams
     theta: NDArray[np.float64]
     converged: bool
-    relative_change: float
+    rls_relative_change: float
     fit_percent: float
+    relative_std: tuple[float, float, float, float, float]
+    ambiguity: float
+    alternative: ArmParams | None
     samples: int
 
 
@@ -169,24 +207,39 @@ def theta_of_arm(arm: ArmParams) -> NDArray[np.float64]:
 
 def arm_from_theta(theta: NDArray[np.float64], *, initial: ArmParams | None = None) -> ArmParams:
     """The physical arm whose theta is closest to ``theta`` (bounded, relative residuals)."""
-    x0 = np.log(np.array(list((initial or ArmParams()).model_dump().values())))
-    x0 = np.clip(x0, np.log(ARM_LOWER) + 1e-9, np.log(ARM_UPPER) - 1e-9)
     scale = np.maximum(np.abs(theta), 1e-12)
 
     def resid(logp: NDArray[np.float64]) -> NDArray[np.float64]:
-        p = np.exp(logp)
-        arm = ArmParams(mass_kg=p[0], k1_n_per_m=p[1], k2_n_per_m=p[2], b1_n_s_per_m=p[3], b2_n_s_per_m=p[4])
-        return (theta_of_arm(arm) - theta) / scale
+        return (theta_of_arm(ArmParams.from_values(np.exp(logp))) - theta) / scale
 
-    sol = scipy.optimize.least_squares(resid, x0, bounds=(np.log(ARM_LOWER), np.log(ARM_UPPER)), xtol=1e-12, ftol=1e-12)
-    p = np.exp(sol.x)
-    return ArmParams(mass_kg=p[0], k1_n_per_m=p[1], k2_n_per_m=p[2], b1_n_s_per_m=p[3], b2_n_s_per_m=p[4])
+    sol = scipy.optimize.least_squares(resid, _log_start(initial or ArmParams()), bounds=_LOG_BOUNDS,
+                                       xtol=1e-12, ftol=1e-12)
+    return ArmParams.from_values(np.exp(sol.x))
 
 
+_LOG_BOUNDS = (np.log(ARM_LOWER), np.log(ARM_UPPER))
+
+
+def _inside(log_values: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Log parameters moved strictly inside the bounds (a start point of a bounded fit)."""
+    return np.clip(log_values, _LOG_BOUNDS[0] + 1e-9, _LOG_BOUNDS[1] - 1e-9)
+
+
+def _log_start(arm: ArmParams) -> NDArray[np.float64]:
+    """log(m, k1, k2, b1, b2) of ``arm``, strictly inside the bounds."""
+    return _inside(np.log(arm.values()))
+
+
+#: The multisine's lines [Hz]: whole multiples of 0.1 Hz, so one period is 10 s.
 MULTISINE_FREQS_HZ: tuple[float, ...] = (0.3, 0.5, 0.7, 1.1, 1.7, 2.3, 2.9, 4.3, 6.1, 8.3)
+MULTISINE_PERIOD_S = 10.0
 _PHASES = np.arange(len(MULTISINE_FREQS_HZ)) ** 2 * math.pi / len(MULTISINE_FREQS_HZ)  # Schroeder: low crest factor
-_GRID = np.linspace(0.0, 10.0, 20001)  # one period of the 0.1 Hz common base frequency
+_GRID = np.linspace(0.0, MULTISINE_PERIOD_S, 20001)
 _PEAK = float(np.max(np.abs(np.sum(np.sin(2 * np.pi * np.outer(_GRID, MULTISINE_FREQS_HZ) + _PHASES), axis=1))))
+_N_LINES, _N_ARM = len(MULTISINE_FREQS_HZ), 5
+#: Minima of the frequency-response cost within this factor of the best are equally good fits: the
+#: 95 % quantile of the cost increase a 5-parameter fit of 2 x 10 residuals sees from noise alone.
+AMBIGUITY_COST_RATIO = 1.0 + float(scipy.stats.chi2.ppf(0.95, _N_ARM)) / (2 * _N_LINES - _N_ARM)
 
 
 def multisine(t: float, *, amplitude_n: float = 1.5) -> float:
@@ -197,7 +250,7 @@ def multisine(t: float, *, amplitude_n: float = 1.5) -> float:
 
 @dataclass(frozen=True)
 class CalibrationData:
-    """Samples of a calibration run."""
+    """Samples of a calibration run at a uniform sample time ``ts`` [s], the multisine starting at sample 0."""
 
     ts: float
     position_m: NDArray[np.float64]
@@ -205,50 +258,83 @@ class CalibrationData:
     command_n: NDArray[np.float64]
 
 
+class HeldHandlePlant:
+    """The device (eq 3, by region) with the arm holding its handle through the grip (k1, b1).
+
+    States [x, v, x_h, v_h] relative to the rest position: device
+    v' = -a_i v + b_i (u + F), hand m v_h' = -F - k2 x_h - b2 v_h, and
+    F = k1 (x_h - x) + b1 (v_h - v), the hand's force on the handle (what the
+    load cell reads). Exact ZOH per region at ``substep_s``; the same
+    interface as ``controller.simulation.TruePlant``.
+    """
+
+    def __init__(self, arm: ArmParams, *, substep_s: float, device: DeviceParams | None = None) -> None:
+        dev = device if device is not None else DeviceParams()
+        m, k1, k2, b1, b2 = arm.values()
+        self._fr = np.array([-k1, -b1, k1, b1])
+        self._bounds = dev.region_bounds_m
+        self._ad: list[NDArray[np.float64]] = []
+        self._bd: list[NDArray[np.float64]] = []
+        for a, b in zip(dev.damping_per_s, dev.gain_per_kg):
+            block = np.zeros((5, 5))
+            block[0, 1] = block[2, 3] = 1.0
+            block[1, :4] = b * self._fr
+            block[1, 1] -= a
+            block[3, :4] = (-self._fr - np.array([0.0, 0.0, k2, b2])) / m
+            block[1, 4] = b
+            e = scipy.linalg.expm(block * substep_s)
+            self._ad.append(e[:4, :4])
+            self._bd.append(e[:4, 4])
+        self.rest_position_m = 0.0
+        self.x = np.zeros(4)
+
+    def reset(self, position_m: float) -> None:
+        """Handle and hand at rest at ``position_m`` [m]."""
+        self.rest_position_m = float(position_m)
+        self.x = np.zeros(4)
+
+    @property
+    def position_m(self) -> float:
+        return self.rest_position_m + float(self.x[0])
+
+    @property
+    def velocity_m_s(self) -> float:
+        return float(self.x[1])
+
+    @property
+    def force_n(self) -> float:
+        """The hand's force on the handle [N]."""
+        return float(self._fr @ self.x)
+
+    def substep(self, motor_n: float) -> None:
+        """Advance one substep under the motor force [N]."""
+        p = self.position_m
+        j = 0 if p < self._bounds[0] else (2 if p > self._bounds[1] else 1)
+        self.x = self._ad[j] @ self.x + self._bd[j] * motor_n
+
+
 def simulate_calibration(
     arm: ArmParams,
     *,
     duration_s: float = 20.0,
     ts: float = 0.001,
-    excitation: Callable[[float], float] = multisine,
+    amplitude_n: float = 1.5,
     force_noise_n: float = 0.005,
     position_noise_m: float = 1e-6,
     seed: int = 0,
     device: DeviceParams | None = None,
 ) -> CalibrationData:
-    """The arm holds the handle while the device applies ``excitation`` (middle region of eq 3).
-
-    Coupled, exact ZOH: device v' = -a v + b (u + F), hand m v_h' = -F - k2 x_h - b2 v_h,
-    F = k1 (x_h - x) + b1 (v_h - v) is what the load cell reads.
-    """
-    dev = device if device is not None else DeviceParams()
-    a, b = dev.damping_per_s[1], dev.gain_per_kg[1]
-    m, k1, k2 = arm.mass_kg, arm.k1_n_per_m, arm.k2_n_per_m
-    b1, b2 = arm.b1_n_s_per_m, arm.b2_n_s_per_m
-    # states [x, v, x_h, v_h]; F = k1 (x_h - x) + b1 (v_h - v)
-    fr = np.array([-k1, -b1, k1, b1])
-    A = np.zeros((4, 4))
-    A[0, 1] = 1.0
-    A[1] = b * fr
-    A[1, 1] -= a
-    A[2, 3] = 1.0
-    A[3] = (-fr - np.array([0, 0, k2, b2])) / m
-    B = np.array([0.0, b, 0.0, 0.0])
-    block = np.zeros((5, 5))
-    block[:4, :4] = A
-    block[:4, 4] = B
-    e = scipy.linalg.expm(block * ts)
-    ad, bd = e[:4, :4], e[:4, 4]
+    """The arm holds the handle while the device applies the multisine (``HeldHandlePlant``)."""
+    plant = HeldHandlePlant(arm, substep_s=ts, device=device)
     rng = np.random.default_rng(seed)
     n = int(round(duration_s / ts))
-    x = np.zeros(4)
     pos, force, cmd = np.zeros(n), np.zeros(n), np.zeros(n)
     for k in range(n):
-        u = excitation(k * ts)
-        pos[k] = x[0] + position_noise_m * rng.standard_normal()
-        force[k] = float(fr @ x) + force_noise_n * rng.standard_normal()
+        u = multisine(k * ts, amplitude_n=amplitude_n)
+        pos[k] = plant.position_m + position_noise_m * rng.standard_normal()
+        force[k] = plant.force_n + force_noise_n * rng.standard_normal()
         cmd[k] = u
-        x = ad @ x + bd * u
+        plant.substep(u)
     return CalibrationData(ts, pos, force, cmd)
 
 
@@ -263,6 +349,10 @@ def check_excitation(data: CalibrationData, *, force_limit_n: float = MAX_EXCITA
         raise ExcitationError(
             f"no motion: the handle moved {np.std(data.position_m) * 1e3:.3f} mm (std); hold the tool loosely and repeat"
         )
+    if np.std(data.force_n) < 1e-3:
+        raise ExcitationError(
+            f"no force: the sensor read {np.std(data.force_n) * 1e3:.2f} mN (std); is the trainee holding the tool?"
+        )
     sat_cmd = np.mean(np.abs(data.command_n) >= force_limit_n - 1e-9)
     sat_sensor = np.mean(np.abs(data.force_n) >= 0.98 * sensor_limit_n)
     if sat_cmd > 0.05 or sat_sensor > 0.01:
@@ -270,6 +360,81 @@ def check_excitation(data: CalibrationData, *, force_limit_n: float = MAX_EXCITA
             f"saturation: the command was at its {force_limit_n:g} N limit {sat_cmd:.0%} of the time and the "
             f"sensor at capacity {sat_sensor:.0%}; lower the excitation"
         )
+
+
+def frequency_response(data: CalibrationData) -> tuple[NDArray[np.float64], NDArray[np.complex128]]:
+    """The measured x/F [mm/N] at the multisine lines, over the whole periods after the first.
+
+    The first period holds the ramp-in and the transient; the DFT of whole
+    periods of a periodic steady state has no leakage. Returns (w [rad/s], H).
+    """
+    n_per = int(round(MULTISINE_PERIOD_S / data.ts))
+    if abs(n_per * data.ts - MULTISINE_PERIOD_S) > 1e-6:
+        raise ExcitationError(f"the sample time {data.ts:g} s does not divide the {MULTISINE_PERIOD_S:g} s period")
+    periods = data.position_m.size // n_per - 1
+    if periods < 1:
+        raise ExcitationError(f"record at least {2 * MULTISINE_PERIOD_S:g} s (two multisine periods); "
+                              f"got {data.position_m.size * data.ts:.1f} s")
+    seg = slice(data.position_m.size - periods * n_per, data.position_m.size)
+    x_spec = np.fft.rfft(data.position_m[seg] * 1e3)
+    f_spec = np.fft.rfft(data.force_n[seg])
+    lines = np.round(np.asarray(MULTISINE_FREQS_HZ) * MULTISINE_PERIOD_S).astype(int) * periods
+    level = np.abs(f_spec[lines]) / (periods * n_per / 2)
+    if np.min(level) < 1e-3:
+        weak = MULTISINE_FREQS_HZ[int(np.argmin(level))]
+        raise ExcitationError(f"the force has no content at {weak:g} Hz ({np.min(level) * 1e3:.2f} mN): "
+                              "was the multisine applied?")
+    return 2 * np.pi * np.asarray(MULTISINE_FREQS_HZ), x_spec[lines] / f_spec[lines]
+
+
+def arm_response(arm_values: NDArray[np.float64], w: NDArray[np.float64]) -> NDArray[np.complex128]:
+    """x/F = -1/Z(jw) [mm/N] of an arm holding the handle."""
+    m, k1, k2, b1, b2 = arm_values
+    s = 1j * np.asarray(w)
+    z = (b1 * s + k1) * (m * s**2 + b2 * s + k2) / (m * s**2 + (b1 + b2) * s + k1 + k2)
+    return -1e3 / z
+
+
+@dataclass(frozen=True)
+class FrequencyFit:
+    """One local minimum of the frequency-response fit."""
+
+    arm: ArmParams
+    cost: float
+    relative_std: NDArray[np.float64]  # of (m, k1, k2, b1, b2), from the Jacobian and the residual variance
+
+
+def fit_frequency_response(w: NDArray[np.float64], h: NDArray[np.complex128], *, starts: list[ArmParams],
+                           random_starts: int = 40, seed: int = 0) -> list[FrequencyFit]:
+    """Every distinct local minimum of sum |log(H_arm / H)|^2 / 2, best first.
+
+    Multi-start (``starts`` and ``random_starts`` log-uniform within x/3.3 of
+    the first start): ten complex points make each fit take milliseconds.
+    The log residuals are about independent across lines, so the Jacobian
+    gives honest relative standard deviations.
+    """
+    def resid(lp: NDArray[np.float64]) -> NDArray[np.float64]:
+        e = np.log(arm_response(np.exp(lp), w) / h)
+        return np.concatenate([e.real, e.imag])
+
+    rng = np.random.default_rng(seed)
+    base = _log_start(starts[0])
+    points = [_log_start(a) for a in starts] + [base + rng.uniform(-1.2, 1.2, 5) for _ in range(random_starts)]
+    sols = sorted((scipy.optimize.least_squares(resid, _inside(p), bounds=_LOG_BOUNDS) for p in points),
+                  key=lambda s: s.cost)
+    minima: list[FrequencyFit] = []
+    kept: list[NDArray[np.float64]] = []
+    for sol in sols:
+        if any(np.max(np.abs(sol.x - x)) <= 0.05 for x in kept):
+            continue
+        kept.append(sol.x)
+        sigma2 = 2.0 * sol.cost / (sol.fun.size - _N_ARM)
+        try:
+            rel_std = np.sqrt(np.diag(np.linalg.inv(sol.jac.T @ sol.jac)) * sigma2)
+        except np.linalg.LinAlgError:
+            rel_std = np.full(_N_ARM, np.inf)
+        minima.append(FrequencyFit(ArmParams.from_values(np.exp(sol.x)), float(sol.cost), rel_std))
+    return minima
 
 
 def _position_response_mm(arm_values: NDArray[np.float64], force_n: NDArray[np.float64], ts: float) -> NDArray[np.float64]:
@@ -286,35 +451,33 @@ def _position_response_mm(arm_values: NDArray[np.float64], force_n: NDArray[np.f
 def refine_output_error(data: CalibrationData, initial: ArmParams) -> tuple[ArmParams, float]:
     """Bounded output-error least squares on the position, started from ``initial``.
 
-    The equation-error regression of ``ArmRls`` is ill-conditioned in the
-    direction where the zero -k1/b1 and the slow pole of eq (33) move
-    together (they nearly cancel for Table 3); fitting the simulated
-    position x = -F/Z(s) to the measured one is not, because its residual
-    is white for sensor noise on x. Returns the arm and the fit [%].
+    Fits the simulated position x = -F/Z(s) to the measured one over the
+    whole record. Returns the arm and the fit [%].
     """
     x_mm = data.position_m * 1e3
     x_mm = x_mm - x_mm[0]
-    names = ("mass_kg", "k1_n_per_m", "k2_n_per_m", "b1_n_s_per_m", "b2_n_s_per_m")
-    p0 = np.clip(np.log([getattr(initial, n) for n in names]), np.log(ARM_LOWER) + 1e-9, np.log(ARM_UPPER) - 1e-9)
 
     def resid(lp: NDArray[np.float64]) -> NDArray[np.float64]:
         return _position_response_mm(np.exp(lp), data.force_n, data.ts) - x_mm
 
-    sol = scipy.optimize.least_squares(resid, p0, bounds=(np.log(ARM_LOWER), np.log(ARM_UPPER)), max_nfev=400)
-    p = np.exp(sol.x)
+    sol = scipy.optimize.least_squares(resid, _log_start(initial), bounds=_LOG_BOUNDS, max_nfev=400)
     fit = 100.0 * (1.0 - np.linalg.norm(sol.fun) / max(np.linalg.norm(x_mm - x_mm.mean()), 1e-12))
-    return ArmParams(**dict(zip(names, p))), float(fit)
+    return ArmParams.from_values(np.exp(sol.x)), float(fit)
 
 
 def identify_arm(data: CalibrationData, *, prior: ArmParams | None = None, window_s: float = 2.0,
-                 tol: float = 0.02, **rls_kw: float) -> ArmEstimate:
-    """Identify an arm: RLS online over ``data``, then output-error refinement.
+                 **rls_kw: float) -> ArmEstimate:
+    """Identify an arm from a multisine calibration (raises ``ExcitationError`` on bad data).
 
-    ``converged`` is true when the RLS estimate of theta settled (largest
-    relative change of theta below ``tol`` over the last ``window_s``) and
-    the refined model explains the motion (fit >= 90 %).
+    1. ``ArmRls`` over the record (online estimate; its settling is reported).
+    2. The measured frequency response, fitted from many starts: all valleys.
+    3. Of the minima within ``AMBIGUITY_COST_RATIO`` of the best, the one
+       nearest the prior (log distance) is refined by output error; the
+       others define ``ambiguity``; its frequency fit gives ``relative_std``.
     """
+    prior = prior if prior is not None else ArmParams()
     check_excitation(data)
+    w, h = frequency_response(data)
     rls = ArmRls(data.ts, prior=prior, **rls_kw)
     n = data.position_m.size
     mark = max(0, n - int(window_s / data.ts))
@@ -324,11 +487,16 @@ def identify_arm(data: CalibrationData, *, prior: ArmParams | None = None, windo
         if k == mark:
             theta_mark = rls.theta.copy()
     change = float(np.max(np.abs(rls.theta - theta_mark) / np.maximum(np.abs(rls.theta), 1e-12)))
-    # Refine from the RLS estimate and from the prior; keep the better fit (the
-    # output-error cost is not convex, and an RLS estimate off along the
-    # ill-conditioned direction can start it in the wrong valley).
-    arm, fit = max(
-        (refine_output_error(data, s) for s in (arm_from_theta(rls.theta, initial=prior), prior or ArmParams())),
-        key=lambda r: r[1],
-    )
-    return ArmEstimate(arm, rls.theta.copy(), change < tol and fit >= 90.0, change, fit, rls.samples)
+    minima = fit_frequency_response(w, h, starts=[prior, arm_from_theta(rls.theta, initial=prior)])
+    tied = [f for f in minima if f.cost <= AMBIGUITY_COST_RATIO * minima[0].cost]
+    log_prior = np.log(prior.values())
+    chosen = min(tied, key=lambda f: float(np.sum((np.log(f.arm.values()) - log_prior) ** 2)))
+    others = [f.arm for f in tied if f is not chosen]
+    spread = [float(np.max(np.abs(a.values() / chosen.arm.values() - 1.0))) for a in others]
+    ambiguity = max(spread, default=0.0)
+    alternative = others[int(np.argmax(spread))] if others else None
+    arm, fit = refine_output_error(data, chosen.arm)
+    std = tuple(float(v) for v in chosen.relative_std)
+    converged = fit >= 90.0 and ambiguity <= 0.05 and max(std) <= 0.05
+    return ArmEstimate(arm, rls.theta.copy(), converged, change, fit, std, ambiguity,  # type: ignore[arg-type]
+                       alternative, rls.samples)

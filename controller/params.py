@@ -13,7 +13,6 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller import paper
 from controller.mpc import MpcParams
 from controller.plant import ArmParams
 from controller.tissue import TissueParams
@@ -30,6 +29,13 @@ class ControllerParams(MpcParams):
     # variant whose step fits a 5 ms tick here (docs/BENCHMARKS.md).
     name: ControllerName = Field("qmm-du-rt", description="Controller: qmm-du (the paper, cvxpy reference), qmm-du-fast (same problem, direct Clarabel), qmm-du-rt (same LMIs, closed-form first move, 1 kHz), qmm-u, kothare or pd.")
     model: Literal["paper", "derived"] = Field("derived", description="Model set the controller and observer use.")
+    arm: ArmParams = Field(
+        default_factory=ArmParams,
+        description="Arm model (eq 33) the derived model set assumes: the mean arm of Table 3 unless a calibration "
+                    "identified the trainee's. The paper set has the Table 3 arm built into eqs (35)-(37).",
+    )
+    arm_source: str = Field("table-3", min_length=1, max_length=200,
+                            description="Where `arm` comes from: table-3, or the subject and time of its calibration.")
 
 
 class ObserverParams(BaseModel):

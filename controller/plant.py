@@ -28,6 +28,8 @@ from controller import paper
 from controller.validation import finite_matrix, positive
 
 ModelName = Literal["paper", "derived"]
+#: The five arm parameters of Table 3, in the order (m, k1, k2, b1, b2) used by every array of them.
+ARM_FIELDS: tuple[str, ...] = ("mass_kg", "k1_n_per_m", "k2_n_per_m", "b1_n_s_per_m", "b2_n_s_per_m")
 
 
 class ArmParams(BaseModel):
@@ -51,8 +53,19 @@ class ArmParams(BaseModel):
             raise ValueError(f"factors must have 5 entries (m, k1, k2, b1, b2), got {len(factors)}")
         for i, f in enumerate(factors):
             positive(f"factors[{i}]", f)
-        names = ("mass_kg", "k1_n_per_m", "k2_n_per_m", "b1_n_s_per_m", "b2_n_s_per_m")
-        return ArmParams(**{n: getattr(self, n) * f for n, f in zip(names, factors)})
+        return ArmParams.from_values(self.values() * np.asarray(factors, dtype=float))
+
+    def values(self) -> NDArray[np.float64]:
+        """(m, k1, k2, b1, b2) as an array, in ``ARM_FIELDS`` order."""
+        return np.array([getattr(self, n) for n in ARM_FIELDS])
+
+    @classmethod
+    def from_values(cls, values: ArrayLike) -> "ArmParams":
+        """The arm with (m, k1, k2, b1, b2) = ``values`` (validated)."""
+        v = np.asarray(values, dtype=float).ravel()
+        if v.shape != (5,):
+            raise ValueError(f"arm values must have 5 entries (m, k1, k2, b1, b2), got shape {v.shape}")
+        return cls(**{n: float(x) for n, x in zip(ARM_FIELDS, v)})
 
 
 class DeviceParams(BaseModel):

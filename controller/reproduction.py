@@ -5,18 +5,29 @@
   observers with our certified gain and with the paper's two gains of eq (38).
 * ``switch_jumps``: the measured effect of the delta-u cost: the largest
   |delta-u| and the total variation of u in a window around each region switch.
+* ``calibration_benefit``: arms 30 % away from Table 3, each calibrated in
+  the simulator; tracking RMSD on each profile with the controller designed
+  for the mean arm, for the identified arm and for the true arm.
 """
 
 from __future__ import annotations
 
+import itertools
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
 from controller import paper
+from controller.identification import identify_arm, simulate_calibration
+from controller.metrics import rmsd_percent
 from controller.observer import Observer, design_observer, paper_observer_gains
-from controller.plant import model_set
+from controller.params import ControllerParams, OperatorParams, RigParams
+from controller.plant import ArmParams, model_set
+from controller.profiles import load_profile
+from controller.simulation import simulate
+from controller.stack import design_stack
 
 
 @dataclass(frozen=True)
@@ -99,3 +110,66 @@ def switch_jumps(u_n: NDArray[np.float64], region: NDArray[np.int64], *, ts: flo
         max_du = max(max_du, float(seg.max()))
         tvs.append(float(seg.sum()))
     return SwitchJumps(int(idx.size), max_du, float(np.mean(tvs)))
+
+
+def away_arms(count: int, *, away: float = 0.3, seed: int = 0) -> list[tuple[float, ...]]:
+    """``count`` distinct factor sets (m, k1, k2, b1, b2), each factor 1 +/- ``away``, in a seeded order."""
+    combos = list(itertools.product((1.0 - away, 1.0 + away), repeat=5))
+    order = np.random.default_rng(seed).permutation(len(combos))
+    return [combos[i] for i in order[: min(count, len(combos))]]
+
+
+@dataclass(frozen=True)
+class BenefitRow:
+    """One arm on one profile: how much calibrating it helps tracking."""
+
+    arm_factors: tuple[float, ...]
+    profile: str
+    converged: bool
+    ambiguity: float
+    max_error_percent: float  # largest |identified / true - 1| over the five parameters
+    rmsd_mean_arm_percent: float
+    rmsd_identified_percent: float
+    rmsd_true_arm_percent: float
+
+
+def calibration_benefit(
+    arm_factors: Sequence[tuple[float, ...]],
+    *,
+    profiles: Sequence[str] = ("slow", "medium", "fast"),
+    controller: str = "qmm-du-rt",
+    rate_hz: float = 200.0,
+    calibration_s: float = 20.0,
+    seed: int = 0,
+    progress: Callable[[float], None] | None = None,
+) -> list[BenefitRow]:
+    """Calibrate each arm in the simulator, then track each profile with three designs.
+
+    The true plant always has the arm ``ArmParams().scaled(factors)``; the
+    controller and observer assume the mean arm (Table 3), the identified
+    arm, or the true arm (the best calibration could achieve).
+    """
+    rows: list[BenefitRow] = []
+    base = ControllerParams(name=controller, model="derived")  # type: ignore[arg-type]
+    mean_design = design_stack(RigParams(controller=base), rate_hz=rate_hz)
+    for i, factors in enumerate(arm_factors):
+        true_arm = ArmParams().scaled(tuple(factors))  # type: ignore[arg-type]
+        est = identify_arm(simulate_calibration(true_arm, duration_s=calibration_s, seed=seed + i))
+        error = float(np.max(np.abs(est.arm.values() / true_arm.values() - 1.0))) * 100.0
+        designs = {
+            "mean": mean_design,
+            "identified": design_stack(RigParams(controller=base.model_copy(update={"arm": est.arm})), rate_hz=rate_hz),
+            "true": design_stack(RigParams(controller=base.model_copy(update={"arm": true_arm})), rate_hz=rate_hz),
+        }
+        for name in profiles:
+            prof = load_profile(name)
+            rmsd = {}
+            for key, design in designs.items():
+                params = design.params.model_copy(update={"operator": OperatorParams(arm=true_arm, profile=name)})
+                res = simulate(prof.force_at, prof.duration_s, params=params, design=design, seed=seed)
+                rmsd[key] = rmsd_percent(res.position_m, res.reference_m)
+            rows.append(BenefitRow(tuple(factors), name, est.converged, est.ambiguity, error,
+                                   rmsd["mean"], rmsd["identified"], rmsd["true"]))
+        if progress is not None:
+            progress((i + 1) / len(arm_factors))
+    return rows

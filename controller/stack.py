@@ -24,7 +24,7 @@ from controller.observer import ObserverDesign, decay_rate_at, design_observer
 from controller.params import RigParams
 from controller.pd import PdController, design_pd
 from controller.rt_qmm import design_rt_qmm
-from controller.plant import ArmParams, model_set
+from controller.plant import model_set
 from controller.tissue import TissuePhase
 from controller.tracking import MM_PER_M, TrackingModel, build_tracking_model
 from controller.virtual_env import VirtualEnvironment
@@ -66,16 +66,16 @@ class StackOutput:
     cost_bound: float
 
 
-def design_stack(params: RigParams, *, rate_hz: float = 200.0, arm: ArmParams | None = None) -> StackDesign:
+def design_stack(params: RigParams, *, rate_hz: float = 200.0) -> StackDesign:
     """Design the observer and controller for ``params`` at ``rate_hz`` (offline; may raise ValueError).
 
-    ``arm`` is the arm model the controller assumes (Table 3 by default; an
-    identified arm after calibration).
+    The derived model set uses the arm ``params.controller.arm`` (Table 3,
+    or a calibrated trainee's); the observer is certified or this raises.
     """
     if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 5000.0):
         raise ValueError(f"rate_hz must be within 1-5000 Hz, got {rate_hz}")
     cp = params.controller
-    ms = model_set(cp.model, ts=1.0 / rate_hz, arm=arm)
+    ms = model_set(cp.model, ts=1.0 / rate_hz, arm=cp.arm)
     tm = build_tracking_model(ms)
     obs = design_observer(list(tm.A), list(tm.C), rho=decay_rate_at(params.observer.decay_rate, ms.ts))
     if cp.name == "pd":

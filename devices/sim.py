@@ -11,7 +11,10 @@ Its ``haptic`` and ``sensor`` attributes implement ``HapticDevice`` and
 
 The operator either replays a force profile from ``start_operator()`` on,
 or follows the interactive push set with ``set_push`` (the dashboard's
-slider and arrow keys), at a bounded rate.
+slider and arrow keys), at a bounded rate. During an arm calibration
+(``start_calibration``) the operator instead holds the handle passively
+through the grip of its arm (``HeldHandlePlant``), so the load cell reads
+the hand's reaction to the device's excitation.
 """
 
 from __future__ import annotations
@@ -19,10 +22,11 @@ from __future__ import annotations
 import math
 import threading
 
+from controller.identification import HeldHandlePlant
 from controller.params import OperatorParams
 from controller.profiles import Profile, load_profile
 from controller.simulation import LoadCell, TruePlant
-from devices.base import DeviceReading, DeviceState, DeviceStatus, ForceLimiter, ForceSample
+from devices.base import DeviceReading, DeviceState, DeviceStatus, ForceLimiter, ForceSample, ForceSensor
 
 SUBSTEP_S = 5e-4
 
@@ -49,7 +53,7 @@ class SimRig:
         self._substeps = max(1, math.ceil(self.step_s / SUBSTEP_S - 1e-9))
         self.limiter = ForceLimiter(force_limit_n, ramp_s=ramp_s)
         self._lock = threading.Lock()
-        self.plant = TruePlant(self.params.arm, substep_s=self.step_s / self._substeps)
+        self.plant: TruePlant | HeldHandlePlant = TruePlant(self.params.arm, substep_s=self.step_s / self._substeps)
         self.cell = LoadCell(self.params)
         self._profile: Profile | None = None
         self._profile_t0: float | None = None
@@ -93,12 +97,23 @@ class SimRig:
         return p is not None and t0 is not None and self._t - t0 > p.t[-1]
 
     def reset(self) -> None:
-        """Tool at rest at the start position; new arm; operator idle."""
+        """Tool at rest at the start position; new arm; operator idle (ends a calibration)."""
         with self._lock:
             self.plant = TruePlant(self.params.arm, substep_s=self.step_s / self._substeps)
             self.plant.reset(self.params.start_position_m)
             self._push_n = 0.0
             self._motor_n = 0.0
+
+    def start_calibration(self) -> None:
+        """The operator holds the handle where it is, passively, through the grip of its arm."""
+        with self._lock:
+            held = HeldHandlePlant(self.params.arm, substep_s=self.step_s / self._substeps)
+            held.reset(self.plant.position_m)
+            self.plant = held
+
+    def _operator_on_handle_n(self, t: float) -> float:
+        """What the load cell measures: the grip force while holding, else the operator's push."""
+        return self.plant.force_n if isinstance(self.plant, HeldHandlePlant) else self.operator_force_n(t)
 
     def operator_force_n(self, t: float) -> float:
         if self.params.mode == "profile":
@@ -121,19 +136,35 @@ class SimRig:
         with self._lock:
             self._motor_n = self.limiter.apply(newtons, self._t)
             h = self.step_s / self._substeps
+            holding = isinstance(self.plant, HeldHandlePlant)
             for i in range(self._substeps):
                 t = self._t + i * h
                 if self.params.mode == "interactive":
                     step = self.params.push_rate_n_per_s * h
                     self._push_n += min(max(self._push_target_n - self._push_n, -step), step)
-                self.plant.substep(self._motor_n + self.operator_force_n(t))
+                # A held handle's grip force is internal to the plant; a push acts from outside.
+                self.plant.substep(self._motor_n + (0.0 if holding else self.operator_force_n(t)))
             self._t += self.step_s
 
     def measured_force(self) -> ForceSample:
         with self._lock:
-            value = self.cell.read(self._t, self.operator_force_n(self._t))
+            value = self.cell.read(self._t, self._operator_on_handle_n(self._t))
             return ForceSample(self.cell.sample_t, value, self._t - self.cell.sample_t,
                                int(round(self.cell.next_t / self.cell.period)))
+
+
+class SensorDrivenRig(SimRig):
+    """A simulated rig whose operator force is what a real force sensor measures."""
+
+    def __init__(self, params: OperatorParams, sensor: ForceSensor, *, stale_after_s: float, step_s: float) -> None:
+        self._external = sensor
+        self._stale_after_s = stale_after_s
+        super().__init__(params, step_s=step_s)
+
+    def operator_force_n(self, t: float) -> float:
+        s: ForceSample = self._external.latest()
+        ok = s.seq > 0 and s.age_s <= self._stale_after_s and math.isfinite(s.force_n)
+        return s.force_n if ok else 0.0
 
 
 class _RigView:

@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from controller.params import ControllerName, ControllerParams, RigParams
 from server.auth import load_or_create_token
-from server.routes import auth, health, params, presets, sim, telemetry, trials
+from server.routes import auth, health, params, presets, sim, subjects, telemetry, trials
 from server.routes.telemetry import TelemetryHub
 from server.runtime import Runtime, RuntimeConfig
 from server.storage import open_store
@@ -143,7 +143,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app = FastAPI(title="SinuSim", version="0.1.0", lifespan=lifespan,
                   description="Haptic training simulator for endoscopic sinus surgery: rig, trials, telemetry.")
     app.add_exception_handler(RequestValidationError, _validation_error)
-    for module in (health, params, presets, trials, sim, telemetry, auth):
+    for module in (health, params, presets, trials, subjects, sim, telemetry, auth):
         app.include_router(module.router)
     if (STATIC_DIR / "index.html").is_file():
         app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")

@@ -11,7 +11,6 @@ import json
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import asdict
 from pathlib import Path
 
 import matplotlib
@@ -181,7 +180,7 @@ def write_report(out: Path, runs: dict[tuple[str, str, str], dict], *, profiles:
              "the true plant is the continuous derived model (eq 3 + eq 33) with the profile's arm, "
              "except in `paper@paper` rows, where it is the continuous equivalent of eqs (35)-(37).", "",
              "## Section 4.1: robust observer (Figs. 6-7)", "",
-             f"![observer](fig6_7_observer.png)", "",
+             "![observer](fig6_7_observer.png)", "",
              f"Decay rate rho = {obs['rho']:.4f} (sqrt(0.7)); region switches during the step: {obs['switches']}.", "",
              "| gain | spectral radius per region | final error |", "|---|---|---|"]
     for k, v in obs["spectral_radius"].items():

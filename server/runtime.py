@@ -14,6 +14,11 @@ fault, sensor fault, stale or missing sensor data) and grows back over
 next trial start re-arms it). A sensor or device fault also aborts the
 running trial, keeping its data.
 
+An arm calibration (``record_calibration``, see :mod:`server.calibration`)
+replaces the controller's command by a small multisine for its duration,
+within the same envelope; ``apply_arm`` designs for the identified arm and
+swaps the design in only once it is certified.
+
 Parameter changes arrive validated. Live groups (tissue, operator,
 virtual_tool) are applied in the loop thread at the next step boundary;
 redesign groups (controller, observer) run ``design_stack`` in a
@@ -27,7 +32,6 @@ import collections
 import concurrent.futures
 import dataclasses
 import logging
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -39,15 +43,35 @@ from typing import Any, TypeVar
 import numpy as np
 from pydantic import BaseModel
 
+from controller.identification import CalibrationData
 from controller.metrics import compute_metrics
-from controller.params import REDESIGN_GROUPS, OperatorParams, RigParams
+from controller.params import REDESIGN_GROUPS, RigParams
+from controller.plant import ArmParams
 from controller.profiles import load_profile
 from controller.stack import ControlStack, StackDesign, design_stack
-from devices.base import DeviceState, DeviceStatus, ForceSample, ForceSensor, HapticDevice
-from devices.factory import make_force_sensor, make_haptic_device, parse_force_sensor_spec, parse_haptic_spec
-from devices.sim import SimRig
+from devices.base import (
+    DeviceState,
+    DeviceStatus,
+    ForceSample,
+    ForceSensor,
+    HapticDevice,
+)
+from devices.factory import (
+    make_force_sensor,
+    make_haptic_device,
+    parse_force_sensor_spec,
+    parse_haptic_spec,
+)
+from devices.sim import SensorDrivenRig, SimRig
+from server.calibration import CalibrationFailed, CalibrationRecorder
 from server.loop import ControlLoop, LoopStats
-from server.schemas import SAMPLE_FIELDS, EventCreate, SampleRow, TrialMetrics, TrialPublic
+from server.schemas import (
+    SAMPLE_FIELDS,
+    EventCreate,
+    SampleRow,
+    TrialMetrics,
+    TrialPublic,
+)
 from server.storage import NotFoundError, SampleWriter, Store, utc_now
 
 log = logging.getLogger(__name__)
@@ -120,20 +144,6 @@ class _ActiveTrial:
     started_at: datetime
 
 
-class SensorDrivenRig(SimRig):
-    """A simulated rig whose operator force is what a real force sensor measures."""
-
-    def __init__(self, params: OperatorParams, sensor: ForceSensor, *, stale_after_s: float, step_s: float) -> None:
-        self._external = sensor
-        self._stale_after_s = stale_after_s
-        super().__init__(params, step_s=step_s)
-
-    def operator_force_n(self, t: float) -> float:
-        s: ForceSample = self._external.latest()
-        ok = s.seq > 0 and s.age_s <= self._stale_after_s and math.isfinite(s.force_n)
-        return s.force_n if ok else 0.0
-
-
 def trial_metrics(rows: list[SampleRow], params: RigParams, *, rate_hz: float) -> TrialMetrics | None:
     """``controller.metrics.compute_metrics`` of stored samples; ``None`` without samples."""
     if not rows:
@@ -188,6 +198,7 @@ class Runtime:
         self._stack: ControlStack | None = None
         self._loop: ControlLoop | None = None
         self._trial: _ActiveTrial | None = None
+        self._calibration: CalibrationRecorder | None = None
         self._watchdog_reason = ""
         self._stopping = False
         self._allowed_n = 0.0
@@ -359,7 +370,11 @@ class Runtime:
             self._allowed_n = max(self._allowed_n - slope, 0.0)
         else:
             self._allowed_n = min(self._allowed_n + slope, u_max)
-        cmd = min(max(float(out.u_n), -self._allowed_n), self._allowed_n)
+        calib = self._calibration
+        if calib is not None and kind:
+            calib.fail(f"force held at zero: {reason}")
+        target = float(out.u_n) if calib is None else calib.command(reading.position_m, sample)
+        cmd = min(max(target, -self._allowed_n), self._allowed_n)
         device.command_force(cmd)
         self._last_cmd_n = cmd
         if kind != self._safety_kind:
@@ -428,15 +443,18 @@ class Runtime:
                         t_s=active.t0_s)
             return self.store.get_trial(trial_id)
 
-    def _begin(self, trial_id: int) -> _ActiveTrial:
-        stack = self._require_stack()
+    def _restart_from_rest(self) -> None:
+        """Loop thread: the stack reset where the tool rests, the watchdog re-armed, the force ramped in again."""
         start_m = (self._params.operator.start_position_m if self.rig is not None
                    else self._device.read().position_m)  # type: ignore[union-attr]
-        stack.reset(start_m)
+        self._require_stack().reset(start_m)
         if self._watchdog_reason and self._loop is not None:
             self._watchdog_reason = ""
             self._loop.rearm_watchdog()
-        self._allowed_n = 0.0  # ramp in after the reset
+        self._allowed_n = 0.0
+
+    def _begin(self, trial_id: int) -> _ActiveTrial:
+        self._restart_from_rest()
         self._trial = _ActiveTrial(trial_id, self._tick_t_s, utc_now())
         return self._trial
 
@@ -484,6 +502,52 @@ class Runtime:
         metrics = trial_metrics(rows, self._params, rate_hz=self.config.rate_hz)
         self.store.set_trial_state(trial.id, state, ended_at=utc_now(), metrics=metrics)
         log.info("trial %d %s: %d samples", trial.id, state, len(rows))
+
+    # -- arm calibration ----------------------------------------------------------------
+    def record_calibration(self, *, duration_s: float, amplitude_n: float) -> CalibrationData:
+        """Apply the multisine for ``duration_s`` and return the record (blocks; no trial may run)."""
+        if isinstance(self.rig, SensorDrivenRig):
+            raise ConflictError("the simulated device with an external force sensor cannot calibrate an arm: "
+                                "the sensor does not measure the simulated handle")
+        with self._trial_lock:
+            if self._trial is not None or self.store.running_trial_id() is not None:
+                raise ConflictError("a trial is running; stop it before calibrating")
+            rec = CalibrationRecorder(rate_hz=self.config.rate_hz, duration_s=duration_s, amplitude_n=amplitude_n)
+            if self.rig is not None:
+                self.rig.start_calibration()
+            self._call_in_loop(lambda: self._switch_calibration(rec))
+            try:
+                # The simulated rig runs in lockstep, so a loaded host stretches the wall time.
+                finished = rec.done.wait(3.0 * duration_s + 5.0)
+            finally:
+                self._call_in_loop(lambda: self._switch_calibration(None))
+            if not finished or rec.error:
+                raise CalibrationFailed(rec.error or "the control loop did not finish the excitation in time")
+            return rec.data()
+
+    def _switch_calibration(self, rec: CalibrationRecorder | None) -> None:
+        """Loop thread: start or end a calibration from rest."""
+        if rec is None and self.rig is not None:
+            self.rig.reset()
+        self._restart_from_rest()
+        self._calibration = rec
+
+    def apply_arm(self, arm: ArmParams, *, source: str) -> str:
+        """Design for ``arm`` in this thread (raises ValueError unless certified), then swap it in."""
+        with self._params_lock:
+            base = self._redesign_target if self._redesign_target is not None else self._params
+            target = base.model_copy(update={
+                "controller": base.controller.model_copy(update={"arm": arm, "arm_source": source})})
+            self._redesign_gen += 1  # supersedes a background redesign; target carries its changes
+            self._redesign_target = None
+        t0 = time.perf_counter()
+        design = design_stack(target, rate_hz=self.config.rate_hz)
+        design_s = time.perf_counter() - t0
+        self._call_in_loop(lambda: self._swap(design, design_s))
+        self.redesign = RedesignStatus("idle", 1.0, "")
+        radii = ", ".join(f"{r:.3f}" for r in design.observer.spectral_radius_per_region)
+        return (f"applied: observer certified at rho {design.observer.rho:.4f} per tick (spectral radii {radii}), "
+                f"{target.controller.name} designed in {design_s:.2f} s")
 
     # -- parameters -------------------------------------------------------------------
     def update_group(self, group: str, value: BaseModel) -> str:

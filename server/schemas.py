@@ -13,7 +13,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from controller.identification import MAX_EXCITATION_N, MULTISINE_PERIOD_S
 from controller.params import RigParams
+from controller.plant import ArmParams
 
 TrialState = Literal["pending", "running", "completed", "aborted"]
 TRIAL_STATES: tuple[str, ...] = ("pending", "running", "completed", "aborted")
@@ -119,6 +121,59 @@ class SamplesPublic(BaseModel):
 class PresetPublic(BaseModel):
     name: str
     created_at: datetime
+
+
+# -- subjects and arm calibration -------------------------------------------------------
+class SubjectBase(_Strict):
+    name: str = Field(min_length=1, max_length=200, description="Subject identifier, as in a trial's `subject`.")
+
+
+class SubjectCreate(SubjectBase):
+    """Body of ``POST /api/subjects``."""
+
+
+class CalibrationCreate(_Strict):
+    """Body of ``POST /api/subjects/{id}/calibrate``: the excitation the device applies."""
+
+    duration_s: float = Field(
+        30.0, ge=2 * MULTISINE_PERIOD_S, le=120.0,
+        description="Excitation length [s]: the first 10 s multisine period settles, the rest is measured.")
+    amplitude_n: float = Field(1.5, gt=0.0, le=MAX_EXCITATION_N, description="Peak excitation force [N] (at most 2 N).")
+    apply: bool = Field(True, description="Re-design the controller and observer for the estimate and swap them in, "
+                                          "if the estimate converged and the design is certified.")
+
+
+class ArmCalibrationPublic(BaseModel):
+    """An identified arm with its quality, as stored with the subject."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    arm: ArmParams = Field(description="The estimate (m, k1, k2, b1, b2).")
+    converged: bool = Field(description="Fit >= 90 %, no ambiguity and every relative std <= 5 %.")
+    fit_percent: float = Field(description="Output-error fit of the handle position [%].")
+    relative_std: dict[str, float] = Field(description="Standard deviation of each parameter relative to it [-].")
+    ambiguity: float = Field(description="Largest relative difference to another arm that fits as well [-]; 0 if none.")
+    alternative: ArmParams | None = Field(description="That other arm.")
+    rls_relative_change: float = Field(description="Largest relative change of the online RLS estimate over the last 2 s.")
+    samples: int
+    duration_s: float = Field(description="Excitation length [s].")
+    amplitude_n: float = Field(description="Peak excitation force [N].")
+    rate_hz: float = Field(description="Sample rate of the record [Hz].")
+    calibrated_at: datetime
+    applied: bool = Field(description="Whether the controller now assumes this arm.")
+    detail: str = Field(description="Why it was or was not applied.")
+
+
+class SubjectPublic(SubjectBase):
+    """A subject and its latest arm calibration."""
+
+    id: int
+    calibration: ArmCalibrationPublic | None = None
+
+
+class SubjectsPublic(BaseModel):
+    items: list[SubjectPublic]
+    total: int
 
 
 # -- params ------------------------------------------------------------------------

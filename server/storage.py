@@ -26,10 +26,13 @@ from typing import Any
 from controller.params import RigParams
 from server.schemas import (
     SAMPLE_FIELDS,
+    ArmCalibrationPublic,
     EventCreate,
     EventPublic,
     PresetPublic,
     SampleRow,
+    SubjectCreate,
+    SubjectPublic,
     TrialCreate,
     TrialMetrics,
     TrialPublic,
@@ -65,7 +68,7 @@ CREATE TABLE IF NOT EXISTS presets (
     name TEXT PRIMARY KEY, created_at TEXT NOT NULL, params TEXT NOT NULL
 );
 CREATE TABLE IF NOT EXISTS subjects (
-    id INTEGER PRIMARY KEY AUTOINCREMENT, name TEXT NOT NULL UNIQUE, arm_params TEXT NOT NULL
+    id INTEGER PRIMARY KEY AUTOINCREMENT, name TEXT NOT NULL UNIQUE, arm_params TEXT NOT NULL  -- calibration JSON or null
 );
 """
 
@@ -89,6 +92,10 @@ def _sqlite_path(url: str) -> Path:
 
 class NotFoundError(KeyError):
     """No row with that key."""
+
+
+class DuplicateError(ValueError):
+    """A row with that unique key exists."""
 
 
 class SqliteStore:
@@ -307,6 +314,44 @@ class SqliteStore:
         with self._tx() as db:
             if db.execute("DELETE FROM presets WHERE name = ?", (name,)).rowcount == 0:
                 raise NotFoundError(f"preset {name!r} not found")
+
+    # -- subjects -----------------------------------------------------------------
+    @staticmethod
+    def _subject_from_row(row: Sequence[Any]) -> SubjectPublic:
+        cal = ArmCalibrationPublic.model_validate_json(row[2]) if row[2] != "null" else None
+        return SubjectPublic(id=int(row[0]), name=row[1], calibration=cal)
+
+    def create_subject(self, data: SubjectCreate) -> SubjectPublic:
+        try:
+            with self._tx() as db:
+                cur = db.execute("INSERT INTO subjects (name, arm_params) VALUES (?, 'null')", (data.name,))
+        except sqlite3.IntegrityError as exc:
+            raise DuplicateError(f"subject {data.name!r} exists") from exc
+        return self.get_subject(int(cur.lastrowid or 0))
+
+    def get_subject(self, subject_id: int) -> SubjectPublic:
+        row = self._db().execute("SELECT id, name, arm_params FROM subjects WHERE id = ?", (subject_id,)).fetchone()
+        if row is None:
+            raise NotFoundError(f"subject {subject_id} not found")
+        return self._subject_from_row(row)
+
+    def list_subjects(self) -> list[SubjectPublic]:
+        rows = self._db().execute("SELECT id, name, arm_params FROM subjects ORDER BY name").fetchall()
+        return [self._subject_from_row(r) for r in rows]
+
+    def set_subject_calibration(self, subject_id: int, calibration: ArmCalibrationPublic) -> SubjectPublic:
+        with self._tx() as db:
+            cur = db.execute("UPDATE subjects SET arm_params = ? WHERE id = ?",
+                             (calibration.model_dump_json(), subject_id))
+            if cur.rowcount == 0:
+                raise NotFoundError(f"subject {subject_id} not found")
+        return self.get_subject(subject_id)
+
+    def delete_subject(self, subject_id: int) -> None:
+        """Delete the subject and its calibration (its trials keep the arm they recorded)."""
+        with self._tx() as db:
+            if db.execute("DELETE FROM subjects WHERE id = ?", (subject_id,)).rowcount == 0:
+                raise NotFoundError(f"subject {subject_id} not found")
 
 
 Store = SqliteStore

@@ -8,12 +8,12 @@ so the OpenAPI schema is exact and bad bodies are 422 before anything is applied
 # closure and FastAPI must see the real body type, not a string.
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, HTTPException, status
+from fastapi import APIRouter, Body
 from pydantic import BaseModel
 
 from controller.params import GROUPS, RigParams
 from server.deps import InstructorDep, RuntimeDep
-from server.runtime import ConflictError
+from server.routes.errors import as_http
 from server.schemas import ParamsUpdatePublic
 
 router = APIRouter(prefix="/api/params", tags=["params"])
@@ -39,12 +39,7 @@ def get_defaults() -> dict[str, Any]:
 
 def apply_or_http(runtime: Any, group: str, value: BaseModel) -> str:
     """``runtime.update_group`` with its errors as HTTP errors."""
-    try:
-        return runtime.update_group(group, value)
-    except ConflictError as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-    except TimeoutError as exc:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
+    return as_http(lambda: runtime.update_group(group, value))
 
 
 def _add_put_route(group: str, model: type[BaseModel]) -> None:

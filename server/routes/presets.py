@@ -4,12 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Path, Response, status
+from fastapi import APIRouter, Path, Response, status
 
 from server.deps import InstructorDep, RuntimeDep, StoreDep
-from server.runtime import ConflictError
+from server.routes.errors import as_http
 from server.schemas import PresetPublic
-from server.storage import NotFoundError
 
 router = APIRouter(prefix="/api/presets", tags=["presets"])
 
@@ -30,32 +29,18 @@ def save_preset(name: PresetName, runtime: RuntimeDep, store: StoreDep, _: Instr
 
 @router.get("/{name}")
 def get_preset(name: PresetName, store: StoreDep) -> dict[str, Any]:
-    try:
-        return store.get_preset(name).model_dump(mode="json")
-    except NotFoundError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"preset {name!r} not found") from exc
+    return as_http(lambda: store.get_preset(name)).model_dump(mode="json")
 
 
 @router.post("/{name}/load")
 def load_preset(name: PresetName, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> dict[str, Any]:
     """Apply a preset: ``{name, applied: "now"|"redesigning", params}``."""
-    try:
-        params = store.get_preset(name)
-    except NotFoundError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"preset {name!r} not found") from exc
-    try:
-        applied = runtime.apply_params(params)
-    except ConflictError as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-    except TimeoutError as exc:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
+    params = as_http(lambda: store.get_preset(name))
+    applied = as_http(lambda: runtime.apply_params(params))
     return {"name": name, "applied": applied, "params": params.model_dump(mode="json")}
 
 
 @router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_preset(name: PresetName, store: StoreDep, _: InstructorDep) -> Response:
-    try:
-        store.delete_preset(name)
-    except NotFoundError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, f"preset {name!r} not found") from exc
+    as_http(lambda: store.delete_preset(name))
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -3,32 +3,17 @@
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Callable
 from datetime import UTC, datetime
-from typing import Annotated, Literal, TypeVar
+from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 
 from server.deps import InstructorDep, RuntimeDep, StoreDep
 from server.export import MEDIA_TYPES, build_export, clean_row, export_name
-from server.runtime import ConflictError
+from server.routes.errors import as_http
 from server.schemas import SAMPLE_FIELDS, SAMPLE_UNITS, SamplesPublic, TrialCreate, TrialPublic, TrialsPublic, TrialState
-from server.storage import NotFoundError
 
 router = APIRouter(prefix="/api/trials", tags=["trials"])
-T = TypeVar("T")
-
-
-def _http(fn: Callable[[], T]) -> T:
-    """Run ``fn`` with the runtime's and the store's errors as HTTP errors."""
-    try:
-        return fn()
-    except NotFoundError as exc:
-        raise HTTPException(status.HTTP_404_NOT_FOUND, exc.args[0]) from exc
-    except ConflictError as exc:
-        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
-    except TimeoutError as exc:
-        raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc
 
 
 def _utc(value: datetime | None) -> datetime | None:
@@ -60,31 +45,31 @@ def list_trials(
 
 @router.get("/{trial_id}", response_model=TrialPublic)
 def get_trial(trial_id: int, store: StoreDep) -> TrialPublic:
-    return _http(lambda: store.get_trial(trial_id))
+    return as_http(lambda: store.get_trial(trial_id))
 
 
 @router.post("/{trial_id}/start", response_model=TrialPublic)
 def start_trial(trial_id: int, runtime: RuntimeDep) -> TrialPublic:
     """Start recording (409 if another trial runs or this one is not pending)."""
-    return _http(lambda: runtime.start_trial(trial_id))
+    return as_http(lambda: runtime.start_trial(trial_id))
 
 
 @router.post("/{trial_id}/stop", response_model=TrialPublic)
 def stop_trial(trial_id: int, runtime: RuntimeDep) -> TrialPublic:
     """Stop the running trial: completed, with metrics."""
-    return _http(lambda: runtime.stop_trial(trial_id))
+    return as_http(lambda: runtime.stop_trial(trial_id))
 
 
 @router.post("/{trial_id}/abort", response_model=TrialPublic)
 def abort_trial(trial_id: int, runtime: RuntimeDep) -> TrialPublic:
     """Abort a running or pending trial (samples kept)."""
-    return _http(lambda: runtime.abort_trial(trial_id))
+    return as_http(lambda: runtime.abort_trial(trial_id))
 
 
 @router.get("/{trial_id}/samples", response_model=SamplesPublic)
 def get_samples(trial_id: int, store: StoreDep, every: Annotated[int, Query(ge=1, le=100000)] = 1) -> SamplesPublic:
     """One sample in ``every`` (for plots and overlays); NaN as null."""
-    _http(lambda: store.get_trial(trial_id))
+    as_http(lambda: store.get_trial(trial_id))
     rows = store.samples(trial_id, every=every)
     return SamplesPublic(fields=list(SAMPLE_FIELDS), units=list(SAMPLE_UNITS), rows=[clean_row(r) for r in rows])
 
@@ -94,7 +79,7 @@ def delete_trial(trial_id: int, runtime: RuntimeDep, store: StoreDep, _: Instruc
     """Delete a trial with its events and samples (409 while it runs)."""
     if runtime.active_trial_id == trial_id:
         raise HTTPException(status.HTTP_409_CONFLICT, f"trial {trial_id} is running; stop it first")
-    _http(lambda: store.delete_trial(trial_id))
+    as_http(lambda: store.delete_trial(trial_id))
     return Response(status_code=status.HTTP_204_NO_CONTENT)
 
 
@@ -104,7 +89,7 @@ async def export_trial(trial_id: int, store: StoreDep,
     """The trial as an attachment; built in a worker thread, off the event loop."""
 
     def build() -> tuple[str, bytes]:
-        trial = _http(lambda: store.get_trial(trial_id))
+        trial = as_http(lambda: store.get_trial(trial_id))
         return export_name(trial, format), build_export(trial, store.samples(trial_id), format)
 
     name, data = await asyncio.to_thread(build)

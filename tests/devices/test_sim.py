@@ -75,3 +75,24 @@ def test_closed_loop_on_the_rig_at_rest_commands_no_force(controller):
         u.append(out.u_n)
     # Nothing touches the tool: the force only follows the load-cell noise (0.01 N), no limit cycle.
     assert np.max(np.abs(u[100:])) < 1.0 and np.sqrt(np.mean(np.square(u[100:]))) < 0.3
+
+
+def test_calibration_mode_measures_the_hand_holding_the_handle():
+    # While calibrating, the simulated hand holds the handle through its grip: a steady motor
+    # force is resisted by the arm's springs in series and the load cell reads the reaction,
+    # whatever push the operator had set; a reset returns to the normal operator.
+    op = OperatorParams(mode="interactive", push_n=3.0, sensor_noise_n=0.0, sensor_quantum_n=0.0)
+    rig = SimRig(op, step_s=0.005, ramp_s=0.01)
+    rig.haptic.open()
+    start = rig.haptic.read().position_m
+    rig.start_calibration()
+    for _ in range(4000):  # 20 s: the slow arm mode settles
+        rig.haptic.command_force(1.0)
+    arm = op.arm
+    k_series = arm.k1_n_per_m * arm.k2_n_per_m / (arm.k1_n_per_m + arm.k2_n_per_m)
+    assert rig.haptic.read().position_m - start == pytest.approx(1.0 / k_series, rel=0.01)
+    assert rig.sensor.latest().force_n == pytest.approx(-1.0, abs=0.01)
+    rig.reset()
+    for _ in range(400):
+        rig.haptic.command_force(0.0)
+    assert rig.sensor.latest().force_n == pytest.approx(3.0, abs=1e-9)  # the push is back (4 N/s for 2 s)
