@@ -128,7 +128,8 @@ def _gil_hog(stop: threading.Event) -> None:
         time.sleep(GIL_PAUSE_S)
 
 
-def bench_loop(rate_hz: float, controller: str, duration_s: float, *, gil_bursts: bool) -> dict[str, Any]:
+def bench_loop(rate_hz: float, controller: str, duration_s: float, *, gil_bursts: bool,
+               realtime: bool = True) -> dict[str, Any]:
     """Run the stack on the simulated rig under ``ControlLoop`` for ``duration_s``; its stats."""
     from devices.sim import SimRig
     from server.loop import ControlLoop
@@ -148,7 +149,8 @@ def bench_loop(rate_hz: float, controller: str, duration_s: float, *, gil_bursts
         rig.haptic.command_force(out.u_n)
         fallbacks[0] += out.status.startswith("fallback")
 
-    loop = ControlLoop(tick, rate_hz=rate_hz, miss_threshold=10**9, window=int(rate_hz * duration_s) + 16)
+    loop = ControlLoop(tick, rate_hz=rate_hz, miss_threshold=10**9, window=int(rate_hz * duration_s) + 16,
+                       realtime=realtime)
     stop = threading.Event()
     hog = threading.Thread(target=_gil_hog, args=(stop,), daemon=True) if gil_bursts else None
     if hog is not None:
@@ -167,6 +169,7 @@ def bench_loop(rate_hz: float, controller: str, duration_s: float, *, gil_bursts
         "rate_hz": rate_hz,
         "controller": controller,
         "gil_bursts": gil_bursts,
+        "priority": loop.priority,
         "duration_s": duration_s,
         "ticks": st.ticks,
         "period_error_p50_ms": st.period_error_p50_ms,
@@ -231,6 +234,9 @@ def run(*, quick: bool, progress: Callable[[str], None] | None = None) -> dict[s
         for gil in (False, True):
             say(f"loop {rate:g} Hz {name} gil={gil}")
             out["loop"].append(bench_loop(rate, name, duration, gil_bursts=gil))
+    for gil in (False, True):  # baseline of the same run: the 1 kHz loop without real-time scheduling
+        say(f"loop 1000 Hz qmm-du-rt gil={gil}, niceness only")
+        out["loop"].append(bench_loop(1000.0, "qmm-du-rt", duration, gil_bursts=gil, realtime=False))
     profiles = ("fast",) if quick else tuple(SHIPPED_PROFILES)
     say(f"tracking on {', '.join(profiles)}")
     out["tracking"] = bench_tracking(profiles, TRACKING_CONTROLLERS)
@@ -257,12 +263,13 @@ def format_report(res: dict[str, Any]) -> str:
         "",
         "### Control loop (ControlLoop + ControlStack + SimRig)",
         "",
-        "| rate Hz | controller | GIL bursts | s | ticks | period err p50 ms | p99 ms | compute p50 ms | p99 ms | misses (%) | load |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| rate Hz | controller | GIL bursts | priority | s | ticks | period err p50 ms | p99 ms | compute p50 ms | p99 ms | misses (%) | load |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["loop"]:
         lines.append(
-            f"| {r['rate_hz']:g} | {r['controller']} | {'yes' if r['gil_bursts'] else 'no'} | {r['duration_s']:g} | {r['ticks']} "
+            f"| {r['rate_hz']:g} | {r['controller']} | {'yes' if r['gil_bursts'] else 'no'} | {r.get('priority', '-')} "
+            f"| {r['duration_s']:g} | {r['ticks']} "
             f"| {r['period_error_p50_ms']:.3f} | {r['period_error_p99_ms']:.3f} | {r['compute_p50_ms']:.3f} "
             f"| {r['compute_p99_ms']:.3f} | {r['deadline_misses']} ({r['miss_percent']:.1f}) | {r.get('load_avg_1min', math.nan):.1f} |"
         )

@@ -55,6 +55,8 @@ ARM_LOWER = np.array([0.05, 1.0, 1.0, 0.1, 0.1])
 ARM_UPPER = np.array([10.0, 2000.0, 2000.0, 300.0, 300.0])
 #: Largest excitation force of the calibration step [N] (issue: at most 2 N).
 MAX_EXCITATION_N = 2.0
+#: Largest relative std of a converged estimate: 2.5 sigma stays within 5 % of the truth.
+CONVERGED_STD = 0.02
 
 
 class ExcitationError(ValueError):
@@ -73,7 +75,7 @@ class ArmEstimate:
         The online RLS estimate of the six regression ratios.
     converged : bool
         ``fit_percent >= 90``, ``ambiguity <= 0.05`` and every relative
-        standard deviation <= 0.05.
+        standard deviation <= ``CONVERGED_STD`` (2.5 sigma within 5 %).
     rls_relative_change : float
         Largest relative change of the RLS theta over the last window.
     fit_percent : float
@@ -497,6 +499,6 @@ def identify_arm(data: CalibrationData, *, prior: ArmParams | None = None, windo
     alternative = others[int(np.argmax(spread))] if others else None
     arm, fit = refine_output_error(data, chosen.arm)
     std = tuple(float(v) for v in chosen.relative_std)
-    converged = fit >= 90.0 and ambiguity <= 0.05 and max(std) <= 0.05
+    converged = fit >= 90.0 and ambiguity <= 0.05 and max(std) <= CONVERGED_STD
     return ArmEstimate(arm, rls.theta.copy(), converged, change, fit, std, ambiguity,  # type: ignore[arg-type]
                        alternative, rls.samples)

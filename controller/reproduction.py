@@ -120,6 +120,32 @@ def away_arms(count: int, *, away: float = 0.3, seed: int = 0) -> list[tuple[flo
 
 
 @dataclass(frozen=True)
+class IdentificationRow:
+    """One simulated calibration: how close the estimate came, and what it said about itself."""
+
+    arm_factors: tuple[float, ...]
+    estimate: ArmParams
+    converged: bool
+    ambiguity: float
+    max_relative_std: float
+    max_error_percent: float  # largest |identified / true - 1| over the five parameters
+    fit_percent: float
+
+
+def identification_sweep(arm_factors: Sequence[tuple[float, ...]], *, calibration_s: float = 30.0,
+                         seed: int = 0) -> list[IdentificationRow]:
+    """Calibrate each arm once in the simulator (seed ``seed + i``) and compare the estimate with the truth."""
+    rows = []
+    for i, factors in enumerate(arm_factors):
+        truth = ArmParams().scaled(tuple(factors))  # type: ignore[arg-type]
+        est = identify_arm(simulate_calibration(truth, duration_s=calibration_s, seed=seed + i))
+        error = float(np.max(np.abs(est.arm.values() / truth.values() - 1.0))) * 100.0
+        rows.append(IdentificationRow(tuple(factors), est.arm, est.converged, est.ambiguity, max(est.relative_std),
+                                      error, est.fit_percent))
+    return rows
+
+
+@dataclass(frozen=True)
 class BenefitRow:
     """One arm on one profile: how much calibrating it helps tracking."""
 
@@ -134,31 +160,29 @@ class BenefitRow:
 
 
 def calibration_benefit(
-    arm_factors: Sequence[tuple[float, ...]],
+    identified: Sequence[IdentificationRow],
     *,
     profiles: Sequence[str] = ("slow", "medium", "fast"),
     controller: str = "qmm-du-rt",
     rate_hz: float = 200.0,
-    calibration_s: float = 20.0,
     seed: int = 0,
     progress: Callable[[float], None] | None = None,
 ) -> list[BenefitRow]:
-    """Calibrate each arm in the simulator, then track each profile with three designs.
+    """Track each profile with the true arm in the plant and three designs per calibrated arm.
 
-    The true plant always has the arm ``ArmParams().scaled(factors)``; the
-    controller and observer assume the mean arm (Table 3), the identified
-    arm, or the true arm (the best calibration could achieve).
+    The controller and observer assume the mean arm (Table 3), the identified
+    arm (``identified``, from ``identification_sweep``) or the true arm (the
+    best a calibration could achieve).
     """
     rows: list[BenefitRow] = []
     base = ControllerParams(name=controller, model="derived")  # type: ignore[arg-type]
     mean_design = design_stack(RigParams(controller=base), rate_hz=rate_hz)
-    for i, factors in enumerate(arm_factors):
-        true_arm = ArmParams().scaled(tuple(factors))  # type: ignore[arg-type]
-        est = identify_arm(simulate_calibration(true_arm, duration_s=calibration_s, seed=seed + i))
-        error = float(np.max(np.abs(est.arm.values() / true_arm.values() - 1.0))) * 100.0
+    for i, ident in enumerate(identified):
+        true_arm = ArmParams().scaled(ident.arm_factors)  # type: ignore[arg-type]
         designs = {
             "mean": mean_design,
-            "identified": design_stack(RigParams(controller=base.model_copy(update={"arm": est.arm})), rate_hz=rate_hz),
+            "identified": design_stack(RigParams(controller=base.model_copy(update={"arm": ident.estimate})),
+                                       rate_hz=rate_hz),
             "true": design_stack(RigParams(controller=base.model_copy(update={"arm": true_arm})), rate_hz=rate_hz),
         }
         for name in profiles:
@@ -168,8 +192,8 @@ def calibration_benefit(
                 params = design.params.model_copy(update={"operator": OperatorParams(arm=true_arm, profile=name)})
                 res = simulate(prof.force_at, prof.duration_s, params=params, design=design, seed=seed)
                 rmsd[key] = rmsd_percent(res.position_m, res.reference_m)
-            rows.append(BenefitRow(tuple(factors), name, est.converged, est.ambiguity, error,
+            rows.append(BenefitRow(ident.arm_factors, name, ident.converged, ident.ambiguity, ident.max_error_percent,
                                    rmsd["mean"], rmsd["identified"], rmsd["true"]))
         if progress is not None:
-            progress((i + 1) / len(arm_factors))
+            progress((i + 1) / len(identified))
     return rows

@@ -32,6 +32,7 @@ from controller.identification import (
     identify_arm,
     multisine,
 )
+from controller.params import RigParams
 from controller.plant import ARM_FIELDS, ArmParams
 from devices.base import ForceSample
 from server.schemas import ArmCalibrationPublic, CalibrationCreate, SubjectPublic
@@ -128,6 +129,16 @@ def not_applicable_reason(est_converged: bool, ambiguity: float, max_std: float,
         return (f"not applied: the estimate did not converge (ambiguity {ambiguity:.2f}, largest relative std "
                 f"{max_std:.3f}); repeat with a longer duration or a larger amplitude")
     return ""
+
+
+def arm_mismatch(store: Store, subject: str, params: RigParams) -> str:
+    """A warning when a trial's subject has a converged calibration the controller does not assume ('' if not)."""
+    match = [s for s in store.list_subjects() if s.name == subject] if subject else []
+    cal = match[0].calibration if match else None
+    if cal is None or not cal.converged or params.controller.arm == cal.arm:
+        return ""
+    return (f"subject {subject!r} has a calibrated arm, but the controller assumes {params.controller.arm_source}; "
+            f"POST /api/subjects/{match[0].id}/apply to use it")
 
 
 def calibrate_subject(runtime: Runtime, store: Store, subject_id: int, body: CalibrationCreate) -> SubjectPublic:

@@ -15,7 +15,8 @@ every 20 / 400 / 12000 ticks when the rest of the slot is long enough (or
 at 4x that interval regardless, so that a loop without slack still collects). ``sys.setswitchinterval`` is
 lowered while running so that the loop thread gets the GIL back quickly
 from the web threads; both are restored by ``stop``. The loop thread asks
-the OS for a higher priority (niceness -10, Linux, best effort).
+the OS for a higher priority (Linux, best effort): SCHED_FIFO if allowed,
+else niceness -10; ``priority`` says which it got.
 
 Stats are kept in preallocated ring buffers and published as one frozen
 :class:`LoopStats` object; readers take the reference (no lock).
@@ -41,6 +42,8 @@ log = logging.getLogger(__name__)
 SWITCH_INTERVAL_S = 0.0005
 #: Niceness the loop thread asks for (best effort: needs CAP_SYS_NICE; the web threads keep 0).
 LOOP_NICENESS = -10
+#: SCHED_FIFO priority of the loop thread (1-99; low: above every normal thread, below kernel RT threads).
+LOOP_RT_PRIORITY = 10
 #: Ticks before the heap is frozen (the first ticks allocate caches).
 WARMUP_TICKS = 50
 #: Free time left in a slot needed before a collection is run [s], per generation.
@@ -92,6 +95,8 @@ class ControlLoop:
         Ticks in the statistics ring buffers.
     publish_every_s : float
         How often the stats snapshot is refreshed [s].
+    realtime : bool
+        Ask for SCHED_FIFO before niceness (see the module docstring).
     """
 
     def __init__(
@@ -104,6 +109,7 @@ class ControlLoop:
         spin_s: float = 0.0004,
         window: int = 2048,
         publish_every_s: float = 0.05,
+        realtime: bool = True,
     ) -> None:
         if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 5000.0):
             raise ValueError(f"rate_hz must be within 1-5000 Hz, got {rate_hz!r}")
@@ -128,6 +134,8 @@ class ControlLoop:
         self._thread: threading.Thread | None = None
         self._saved_switch_s = sys.getswitchinterval()
         self._saved_gc = gc.isenabled()
+        self.realtime = realtime
+        self.priority = "not started"  # the scheduling the loop thread got (set by the thread)
         self._stats = self._compute_stats()
 
     # -- public ------------------------------------------------------------------
@@ -228,10 +236,21 @@ class ControlLoop:
                 log.exception("on_watchdog callback failed")
 
     def _raise_priority(self) -> None:
+        # Real-time FIFO first: no other process's thread preempts the loop (the kernel's RT
+        # throttling still leaves 5 % to the rest); else niceness; else normal priority.
+        if self.realtime:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(LOOP_RT_PRIORITY))  # 0: this thread
+                self.priority = f"SCHED_FIFO {LOOP_RT_PRIORITY}"
+                return
+            except (AttributeError, PermissionError, OSError):
+                pass
         try:
             os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOOP_NICENESS)
+            self.priority = f"nice {LOOP_NICENESS}"
         except (PermissionError, OSError) as exc:
             log.info("control loop runs at normal priority (%s)", exc)
+            self.priority = "normal"
 
     def _run(self) -> None:
         self._raise_priority()

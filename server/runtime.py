@@ -63,7 +63,7 @@ from devices.factory import (
     parse_haptic_spec,
 )
 from devices.sim import SensorDrivenRig, SimRig
-from server.calibration import CalibrationFailed, CalibrationRecorder
+from server.calibration import CalibrationFailed, CalibrationRecorder, arm_mismatch
 from server.loop import ControlLoop, LoopStats
 from server.schemas import (
     SAMPLE_FIELDS,
@@ -439,8 +439,11 @@ class Runtime:
                     self.rig.start_operator(profile)
             active = self._call_in_loop(lambda: self._begin(trial_id))
             self.store.set_trial_state(trial_id, "running", started_at=active.started_at, params=params)
-            self._event("started", f"controller {params.controller.name}, {self.config.rate_hz:g} Hz", trial=active,
-                        t_s=active.t0_s)
+            self._event("started", f"controller {params.controller.name}, {self.config.rate_hz:g} Hz, "
+                                   f"arm {params.controller.arm_source}", trial=active, t_s=active.t0_s)
+            mismatch = arm_mismatch(self.store, trial.subject, params)
+            if mismatch:
+                self._event("arm", mismatch, trial=active, t_s=active.t0_s)
             return self.store.get_trial(trial_id)
 
     def _restart_from_rest(self) -> None:

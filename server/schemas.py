@@ -138,7 +138,7 @@ class CalibrationCreate(_Strict):
     duration_s: float = Field(
         30.0, ge=2 * MULTISINE_PERIOD_S, le=120.0,
         description="Excitation length [s]: the first 10 s multisine period settles, the rest is measured.")
-    amplitude_n: float = Field(1.5, gt=0.0, le=MAX_EXCITATION_N, description="Peak excitation force [N] (at most 2 N).")
+    amplitude_n: float = Field(2.0, gt=0.0, le=MAX_EXCITATION_N, description="Peak excitation force [N] (at most 2 N).")
     apply: bool = Field(True, description="Re-design the controller and observer for the estimate and swap them in, "
                                           "if the estimate converged and the design is certified.")
 
@@ -149,7 +149,7 @@ class ArmCalibrationPublic(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     arm: ArmParams = Field(description="The estimate (m, k1, k2, b1, b2).")
-    converged: bool = Field(description="Fit >= 90 %, no ambiguity and every relative std <= 5 %.")
+    converged: bool = Field(description="Fit >= 90 %, ambiguity <= 0.05 and every relative std <= 2 % (2.5 sigma within 5 %).")
     fit_percent: float = Field(description="Output-error fit of the handle position [%].")
     relative_std: dict[str, float] = Field(description="Standard deviation of each parameter relative to it [-].")
     ambiguity: float = Field(description="Largest relative difference to another arm that fits as well [-]; 0 if none.")
@@ -160,7 +160,8 @@ class ArmCalibrationPublic(BaseModel):
     amplitude_n: float = Field(description="Peak excitation force [N].")
     rate_hz: float = Field(description="Sample rate of the record [Hz].")
     calibrated_at: datetime
-    applied: bool = Field(description="Whether the controller now assumes this arm.")
+    applied: bool = Field(description="Whether this estimate was swapped into the controller when it was made or "
+                                      "applied; the arm in use now is `controller.arm_source`.")
     detail: str = Field(description="Why it was or was not applied.")
 
 

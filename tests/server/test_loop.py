@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import os
 import sys
 import threading
 import time
@@ -106,3 +107,19 @@ def test_bad_arguments_raise() -> None:
         ControlLoop(lambda k, t: None, rate_hz=float("nan"))
     with pytest.raises(ValueError, match="miss_threshold"):
         ControlLoop(lambda k, t: None, rate_hz=200, miss_threshold=0)
+
+
+@pytest.mark.parametrize("realtime", [True, False])
+def test_loop_thread_reports_the_scheduling_it_got(realtime: bool) -> None:
+    seen: list[int] = []
+    loop = ControlLoop(lambda k, t: seen.append(os.sched_getscheduler(0)), rate_hz=200, realtime=realtime)
+    loop.start()
+    time.sleep(0.1)
+    loop.stop()
+    assert seen, "the loop never ticked"
+    fifo = all(s == os.SCHED_FIFO for s in seen)
+    # SCHED_FIFO needs CAP_SYS_NICE; whatever the loop got, it must say so truthfully.
+    assert loop.priority.startswith("SCHED_FIFO") == fifo
+    assert loop.priority in ("SCHED_FIFO 10", "nice -10", "normal")
+    if not realtime:
+        assert not fifo

@@ -6,8 +6,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from controller.identification import CalibrationData
+from controller.identification import CalibrationData, identify_arm, simulate_calibration
 from controller.plant import ArmParams
+from server.calibration import calibration_record
+from server.schemas import CalibrationCreate
 from tests.server.conftest import AUTH
 
 # The simulated trainee: 30 % away from Table 3, an arm the calibration can identify.
@@ -63,7 +65,7 @@ def test_calibration_identifies_stores_applies_and_is_recorded_in_trials(fresh_c
     c = fresh_client
     _set_trainee_arm(c, TRAINEE)
     sid = c.post("/api/subjects", json={"name": "carol"}, headers=AUTH).json()["id"]
-    r = c.post(f"/api/subjects/{sid}/calibrate", json={"duration_s": 20, "amplitude_n": 1.5}, headers=AUTH)
+    r = c.post(f"/api/subjects/{sid}/calibrate", json={"duration_s": 20, "amplitude_n": 2.0}, headers=AUTH)
     assert r.status_code == 200, r.text
     cal = r.json()["calibration"]
     est = ArmParams(**cal["arm"])
@@ -90,3 +92,20 @@ def test_calibration_identifies_stores_applies_and_is_recorded_in_trials(fresh_c
     r = c.post(f"/api/subjects/{sid}/apply", headers=AUTH)
     assert r.status_code == 200 and r.json()["calibration"]["applied"]
     assert ArmParams(**c.get("/api/params").json()["controller"]["arm"]) == est
+
+
+def test_a_trial_of_a_calibrated_subject_warns_when_the_controller_assumes_another_arm(fresh_client: TestClient):
+    c = fresh_client
+    store = c.app.state.store  # type: ignore[attr-defined]
+    sid = c.post("/api/subjects", json={"name": "erin"}, headers=AUTH).json()["id"]
+    est = identify_arm(simulate_calibration(TRAINEE, duration_s=20.0, seed=1))
+    assert est.converged
+    store.set_subject_calibration(sid, calibration_record(est, CalibrationCreate(duration_s=20), rate_hz=1000.0,
+                                                          applied=False, detail="stored"))
+    tid = c.post("/api/trials", json={"subject": "erin"}).json()["id"]
+    assert c.post(f"/api/trials/{tid}/start").status_code == 200
+    trial = c.post(f"/api/trials/{tid}/stop").json()
+    started = [e for e in trial["events"] if e["kind"] == "started"][0]
+    assert "arm table-3" in started["detail"]
+    warn = [e for e in trial["events"] if e["kind"] == "arm"]
+    assert len(warn) == 1 and f"/api/subjects/{sid}/apply" in warn[0]["detail"]

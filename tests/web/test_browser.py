@@ -1,7 +1,8 @@
 """The dashboard and the viser scene in a real Chromium against the real ``sinusim serve``.
 
 One module-scoped server: the trainee test runs a trial to fracture with the
-arrow keys, the instructor tests use it afterwards, the scene test joins late.
+arrow keys, the instructor tests use it afterwards, the scene test joins late;
+the calibration test comes last, as it leaves the controller on the subject's arm.
 """
 
 from __future__ import annotations
@@ -279,3 +280,63 @@ def test_overlay_presets_and_paper_defaults(wide: tuple[Any, Console], interacti
     defaults = interactive.request("GET", "/api/params/defaults")
     assert interactive.request("GET", "/api/params")["tissue"] == defaults["tissue"]
     assert console.unexpected() == []
+
+
+#: Table 3 scaled by (1.3, 0.7, 1.3, 1.3, 0.7): a trainee 30 % away from the mean arm.
+ARM_30 = {"mass_kg": 1.157, "k1_n_per_m": 16.842, "k2_n_per_m": 55.809, "b1_n_s_per_m": 7.28, "b2_n_s_per_m": 9.828}
+CALIBRATION_S = 20
+#: The largest excitation allowed: the most margin on the 2 % relative-std bound of "converged" in 20 s.
+CALIBRATION_N = 2.0
+#: A converged estimate (relative std <= 2 %) lands within 5 % of ARM_30; Table 3 is at least 23 % away.
+ARM_REL_TOL = 0.05
+#: The calibration blocks for the excitation plus identification and design; the lockstep sim stretches it under load.
+CALIBRATION_TIMEOUT_MS = 90_000
+
+
+def test_subject_calibration_from_the_card(wide: tuple[Any, Console], interactive: Server, screenshots: Path) -> None:
+    page, console = wide
+    operator = interactive.request("GET", "/api/params")["operator"]
+    interactive.request("PUT", "/api/params/operator", {**operator, "arm": ARM_30}, auth=True)
+    try:
+        sign_in(page, interactive.token)
+        page.wait_for_function("() => document.querySelector('#arm-source').dataset.source")
+        assert "calib-1" not in page.text_content("#arm-source")
+        page.fill("#subject-name", "calib-1")
+        page.click("#subject-form button[type=submit]")
+        item = page.locator('#subject-list li[data-subject="calib-1"]')
+        item.wait_for()
+        assert item.locator(".cal-status").text_content() == "not calibrated"
+
+        page.fill("#cal-duration", str(CALIBRATION_S))
+        page.fill("#cal-amplitude", str(CALIBRATION_N))
+        item.locator("button.calibrate").click()
+        progress = item.locator(".cal-progress")
+        progress.wait_for()
+        assert "loosely" in progress.text_content()
+        assert item.locator("button.calibrate").is_disabled()
+        assert int(progress.get_attribute("data-remaining") or 0) > CALIBRATION_S - 3
+        page.wait_for_function(
+            f"() => Number(document.querySelector('#subject-list .cal-progress')?.dataset.remaining) <= {CALIBRATION_S - 3}")
+        assert "s left" in progress.text_content()
+
+        page.wait_for_selector('#subject-list li[data-subject="calib-1"] .cal-status[data-converged="true"][data-applied="true"]',
+                               timeout=CALIBRATION_TIMEOUT_MS)
+        assert progress.count() == 0 and item.locator("button.calibrate").is_enabled()
+        subject = next(s for s in interactive.request("GET", "/api/subjects")["items"] if s["name"] == "calib-1")
+        cal = subject["calibration"]
+        assert cal["converged"] and cal["applied"]
+        for key, value in ARM_30.items():
+            assert cal["arm"][key] == pytest.approx(value, rel=ARM_REL_TOL), (key, cal)
+        mass_row = item.locator('.arm-table tr[data-param="mass_kg"]').text_content()
+        assert f"{cal['arm']['mass_kg']:.4g}" in mass_row and "kg" in mass_row and "%" in mass_row
+        assert cal["detail"] in item.locator(".cal-detail").text_content()
+        assert "subject calib-1" in page.text_content("#arm-source")
+        controller = interactive.request("GET", "/api/params")["controller"]
+        assert controller["arm_source"].startswith("subject calib-1,")
+        form = page.locator('form[data-group="controller"]')
+        assert form.locator('[data-path="arm_source"]').input_value() == controller["arm_source"]
+        page.screenshot(path=str(screenshots / "subjects-calibration-1280.png"), full_page=True)
+        assert no_horizontal_overflow(page)
+        assert console.unexpected() == []
+    finally:
+        interactive.request("PUT", "/api/params/operator", {**operator, "arm": operator["arm"]}, auth=True)

@@ -1,4 +1,4 @@
-// Instructor view: sign-in, parameter panels, presets, trial table, overlays.
+// Instructor view: sign-in, parameter panels, presets, subjects and arm calibration, trial table, overlays.
 
 import { api, errorText, query, token } from "./api.js";
 import { clearErrors, fillForm, groupForm, readForm, showErrors } from "./params.js";
@@ -73,6 +73,7 @@ async function submitGroup(event, ctx) {
     const result = await api(`/api/params/${group}`, { method: "PUT", body: readForm(form), auth: true });
     fillForm(form, result.params);
     form.querySelector(".form-msg").textContent = result.applied === "now" ? "Applied." : "Applied; the controller is being redesigned.";
+    if (group === "controller") renderArmSource(result.params);
     ctx.onParams(group, result.params);
   } catch (error) {
     if (error.status === 422) showErrors(form, error.detail);
@@ -105,6 +106,7 @@ async function refreshParams() {
     clearErrors(form);
     fillForm(form, params[group]);
   }
+  renderArmSource(params.controller);
   return params;
 }
 
@@ -308,6 +310,249 @@ async function drawOverlay() {
   }
 }
 
+// -- subjects and arm calibration ---------------------------------------------------
+
+/** The arm fields of eq (33): [key, symbol, unit]. */
+const ARM_FIELDS = [
+  ["mass_kg", "m", "kg"],
+  ["k1_n_per_m", "k1", "N/m"],
+  ["k2_n_per_m", "k2", "N/m"],
+  ["b1_n_s_per_m", "b1", "N·s/m"],
+  ["b2_n_s_per_m", "b2", "N·s/m"],
+];
+const COUNTDOWN_MS = 250;
+
+const subjectMsgs = new Map(); // subject id -> { text, error } of its last action
+let calibrating = null; // { id, durationS, startedAt, timer } while a calibration request is pending
+let armSource = "";
+let subjects = []; // the last GET /api/subjects items
+let subjectsCtx = null; // initInstructor's argument, told about the controller group after an arm swap
+
+function subjectMsg(text) {
+  $("#subject-msg").textContent = text;
+}
+
+/** Show where the controller's arm comes from (controller.arm_source). */
+function renderArmSource(controller) {
+  armSource = controller?.arm_source ?? "";
+  $("#arm-source").textContent = armSource === "table-3" ? "Table 3 (mean arm)" : armSource || "–";
+  $("#arm-source").dataset.source = armSource;
+  renderSubjects(); // "applied" follows the arm in use
+}
+
+/** True when the controller now assumes this subject's calibrated arm. */
+function inUse(subject) {
+  return armSource.startsWith(`subject ${subject.name}, calibrated `);
+}
+
+function armText(arm) {
+  return ARM_FIELDS.map(([key, sym, unit]) => `${sym} ${arm[key].toPrecision(4)} ${unit}`).join(", ");
+}
+
+function stdText(value) {
+  return typeof value === "number" && value < 1e8 ? `±${(value * 100).toFixed(1)} %` : "±∞";
+}
+
+function armTable(cal) {
+  const table = document.createElement("table");
+  table.className = "arm-table";
+  const head = document.createElement("tr");
+  head.append(...["", "estimate", "unit", "rel. std"].map((t) => Object.assign(document.createElement("th"), { textContent: t })));
+  table.append(head);
+  for (const [key, sym, unit] of ARM_FIELDS) {
+    const tr = document.createElement("tr");
+    tr.dataset.param = key;
+    tr.append(cell(sym), cell(cal.arm[key].toPrecision(4)), cell(unit), cell(stdText(cal.relative_std[key])));
+    table.append(tr);
+  }
+  return table;
+}
+
+function statusLine(subject) {
+  const cal = subject.calibration;
+  const p = document.createElement("p");
+  p.className = "cal-status";
+  p.dataset.calibrated = String(Boolean(cal));
+  if (!cal) {
+    p.textContent = "not calibrated";
+    return p;
+  }
+  const current = inUse(subject);
+  p.dataset.converged = String(cal.converged);
+  p.dataset.applied = String(cal.applied && current);
+  const chip = (text, level) => Object.assign(document.createElement("span"), { className: `chip ${level}`, textContent: text });
+  p.append(
+    chip(cal.converged ? "converged" : "not converged", cal.converged ? "ok" : "warn"),
+    " ",
+    current ? chip("applied", "ok") : chip(cal.applied ? "applied earlier, not in use" : "not applied", "muted"),
+  );
+  return p;
+}
+
+function calibrationDetails(cal) {
+  const box = document.createElement("div");
+  box.className = "cal-details";
+  const summary = document.createElement("small");
+  summary.className = "muted";
+  summary.textContent = `fit ${cal.fit_percent.toFixed(1)} % · ambiguity ${cal.ambiguity.toFixed(2)} · ${cal.duration_s} s at ${cal.amplitude_n} N · ${new Date(cal.calibrated_at).toLocaleString()}`;
+  const detail = document.createElement("p");
+  detail.className = "cal-detail";
+  detail.textContent = cal.detail;
+  box.append(armTable(cal), summary, detail);
+  if (cal.alternative) {
+    const alt = document.createElement("p");
+    alt.className = "muted";
+    alt.textContent = `Another arm fits as well: ${armText(cal.alternative)}`;
+    box.append(alt);
+  }
+  return box;
+}
+
+/** The progress line of a pending calibration, updated by the countdown. */
+function progressLine() {
+  const p = document.createElement("p");
+  p.className = "cal-progress hint";
+  p.setAttribute("role", "status");
+  const bar = document.createElement("progress");
+  bar.max = calibrating.durationS || 1;
+  const text = document.createElement("span");
+  p.append(bar, " ", text);
+  updateProgress(p);
+  return p;
+}
+
+function updateProgress(p) {
+  const elapsed = (Date.now() - calibrating.startedAt) / 1000;
+  const left = Math.max(0, Math.ceil(calibrating.durationS - elapsed));
+  p.dataset.remaining = String(left);
+  p.querySelector("progress").value = Math.min(elapsed, calibrating.durationS || 1);
+  p.querySelector("span").textContent = left > 0
+    ? `Calibrating: ${left} s left. The trainee holds the tool loosely and lets it move.`
+    : "Identifying the arm and re-designing the controller…";
+}
+
+function subjectItem(subject) {
+  const li = document.createElement("li");
+  li.dataset.subject = subject.name;
+  li.dataset.id = subject.id;
+  const head = document.createElement("div");
+  head.className = "subject-head";
+  const name = Object.assign(document.createElement("strong"), { textContent: subject.name });
+  const busy = calibrating !== null;
+  const mine = calibrating?.id === subject.id;
+  const button = (text, cls, action, disabled) => {
+    const b = Object.assign(document.createElement("button"), { type: "button", textContent: text, className: `small ${cls}` });
+    b.disabled = disabled;
+    b.addEventListener("click", action);
+    return b;
+  };
+  head.append(
+    name,
+    button(mine ? "Calibrating…" : "Calibrate", "calibrate", () => calibrateSubject(subject), busy),
+    button("Apply", "secondary apply", () => applySubject(subject), mine || !subject.calibration),
+    button("Delete", "danger delete", () => deleteSubject(subject), mine),
+  );
+  li.append(head, statusLine(subject));
+  if (mine) li.append(progressLine());
+  const msg = subjectMsgs.get(subject.id);
+  const line = document.createElement("p");
+  line.className = msg?.error ? "subject-error error" : "subject-result muted";
+  line.setAttribute("role", msg?.error ? "alert" : "status");
+  line.textContent = msg?.text ?? "";
+  li.append(line);
+  if (subject.calibration) li.append(calibrationDetails(subject.calibration));
+  return li;
+}
+
+function renderSubjects() {
+  $("#subject-list").replaceChildren(...subjects.map(subjectItem));
+}
+
+async function refreshSubjects() {
+  try {
+    const page = await api("/api/subjects");
+    subjects = page.items;
+    renderSubjects();
+    $("#subject-names").replaceChildren(...page.items.map((s) => Object.assign(document.createElement("option"), { value: s.name })));
+    if (!page.total) subjectMsg("No subjects yet.");
+    else if ($("#subject-msg").textContent === "No subjects yet.") subjectMsg("");
+  } catch (error) {
+    subjectMsg(errorText(error));
+  }
+}
+
+/** Re-read the controller group after an arm swap: its form and the arm source follow. */
+async function refreshController() {
+  const params = await api("/api/params");
+  if (forms.controller) fillForm(forms.controller, params.controller);
+  renderArmSource(params.controller);
+  subjectsCtx?.onParams("controller", params.controller);
+}
+
+async function createSubject(event) {
+  event.preventDefault();
+  const name = $("#subject-name").value.trim();
+  try {
+    await api("/api/subjects", { method: "POST", body: { name }, auth: true });
+    $("#subject-name").value = "";
+    subjectMsg(`Added “${name}”.`);
+  } catch (error) {
+    subjectMsg(errorText(error));
+  }
+  await refreshSubjects();
+}
+
+function numberOrNull(input) {
+  return input.value.trim() === "" ? null : Number(input.value);
+}
+
+async function calibrateSubject(subject) {
+  if (calibrating) return;
+  const body = { duration_s: numberOrNull($("#cal-duration")), amplitude_n: numberOrNull($("#cal-amplitude")), apply: $("#cal-apply").checked };
+  calibrating = { id: subject.id, durationS: Number.isFinite(body.duration_s) ? body.duration_s : 0, startedAt: Date.now(), timer: null };
+  calibrating.timer = setInterval(() => {
+    const p = document.querySelector(`#subject-list li[data-id="${subject.id}"] .cal-progress`);
+    if (p) updateProgress(p);
+  }, COUNTDOWN_MS);
+  subjectMsgs.delete(subject.id);
+  renderSubjects();
+  try {
+    const result = await api(`/api/subjects/${subject.id}/calibrate`, { method: "POST", body, auth: true });
+    const cal = result.calibration;
+    subjectMsgs.set(subject.id, { text: `Calibrated: ${cal.converged ? "converged" : "did not converge"}, ${cal.applied ? "applied" : "not applied"}.` });
+  } catch (error) {
+    subjectMsgs.set(subject.id, { text: errorText(error), error: true });
+  } finally {
+    clearInterval(calibrating.timer);
+    calibrating = null;
+  }
+  await refreshController().catch((error) => subjectMsg(errorText(error)));
+  await refreshSubjects();
+}
+
+async function applySubject(subject) {
+  try {
+    const result = await api(`/api/subjects/${subject.id}/apply`, { method: "POST", auth: true });
+    subjectMsgs.set(subject.id, { text: result.calibration.detail });
+  } catch (error) {
+    subjectMsgs.set(subject.id, { text: errorText(error), error: true });
+  }
+  await refreshController().catch((error) => subjectMsg(errorText(error)));
+  await refreshSubjects();
+}
+
+async function deleteSubject(subject) {
+  if (!(await confirmDialog(`Delete subject “${subject.name}” and its calibration? Its trials keep the arm they recorded.`))) return;
+  try {
+    await api(`/api/subjects/${subject.id}`, { method: "DELETE", auth: true });
+    subjectMsgs.delete(subject.id);
+    subjectMsg(`Deleted “${subject.name}”.`);
+  } catch (error) {
+    subjectMsgs.set(subject.id, { text: errorText(error), error: true });
+  }
+  await refreshSubjects();
+}
+
 // -- entry ------------------------------------------------------------------------
 
 let refreshAll = async () => {};
@@ -321,12 +566,15 @@ export async function initInstructor(ctx) {
   wireLogin(ctx);
   $("#preset-form").addEventListener("submit", (event) => savePreset(event, ctx));
   $("#btn-defaults").addEventListener("click", () => resetDefaults(ctx));
+  $("#subject-form").addEventListener("submit", (event) => createSubject(event));
+  $("#calibration-form").addEventListener("submit", (event) => event.preventDefault());
   $("#filter-form").addEventListener("submit", (event) => {
     event.preventDefault();
     refreshTrials();
   });
   await buildParamForms(ctx);
-  refreshAll = () => Promise.all([refreshParams(), refreshPresets(ctx), refreshTrials()]);
+  subjectsCtx = ctx;
+  refreshAll = () => Promise.all([refreshParams(), refreshPresets(ctx), refreshTrials(), refreshSubjects()]);
   const stored = token.get();
   const signedIn = Boolean(stored) && (await validToken(stored));
   if (stored && !signedIn) token.clear();
