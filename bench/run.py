@@ -21,6 +21,7 @@ tracking
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import platform
@@ -39,10 +40,11 @@ from controller.profiles import SHIPPED_PROFILES, load_profile
 from controller.simulation import simulate
 from controller.stack import ControlStack, design_stack
 
-TRACKING_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-rt", "qmm-u", "kothare", "pd")
-LATENCY_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-rt")
+TRACKING_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd")
+LATENCY_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt")
 #: (rate [Hz], controller) pairs of the loop section.
-LOOP_CASES: tuple[tuple[float, str], ...] = ((200.0, "qmm-du-fast"), (200.0, "qmm-du-rt"), (1000.0, "qmm-du-rt"))
+LOOP_CASES: tuple[tuple[float, str], ...] = (
+    (200.0, "qmm-du-fast"), (200.0, "qmm-du-ipm"), (200.0, "qmm-du-rt"), (1000.0, "qmm-du-rt"))
 GIL_BURST_S = 0.002
 GIL_PAUSE_S = 0.003
 
@@ -96,18 +98,34 @@ def record_states(n_states: int, *, profile: str = "fast", controller: str = "qm
 
 
 def bench_latency(states: list[StepInput], *, rt_repeats: int = 20) -> dict[str, Any]:
-    """Per-step latency of each controller on the same states, interleaved; ratios to qmm-du."""
+    """Per-step latency of each controller on the same states, interleaved; ratios to qmm-du.
+
+    As in the control loop (``server.loop``), the garbage collector is kept
+    out of the timed calls: the heap is frozen, automatic collection is off
+    and generation 0 is collected between states, untimed.
+    """
     ctls = {name: design_stack(rig_params(name, "fast")).controller for name in LATENCY_CONTROLLERS}
     times: dict[str, list[float]] = {name: [] for name in ctls}
     fallbacks = dict.fromkeys(ctls, 0)
-    for s in states:
-        for name, ctl in ctls.items():
-            reps = rt_repeats if name == "qmm-du-rt" else 1
-            for _ in range(reps):
-                t0 = time.perf_counter()
-                res = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
-                times[name].append((time.perf_counter() - t0) * 1e3)
-            fallbacks[name] += int(res.fallback)
+    gc_was_on = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        for s in states:
+            for name, ctl in ctls.items():
+                reps = rt_repeats if name == "qmm-du-rt" else 1
+                for _ in range(reps):
+                    t0 = time.perf_counter()
+                    res = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n,
+                                   tail_bound_n=s.tail_bound_n)
+                    times[name].append((time.perf_counter() - t0) * 1e3)
+                fallbacks[name] += int(res.fallback)
+            gc.collect(0)
+    finally:
+        gc.unfreeze()
+        if gc_was_on:
+            gc.enable()
     ref = _stats_ms(np.array(times["qmm-du"]))
     out: dict[str, Any] = {"states": len(states), "controllers": {}}
     for name, ts in times.items():

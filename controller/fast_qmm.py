@@ -50,7 +50,53 @@ def _svec(m: NDArray[np.float64]) -> NDArray[np.float64]:
     return np.where(iu == ju, 1.0, math.sqrt(2.0)) * m[iu, ju]
 
 
-class FastQmmController(QmmController):
+class DirectQmmController(QmmController):
+    """A qmm-du step whose LMIs are solved by ``solve_lmi`` directly, without cvxpy.
+
+    The scaling and the result are the reference's: the data are divided by
+    |T xi|^2 (all LMIs are homogeneous of degree 2 in the state) so that
+    gamma is of order one whatever the error; ``step`` never raises and falls
+    back to the last feasible law when ``solve_lmi`` raises.
+    """
+
+    _inn: NDArray[np.float64]
+    _q_orig: NDArray[np.float64]
+
+    def solve_lmi(self, free: NDArray[np.float64], region: int, *, stage_sqrt: float, du_lo: float, du_hi: float,
+                  tail_bound_n: float) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
+        """(phi, y, gamma, du) for the scaled data, or raise ValueError (see ``FastQmmController``)."""
+        raise NotImplementedError
+
+    def step(self, xi: NDArray[np.float64], region: int, *, innovation: NDArray[np.float64], u_offset_n: float,
+             tail_bound_n: float) -> MpcStep:
+        """One qmm-du step; the arguments and result are those of ``QmmController.step``."""
+        t0 = time.perf_counter()
+        p = self.params
+        base = 0.0
+        try:
+            base = float(xi[-1])
+            if not (np.all(np.isfinite(xi)) and np.all(np.isfinite(innovation)) and math.isfinite(u_offset_n)):
+                raise ValueError("non-finite input")
+            self._inn[:] = 0.0
+            self._inn[: innovation.shape[0]] = innovation
+            zeta = self.T @ xi
+            scale = max(float(zeta @ zeta), 1e-8)
+            root = math.sqrt(scale)
+            phi, y, gamma, du = self.solve_lmi(
+                (self.A_v[region] @ zeta + self.T @ self._inn) / root,
+                region,
+                stage_sqrt=math.sqrt(max(float(xi @ self._q_orig @ xi), 0.0)) / root,
+                du_lo=(-p.u_max_n - u_offset_n - base) / root,
+                du_hi=(p.u_max_n - u_offset_n - base) / root,
+                tail_bound_n=max(tail_bound_n, p.tail_bound_min_n) / root,
+            )
+            return self._accept(base, self.psi_of(phi, y), du * root, gamma * scale, t0)
+        except Exception as exc:  # noqa: BLE001 - step() must never raise
+            self.fallbacks += 1
+            return self._fallback(xi, base if math.isfinite(base) else 0.0, u_offset_n, f"fallback:{exc}"[:80], t0)
+
+
+class FastQmmController(DirectQmmController):
     """The qmm-du step solved by Clarabel directly (build with ``design_fast_qmm``).
 
     Reuses the reference's vertices, balancing transform T, weights,
@@ -230,48 +276,6 @@ class FastQmmController(QmmController):
             raise ValueError(status)
         phi, y, gamma, du, _ = self._unpack(np.asarray(sol.x))
         return phi, y, gamma, du
-
-    def step(
-        self,
-        xi: NDArray[np.float64],
-        region: int,
-        *,
-        innovation: NDArray[np.float64],
-        u_offset_n: float,
-        tail_bound_n: float,
-    ) -> MpcStep:
-        """One qmm-du step; the arguments and result are those of ``QmmController.step``."""
-        t0 = time.perf_counter()
-        p = self.params
-        base = float(xi[-1])
-        try:
-            if not (np.all(np.isfinite(xi)) and np.all(np.isfinite(innovation)) and math.isfinite(u_offset_n)):
-                raise ValueError("non-finite input")
-            self._inn[: innovation.shape[0]] = innovation
-            zeta = self.T @ xi
-            # As in the reference: the data are divided by |zeta| (the LMIs are homogeneous
-            # of degree 2 in the state) so that gamma is of order one whatever the error.
-            scale = max(float(zeta @ zeta), 1e-8)
-            root = math.sqrt(scale)
-            phi, y, gamma, du = self.solve_lmi(
-                (self.A_v[region] @ zeta + self.T @ self._inn) / root,
-                region,
-                stage_sqrt=math.sqrt(max(float(xi @ self._q_orig @ xi), 0.0)) / root,
-                du_lo=(-p.u_max_n - u_offset_n - base) / root,
-                du_hi=(p.u_max_n - u_offset_n - base) / root,
-                tail_bound_n=max(tail_bound_n, p.tail_bound_min_n) / root,
-            )
-            du *= root
-            gamma *= scale
-            psi = np.linalg.solve(phi.T, y.T).T @ self.T  # in xi coordinates
-            if not (math.isfinite(du) and math.isfinite(gamma) and np.all(np.isfinite(psi))):
-                raise ValueError("non-finite solution")
-            self.last_psi = psi
-            self.solves += 1
-            return MpcStep(base + du, psi, gamma, "optimal", (time.perf_counter() - t0) * 1e3)
-        except Exception as exc:  # noqa: BLE001 - step() must never raise
-            self.fallbacks += 1
-            return self._fallback(xi, base, u_offset_n, f"fallback:{exc}"[:80], t0)
 
 
 def design_fast_qmm(tm: TrackingModel, params: MpcParams | None = None) -> FastQmmController:

@@ -266,21 +266,24 @@ class QmmController:
             status = self._prob.status
             if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
                 raise ValueError(status)
-            phi = self._Phi.value
-            psi = np.linalg.solve(phi.T, self._Y.value.T).T @ self.T  # in xi coordinates
-            if self._du is None:
-                du = float((psi @ xi)[0])
-            else:
-                du = float(self._du.value) * root
-            gamma = float(self._gamma.value) * scale
-            if not (math.isfinite(du) and math.isfinite(gamma) and np.all(np.isfinite(psi))):
-                raise ValueError("non-finite solution")
-            self.last_psi = psi
-            self.solves += 1
-            return MpcStep(base + du, psi, gamma, "optimal", (time.perf_counter() - t0) * 1e3)
+            psi = self.psi_of(self._Phi.value, self._Y.value)
+            du = float((psi @ xi)[0]) if self._du is None else float(self._du.value) * root
+            return self._accept(base, psi, du, float(self._gamma.value) * scale, t0)
         except Exception as exc:  # noqa: BLE001 - step() must never raise
             self.fallbacks += 1
             return self._fallback(xi, base, u_offset_n, f"fallback:{exc}"[:80], t0)
+
+    def psi_of(self, phi: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
+        """The feedback law Psi = Y Phi^-1 of a solve, back in xi coordinates."""
+        return np.linalg.solve(phi.T, y.T).T @ self.T
+
+    def _accept(self, base: float, psi: NDArray[np.float64], du: float, gamma: float, t0: float) -> MpcStep:
+        """The result of a solve, which becomes the last feasible law; ValueError if it is not finite."""
+        if not (math.isfinite(du) and math.isfinite(gamma) and np.all(np.isfinite(psi))):
+            raise ValueError("non-finite solution")
+        self.last_psi = psi
+        self.solves += 1
+        return MpcStep(base + du, psi, gamma, "optimal", (time.perf_counter() - t0) * 1e3)
 
     def _fallback(self, xi: NDArray[np.float64], base: float, u_offset_n: float, why: str, t0: float) -> MpcStep:
         x = np.where(np.isfinite(xi), xi, 0.0)

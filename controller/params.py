@@ -18,8 +18,8 @@ from controller.plant import ArmParams
 from controller.tissue import TissueParams
 from controller.virtual_env import VirtualToolParams
 
-ControllerName = Literal["qmm-du", "qmm-du-fast", "qmm-du-rt", "qmm-u", "kothare", "pd"]
-CONTROLLER_NAMES: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-rt", "qmm-u", "kothare", "pd")
+ControllerName = Literal["qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd"]
+CONTROLLER_NAMES: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd")
 
 
 class ControllerParams(MpcParams):
@@ -27,7 +27,7 @@ class ControllerParams(MpcParams):
 
     # The rig's default is the 1 kHz law: the same LMIs as qmm-du, and the only
     # variant whose step fits a 5 ms tick here (docs/BENCHMARKS.md).
-    name: ControllerName = Field("qmm-du-rt", description="Controller: qmm-du (the paper, cvxpy reference), qmm-du-fast (same problem, direct Clarabel), qmm-du-rt (same LMIs, closed-form first move, 1 kHz), qmm-u, kothare or pd.")
+    name: ControllerName = Field("qmm-du-rt", description="Controller: qmm-du (the paper, cvxpy reference), qmm-du-fast (same problem, direct Clarabel), qmm-du-ipm (same problem, dedicated numpy interior-point solver), qmm-du-rt (same LMIs, closed-form first move, 1 kHz), qmm-u, kothare or pd.")
     model: Literal["paper", "derived"] = Field("derived", description="Model set the controller and observer use.")
     arm: ArmParams = Field(
         default_factory=ArmParams,

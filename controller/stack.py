@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.fast_qmm import design_fast_qmm
+from controller.ipm_qmm import design_ipm_qmm
 from controller.mpc import MpcParams, MpcStep, QmmController, design_qmm
 from controller.observer import ObserverDesign, decay_rate_at, design_observer
 from controller.params import RigParams
@@ -84,6 +85,8 @@ def design_stack(params: RigParams, *, rate_hz: float = 200.0) -> StackDesign:
         mpc = MpcParams(**{k: v for k, v in cp.model_dump().items() if k in MpcParams.model_fields})
         if cp.name == "qmm-du-fast":
             ctl = design_fast_qmm(tm, mpc)
+        elif cp.name == "qmm-du-ipm":
+            ctl = design_ipm_qmm(tm, mpc)
         elif cp.name == "qmm-du-rt":
             ctl = design_rt_qmm(tm, mpc)
         else:

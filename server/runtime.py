@@ -516,7 +516,8 @@ class Runtime:
             if self._trial is not None or self.store.running_trial_id() is not None:
                 raise ConflictError("a trial is running; stop it before calibrating")
             rec = CalibrationRecorder(rate_hz=self.config.rate_hz, duration_s=duration_s, amplitude_n=amplitude_n)
-            if self.rig is not None:
+            if self.rig is not None:  # from rest at the start position, as a trial starts
+                self.rig.reset()
                 self.rig.start_calibration()
             self._call_in_loop(lambda: self._switch_calibration(rec))
             try:

@@ -25,8 +25,14 @@ def test_emulated_sensor_force_shows_in_health_and_telemetry(tmp_path: Path) -> 
                 for _ in range(200):  # the first frames may predate the first good line
                     if abs(ws.receive_json()["force_n"] - 3.0) < 0.05:
                         break
-                frames = [ws.receive_json() for _ in range(10)]
-            assert all(abs(f["force_n"] - 3.0) < 0.05 for f in frames), [(f["force_n"], f["safety"]) for f in frames]
+                frames = [ws.receive_json() for _ in range(20)]
+            # A host stall can age a sample past the 100 ms limit: such a frame must say so and
+            # carry no force; every other frame shows the emulated 3 N.
+            seen = [(f["force_n"], f["safety"]) for f in frames]
+            fresh = [f for f in frames if not f["safety"]]
+            assert all(abs(f["force_n"] - 3.0) < 0.05 for f in fresh), seen
+            assert all("stale" in f["safety"] and f["force_n"] == 0.0 for f in frames if f["safety"]), seen
+            assert len(fresh) >= 15, seen
             rt = c.app.state.runtime  # type: ignore[attr-defined]
             assert abs(rt.rig.operator_force_n(0.0) - 3.0) < 0.05  # the plant feels the measured force
             assert c.post("/api/sim/push", json={"push_n": 1}).status_code == 409

@@ -319,12 +319,14 @@ def test_subject_calibration_from_the_card(wide: tuple[Any, Console], interactiv
             f"() => Number(document.querySelector('#subject-list .cal-progress')?.dataset.remaining) <= {CALIBRATION_S - 3}")
         assert "s left" in progress.text_content()
 
-        page.wait_for_selector('#subject-list li[data-subject="calib-1"] .cal-status[data-converged="true"][data-applied="true"]',
-                               timeout=CALIBRATION_TIMEOUT_MS)
-        assert progress.count() == 0 and item.locator("button.calibrate").is_enabled()
+        progress.wait_for(state="detached", timeout=CALIBRATION_TIMEOUT_MS)
         subject = next(s for s in interactive.request("GET", "/api/subjects")["items"] if s["name"] == "calib-1")
         cal = subject["calibration"]
-        assert cal["converged"] and cal["applied"]
+        assert cal is not None, item.text_content()
+        assert cal["converged"] and cal["applied"], cal
+        status = item.locator(".cal-status")
+        assert status.get_attribute("data-converged") == "true" and status.get_attribute("data-applied") == "true"
+        assert item.locator("button.calibrate").is_enabled()
         for key, value in ARM_30.items():
             assert cal["arm"][key] == pytest.approx(value, rel=ARM_REL_TOL), (key, cal)
         mass_row = item.locator('.arm-table tr[data-param="mass_kg"]').text_content()

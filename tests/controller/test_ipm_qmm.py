@@ -1,0 +1,131 @@
+"""qmm-du-ipm (numpy interior-point method): same optimum as the cvxpy reference, fallback semantics."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.fast_qmm import FastQmmController, design_fast_qmm
+from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
+from controller.mpc import MpcParams, QmmController, design_qmm
+from controller.plant import model_set
+from controller.tracking import TrackingModel, build_tracking_model
+
+PARAMS = MpcParams()
+
+
+@pytest.fixture(scope="module")
+def tm() -> TrackingModel:
+    return build_tracking_model(model_set("derived"))
+
+
+@pytest.fixture(scope="module")
+def trio(tm: TrackingModel) -> tuple[QmmController, FastQmmController, IpmQmmController]:
+    return design_qmm("qmm-du", tm, PARAMS), design_fast_qmm(tm, PARAMS), design_ipm_qmm(tm, PARAMS)
+
+
+def _random_inputs(rng: np.random.Generator, tm: TrackingModel) -> dict[str, object]:
+    """A state of closed-loop size (as in test_fast_qmm): errors within 10 mm(/s), forces within 1 N."""
+    nz = tm.n_states
+    xi = np.concatenate([rng.uniform(-10, 10, nz - 1), rng.uniform(-1, 1, 1), rng.uniform(-1, 1, 1)])
+    xi[2] = rng.uniform(-1, 1)
+    offset = float(rng.uniform(-3, 3))
+    return {"xi": xi, "innovation": rng.normal(0, 0.01, nz), "u_offset_n": offset, "tail_bound_n": PARAMS.u_max_n - abs(offset)}
+
+
+@pytest.mark.parametrize("region", [0, 1, 2])
+def test_agrees_with_reference_and_fast(trio: tuple[QmmController, FastQmmController, IpmQmmController], tm: TrackingModel, region: int) -> None:
+    """Shipped tolerance (1e-6): the same bounds as qmm-du-fast's test (the optimum is flat in du)."""
+    ref, fast, ipm = trio
+    rng = np.random.default_rng(200 + region)
+    for _ in range(4):
+        kw = _random_inputs(rng, tm)
+        xi = kw.pop("xi")
+        a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
+        f = fast.step(xi, region, **kw)  # type: ignore[arg-type]
+        b = ipm.step(xi, region, **kw)  # type: ignore[arg-type]
+        assert a.status == "optimal" and f.status == "optimal" and b.status == "optimal"
+        assert ipm.stats.status == "solved" and 0 < ipm.iterations <= 40
+        assert b.cost_bound == pytest.approx(a.cost_bound, rel=2e-4)
+        assert b.cost_bound == pytest.approx(f.cost_bound, rel=2e-4)
+        assert b.du == pytest.approx(a.du, abs=2e-2)
+        assert -PARAMS.u_max_n - 1e-9 <= kw["u_offset_n"] + b.du <= PARAMS.u_max_n + 1e-9  # type: ignore[operator]
+
+
+def test_agrees_with_reference_tight_tolerance(tm: TrackingModel) -> None:
+    tight = MpcParams(solver_tol=1e-9, solver_max_iter=300)
+    ref, ipm = design_qmm("qmm-du", tm, tight), design_ipm_qmm(tm, tight, max_iter=80)
+    rng = np.random.default_rng(17)
+    for region in (0, 1, 2):
+        kw = _random_inputs(rng, tm)
+        xi = kw.pop("xi")
+        a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
+        b = ipm.step(xi, region, **kw)  # type: ignore[arg-type]
+        assert a.status == "optimal" and b.status == "optimal"
+        assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-6)
+        assert b.du == pytest.approx(a.du, abs=1e-3)
+        assert np.allclose(b.psi, a.psi, rtol=1e-2, atol=1e-2 * np.abs(a.psi).max())
+
+
+def test_eq13_second_pass_when_violated(tm: TrackingModel) -> None:
+    """eq (13) is implied for epsilon <= 1 (module docstring); at epsilon = 5 (past the validated
+    range, hence model_construct) it binds, the relaxed optimum violates it and the full problem is solved."""
+    p = MpcParams.model_construct(**{**PARAMS.model_dump(), "epsilon": 5.0})
+    ref, ipm = design_qmm("qmm-du", tm, p), design_ipm_qmm(tm, p)
+    rng = np.random.default_rng(3)
+    kw = _random_inputs(rng, tm)
+    xi = kw.pop("xi")
+    a = ref.step(xi, 1, **kw)  # type: ignore[arg-type]
+    b = ipm.step(xi, 1, **kw)  # type: ignore[arg-type]
+    assert a.status == "optimal" and b.status == "optimal" and ipm.stats.full
+    assert b.cost_bound == pytest.approx(a.cost_bound, rel=2e-4)
+
+
+def test_forced_solver_failure_falls_back_clamped(tm: TrackingModel, monkeypatch: pytest.MonkeyPatch) -> None:
+    ipm = design_ipm_qmm(tm, PARAMS)
+    xi = np.zeros(ipm.n)
+    xi[tm.n_states - 1] = 0.5
+    ok = ipm.step(xi, 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=PARAMS.u_max_n)
+    assert ok.status == "optimal"
+
+    def broken(*_a: object, **_kw: object) -> None:
+        raise RuntimeError("solver crashed")
+
+    monkeypatch.setattr(ipm, "_ipm", broken)
+    offset = 9.5
+    big = xi * 1e3  # the last law would ask for far more than the bound allows
+    res = ipm.step(big, 1, innovation=np.zeros(tm.n_states), u_offset_n=offset, tail_bound_n=0.5)
+    assert res.fallback and "solver crashed" in res.status
+    assert math.isfinite(res.du) and math.isnan(res.cost_bound)
+    assert -PARAMS.u_max_n - 1e-12 <= offset + res.du <= PARAMS.u_max_n + 1e-12
+    assert np.array_equal(res.psi, ok.psi)  # the last feasible law
+    assert ipm.fallbacks == 1 and ipm.solves == 1
+    ipm.reset()
+    assert ipm.fallbacks == 0 and ipm.solves == 0 and not ipm.last_psi.any()
+
+
+def test_iteration_cap_falls_back(tm: TrackingModel) -> None:
+    ipm = design_ipm_qmm(tm, PARAMS, max_iter=5)
+    kw = _random_inputs(np.random.default_rng(5), tm)
+    xi = kw.pop("xi")
+    res = ipm.step(xi, 0, **kw)  # type: ignore[arg-type]
+    assert res.fallback and "max_iter" in res.status and math.isfinite(res.du)
+    assert ipm.iterations == 5
+
+
+def test_non_finite_input_falls_back(tm: TrackingModel) -> None:
+    ipm = design_ipm_qmm(tm, PARAMS)
+    res = ipm.step(np.full(ipm.n, np.nan), 0, innovation=np.zeros(tm.n_states), u_offset_n=1.0, tail_bound_n=9.0)
+    assert res.fallback and math.isfinite(res.du) and ipm.fallbacks == 1
+
+
+def test_zero_state_solves(trio: tuple[QmmController, FastQmmController, IpmQmmController], tm: TrackingModel) -> None:
+    """At rest (xi = 0) the scaled bounds are ~1e4 and u_tail^2 ~1e10; the row scaling keeps it solvable."""
+    ref, _, ipm = trio
+    kw = {"innovation": np.zeros(tm.n_states), "u_offset_n": 0.0, "tail_bound_n": PARAMS.u_max_n}
+    a = ref.step(np.zeros(ipm.n), 1, **kw)  # type: ignore[arg-type]
+    b = ipm.step(np.zeros(ipm.n), 1, **kw)  # type: ignore[arg-type]
+    assert a.status == "optimal" and b.status == "optimal"
+    assert b.du == pytest.approx(a.du, abs=1e-9) and abs(b.cost_bound) < 1e-12 and abs(a.cost_bound) < 1e-12
