@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 import pytest
 
-from controller.fast_qmm import FastQmmController, design_fast_qmm
+from controller.fast_qmm import DirectQmmController, FastQmmController, design_fast_qmm
+from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
 from controller.mpc import MpcParams, QmmController, design_qmm
 from controller.params import ControllerParams, RigParams
 from controller.plant import model_set
@@ -72,37 +74,51 @@ def test_agrees_with_reference_tight_tolerance(tm: TrackingModel) -> None:
         assert np.allclose(b.psi, a.psi, rtol=1e-2, atol=1e-2 * np.abs(a.psi).max())
 
 
-def test_forced_solver_failure_falls_back_clamped(tm: TrackingModel, monkeypatch: pytest.MonkeyPatch) -> None:
-    fast = design_fast_qmm(tm, PARAMS)
-    xi = np.zeros(fast.n)
+@pytest.mark.parametrize("design", [design_fast_qmm, design_ipm_qmm], ids=["clarabel", "ipm"])
+def test_forced_solver_failure_falls_back_clamped(tm: TrackingModel, monkeypatch: pytest.MonkeyPatch,
+                                                  design: Callable[..., DirectQmmController]) -> None:
+    ctl = design(tm, PARAMS)
+    xi = np.zeros(ctl.n)
     xi[tm.n_states - 1] = 0.5
-    ok = fast.step(xi, 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=PARAMS.u_max_n)
+    ok = ctl.step(xi, 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=PARAMS.u_max_n)
     assert ok.status == "optimal"
+
+    def broken(*_a: object, **_kw: object) -> None:
+        raise RuntimeError("solver crashed")
+
+    monkeypatch.setattr(ctl, "solve_lmi", broken)
+    offset = 9.5
+    big = xi * 1e3  # the last law would ask for far more than the bound allows
+    res = ctl.step(big, 1, innovation=np.zeros(tm.n_states), u_offset_n=offset, tail_bound_n=0.5)
+    assert res.fallback and "solver crashed" in res.status
+    assert math.isfinite(res.du) and math.isnan(res.cost_bound)
+    assert -PARAMS.u_max_n - 1e-12 <= offset + res.du <= PARAMS.u_max_n + 1e-12
+    assert np.array_equal(res.psi, ok.psi)  # the last feasible law
+    assert ctl.fallbacks == 1 and ctl.solves == 1
+    ctl.reset()
+    assert ctl.fallbacks == 0 and ctl.solves == 0 and not ctl.last_psi.any()
+
+
+def test_clarabel_failure_reaches_the_fallback(tm: TrackingModel, monkeypatch: pytest.MonkeyPatch) -> None:
+    fast = design_fast_qmm(tm, PARAMS)
 
     class Broken:
         def update(self, **_kw: object) -> None:
             raise RuntimeError("solver crashed")
 
     monkeypatch.setattr(fast, "_solvers", [Broken()] * len(fast._solvers))
-    offset = 9.5
-    big = xi * 1e3  # the last law would ask for far more than the bound allows
-    res = fast.step(big, 1, innovation=np.zeros(tm.n_states), u_offset_n=offset, tail_bound_n=0.5)
-    assert res.fallback and "solver crashed" in res.status
-    assert math.isfinite(res.du) and math.isnan(res.cost_bound)
-    assert -PARAMS.u_max_n - 1e-12 <= offset + res.du <= PARAMS.u_max_n + 1e-12
-    assert np.array_equal(res.psi, ok.psi)  # the last feasible law
-    assert fast.fallbacks == 1 and fast.solves == 1
-    fast.reset()
-    assert fast.fallbacks == 0 and fast.solves == 0 and not fast.last_psi.any()
+    res = fast.step(np.ones(fast.n), 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=5.0)
+    assert res.fallback and "solver crashed" in res.status and math.isfinite(res.du)
 
 
-def test_non_finite_input_falls_back(tm: TrackingModel) -> None:
-    fast = design_fast_qmm(tm, PARAMS)
-    xi = np.full(fast.n, np.nan)
-    res = fast.step(xi, 0, innovation=np.zeros(tm.n_states), u_offset_n=1.0, tail_bound_n=9.0)
-    assert res.fallback and math.isfinite(res.du) and fast.fallbacks == 1
+@pytest.mark.parametrize("design", [design_fast_qmm, design_ipm_qmm], ids=["clarabel", "ipm"])
+def test_non_finite_input_falls_back(tm: TrackingModel, design: Callable[..., DirectQmmController]) -> None:
+    ctl = design(tm, PARAMS)
+    res = ctl.step(np.full(ctl.n, np.nan), 0, innovation=np.zeros(tm.n_states), u_offset_n=1.0, tail_bound_n=9.0)
+    assert res.fallback and math.isfinite(res.du) and ctl.fallbacks == 1
 
 
-def test_registered_in_stack() -> None:
-    d = design_stack(RigParams(controller=ControllerParams(name="qmm-du-fast")))
-    assert isinstance(d.controller, FastQmmController) and d.controller.augmented
+@pytest.mark.parametrize(("name", "cls"), [("qmm-du-fast", FastQmmController), ("qmm-du-ipm", IpmQmmController)])
+def test_registered_in_stack(name: str, cls: type) -> None:
+    d = design_stack(RigParams(controller=ControllerParams(name=name)))  # type: ignore[arg-type]
+    assert isinstance(d.controller, cls) and d.controller.augmented

@@ -83,29 +83,6 @@ def test_eq13_second_pass_when_violated(tm: TrackingModel) -> None:
     assert b.cost_bound == pytest.approx(a.cost_bound, rel=2e-4)
 
 
-def test_forced_solver_failure_falls_back_clamped(tm: TrackingModel, monkeypatch: pytest.MonkeyPatch) -> None:
-    ipm = design_ipm_qmm(tm, PARAMS)
-    xi = np.zeros(ipm.n)
-    xi[tm.n_states - 1] = 0.5
-    ok = ipm.step(xi, 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=PARAMS.u_max_n)
-    assert ok.status == "optimal"
-
-    def broken(*_a: object, **_kw: object) -> None:
-        raise RuntimeError("solver crashed")
-
-    monkeypatch.setattr(ipm, "_ipm", broken)
-    offset = 9.5
-    big = xi * 1e3  # the last law would ask for far more than the bound allows
-    res = ipm.step(big, 1, innovation=np.zeros(tm.n_states), u_offset_n=offset, tail_bound_n=0.5)
-    assert res.fallback and "solver crashed" in res.status
-    assert math.isfinite(res.du) and math.isnan(res.cost_bound)
-    assert -PARAMS.u_max_n - 1e-12 <= offset + res.du <= PARAMS.u_max_n + 1e-12
-    assert np.array_equal(res.psi, ok.psi)  # the last feasible law
-    assert ipm.fallbacks == 1 and ipm.solves == 1
-    ipm.reset()
-    assert ipm.fallbacks == 0 and ipm.solves == 0 and not ipm.last_psi.any()
-
-
 def test_iteration_cap_falls_back(tm: TrackingModel) -> None:
     ipm = design_ipm_qmm(tm, PARAMS, max_iter=5)
     kw = _random_inputs(np.random.default_rng(5), tm)
@@ -113,12 +90,6 @@ def test_iteration_cap_falls_back(tm: TrackingModel) -> None:
     res = ipm.step(xi, 0, **kw)  # type: ignore[arg-type]
     assert res.fallback and "max_iter" in res.status and math.isfinite(res.du)
     assert ipm.iterations == 5
-
-
-def test_non_finite_input_falls_back(tm: TrackingModel) -> None:
-    ipm = design_ipm_qmm(tm, PARAMS)
-    res = ipm.step(np.full(ipm.n, np.nan), 0, innovation=np.zeros(tm.n_states), u_offset_n=1.0, tail_bound_n=9.0)
-    assert res.fallback and math.isfinite(res.du) and ipm.fallbacks == 1
 
 
 def test_zero_state_solves(trio: tuple[QmmController, FastQmmController, IpmQmmController], tm: TrackingModel) -> None:
