@@ -199,6 +199,7 @@ class Runtime:
         self._loop: ControlLoop | None = None
         self._trial: _ActiveTrial | None = None
         self._calibration: CalibrationRecorder | None = None
+        self._calibrating = threading.Lock()  # one calibration at a time; a second request is refused
         self._watchdog_reason = ""
         self._stopping = False
         self._allowed_n = 0.0
@@ -419,7 +420,9 @@ class Runtime:
 
     # -- trials -----------------------------------------------------------------------
     def start_trial(self, trial_id: int) -> TrialPublic:
-        """Start recording ``trial_id`` (pending); ``ConflictError`` if another runs."""
+        """Start recording ``trial_id`` (pending); ``ConflictError`` if another runs or a calibration does."""
+        if self._calibrating.locked():
+            raise ConflictError("an arm calibration is running; start the trial after it")
         with self._trial_lock:
             trial = self.store.get_trial(trial_id)
             running = self.store.running_trial_id()
@@ -512,6 +515,20 @@ class Runtime:
         if isinstance(self.rig, SensorDrivenRig):
             raise ConflictError("the simulated device with an external force sensor cannot calibrate an arm: "
                                 "the sensor does not measure the simulated handle")
+        if not self._calibrating.acquire(blocking=False):
+            raise ConflictError("a calibration is running; wait for its result")
+        try:
+            return self._record_calibration(duration_s=duration_s, amplitude_n=amplitude_n)
+        finally:
+            self._calibrating.release()
+
+    @property
+    def calibration_progress(self) -> float | None:
+        """Fraction of a running calibration's excitation done; None when none runs."""
+        rec = self._calibration
+        return min(rec.k / rec.n, 1.0) if rec is not None else None
+
+    def _record_calibration(self, *, duration_s: float, amplitude_n: float) -> CalibrationData:
         with self._trial_lock:
             if self._trial is not None or self.store.running_trial_id() is not None:
                 raise ConflictError("a trial is running; stop it before calibrating")

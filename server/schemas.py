@@ -239,6 +239,11 @@ class RedesignHealth(BaseModel):
     error: str
 
 
+class CalibrationHealth(BaseModel):
+    running: bool = Field(description="An arm calibration is exciting the device now (the controller is off).")
+    progress: float = Field(ge=0, le=1, description="Fraction of the excitation done.")
+
+
 class TrialRef(BaseModel):
     id: int
     state: TrialState
@@ -251,6 +256,7 @@ class HealthPublic(BaseModel):
     sensor: SensorHealth
     controller: ControllerHealth
     redesign: RedesignHealth
+    calibration: CalibrationHealth
     trial: TrialRef | None
     safety: str = Field(description="Why the force is held at zero, empty when it is not.")
     viser_url: str | None

@@ -9,6 +9,7 @@ from fastapi import APIRouter, Request
 from devices.base import DeviceState
 from server.deps import RuntimeDep, StoreDep
 from server.schemas import (
+    CalibrationHealth,
     ControllerHealth,
     DeviceHealth,
     HealthPublic,
@@ -46,6 +47,7 @@ def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPubl
         except NotFoundError:
             trial = None
     age_s = snap.sensor_age_s if snap is not None else math.inf
+    progress = runtime.calibration_progress
     return HealthPublic(
         status=overall,
         loop=LoopHealth(
@@ -64,6 +66,7 @@ def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPubl
                                     last_status=snap.status if snap is not None else ""),
         redesign=RedesignHealth(state=runtime.redesign.state, progress=runtime.redesign.progress,  # type: ignore[arg-type]
                                 error=runtime.redesign.error),
+        calibration=CalibrationHealth(running=progress is not None, progress=progress or 0.0),
         trial=trial,
         safety=safety,
         viser_url=request.app.state.viser_url,

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import concurrent.futures
+
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
@@ -10,6 +12,7 @@ from controller.identification import CalibrationData, identify_arm, simulate_ca
 from controller.plant import ArmParams
 from server.calibration import calibration_record
 from server.schemas import CalibrationCreate
+from tests.helpers import wait_until
 from tests.server.conftest import AUTH
 
 # The simulated trainee: 30 % away from Table 3, an arm the calibration can identify.
@@ -65,8 +68,18 @@ def test_calibration_identifies_stores_applies_and_is_recorded_in_trials(fresh_c
     c = fresh_client
     _set_trainee_arm(c, TRAINEE)
     sid = c.post("/api/subjects", json={"name": "carol"}, headers=AUTH).json()["id"]
-    r = c.post(f"/api/subjects/{sid}/calibrate", json={"duration_s": 20, "amplitude_n": 2.0}, headers=AUTH)
+    pending = c.post("/api/trials", json={"subject": "carol"}).json()["id"]
+    assert c.get("/api/health").json()["calibration"] == {"running": False, "progress": 0.0}
+    with concurrent.futures.ThreadPoolExecutor(1) as pool:
+        fut = pool.submit(c.post, f"/api/subjects/{sid}/calibrate", json={"duration_s": 20, "amplitude_n": 2.0},
+                          headers=AUTH)
+        assert wait_until(lambda: c.get("/api/health").json()["calibration"]["progress"] > 0.05, 15.0)
+        # While it runs: no second calibration, no trial start; both refused at once, not queued.
+        assert c.post(f"/api/subjects/{sid}/calibrate", json={"duration_s": 20}, headers=AUTH).status_code == 409
+        assert c.post(f"/api/trials/{pending}/start").status_code == 409
+        r = fut.result(timeout=120)
     assert r.status_code == 200, r.text
+    assert c.get("/api/health").json()["calibration"]["running"] is False
     cal = r.json()["calibration"]
     est = ArmParams(**cal["arm"])
     assert np.max(np.abs(est.values() / TRAINEE.values() - 1)) < 0.05, cal
