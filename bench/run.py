@@ -214,6 +214,7 @@ def bench_tracking(profiles: tuple[str, ...], controllers: tuple[str, ...]) -> d
                     "controller": name,
                     "rmsd_percent": rmsd_percent(res.position_m, res.reference_m),
                     "fallbacks": sum(s.startswith("fallback") for s in res.status),
+                    "relaxed": sum(s.startswith("relaxed") for s in res.status),
                     "steps": len(res.status),
                     "max_abs_u_n": float(np.max(np.abs(res.u_n))),
                     "solve_median_ms": float(np.median(res.solve_ms)),
@@ -295,12 +296,12 @@ def format_report(res: dict[str, Any]) -> str:
         "",
         "### Tracking at 200 Hz",
         "",
-        "| profile | controller | RMSD % | / qmm-du | fallbacks / steps | max abs u N | solve median ms | p99 ms |",
+        "| profile | controller | RMSD % | / qmm-du | fallbacks (relaxed) / steps | max abs u N | solve median ms | p99 ms |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for r in res["tracking"]["rows"]:
         lines.append(
             f"| {r['profile']} | {r['controller']} | {r['rmsd_percent']:.3f} | {r['rmsd_vs_qmm_du']:.3f} "
-            f"| {r['fallbacks']} / {r['steps']} | {r['max_abs_u_n']:.2f} | {r['solve_median_ms']:.3f} | {r['solve_p99_ms']:.3f} |"
+            f"| {r['fallbacks']} ({r.get('relaxed', 0)}) / {r['steps']} | {r['max_abs_u_n']:.2f} | {r['solve_median_ms']:.3f} | {r['solve_p99_ms']:.3f} |"
         )
     return "\n".join(lines)

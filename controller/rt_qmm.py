@@ -15,9 +15,10 @@ first move minimises the scalar quadratic
     J(du) = xi' Q xi + r du^2 + xi1' P xi1,   xi1 = f + b du,
 
 on the interval where |u_offset + delta| <= u_max and xi1' P xi1 <= alpha(k),
-alpha(k) set by the tick's tail bound. If that interval is empty, the tail
-law, clamped, is applied and counted as a fallback. Pure numpy on
-preallocated arrays; no solver online.
+alpha(k) set by the tick's tail bound. If that interval is empty, the
+ellipsoid constraint is dropped (status ``relaxed``): J is minimised under
+the input bound alone. Non-finite input falls back to the tail law, clamped.
+Pure numpy on preallocated arrays; no solver online.
 """
 
 from __future__ import annotations
@@ -91,6 +92,7 @@ class RtQmmController(QmmController):
         """Counters cleared; the fallback law is the robust tail law."""
         super().reset()
         self.last_psi = self.psi
+        self.relaxed = 0
 
     # -- online ---------------------------------------------------------------
     def step(
@@ -122,18 +124,26 @@ class RtQmmController(QmmController):
             c2 = self._c2[region]
             u_t = max(tail_bound_n, p.tail_bound_min_n)
             disc = c1 * c1 - c2 * (c0 - self.level_per_n2 * u_t * u_t)
-            if disc < 0.0:
-                raise ValueError("outside ellipsoid")
-            root = math.sqrt(disc)
-            lo = max(-p.u_max_n - u_offset_n - base, (-c1 - root) / c2)
-            hi = min(p.u_max_n - u_offset_n - base, (-c1 + root) / c2)
-            if lo > hi:
-                raise ValueError("bound and ellipsoid disjoint")
+            lo, hi = -p.u_max_n - u_offset_n - base, p.u_max_n - u_offset_n - base
+            status = "optimal"
+            if disc >= 0.0:
+                root = math.sqrt(disc)
+                lo_e, hi_e = max(lo, (-c1 - root) / c2), min(hi, (-c1 + root) / c2)
+                if lo_e <= hi_e:
+                    lo, hi = lo_e, hi_e
+                else:
+                    status = "relaxed:bound and ellipsoid disjoint"
+            else:
+                status = "relaxed:outside ellipsoid"
+            # Relaxed: no move brings xi1 into the ellipsoid (e.g. the plunge after fracture). The
+            # same J is minimised under the input bound alone, instead of holding a stale law.
             du = min(max(-c1 / (self.r + c2), lo), hi)
             np.multiply(self._qdiag, xi, out=self._qx)
             cost = float(xi @ self._qx) + self.r * du * du + c0 + du * (2.0 * c1 + c2 * du)
             self.solves += 1
-            return MpcStep(base + du, self.psi, cost, "optimal", (time.perf_counter() - t0) * 1e3)
+            if status != "optimal":
+                self.relaxed += 1
+            return MpcStep(base + du, self.psi, cost, status, (time.perf_counter() - t0) * 1e3)
         except Exception as exc:  # noqa: BLE001 - step() must never raise
             self.fallbacks += 1
             return self._fallback(xi, base, u_offset_n, f"fallback:{exc}"[:80], t0)

@@ -88,18 +88,26 @@ def test_run_respects_bound_and_stays_in_set() -> None:
     assert ctl.fallbacks == 0
 
 
-def test_outside_or_non_finite_falls_back_clamped(rt: RtQmmController, tm: TrackingModel) -> None:
+def test_outside_the_ellipsoid_relaxes_and_non_finite_falls_back(rt: RtQmmController, tm: TrackingModel) -> None:
     rt.reset()
     xi = np.zeros(rt.n)
     xi[tm.n_states - 1] = 1e4  # 10 m of error: far outside the ellipsoid
-    offset = 8.0
-    res = rt.step(xi, 1, innovation=np.zeros(tm.n_states), u_offset_n=offset, tail_bound_n=2.0)
-    assert res.fallback and "ellipsoid" in res.status
-    assert math.isfinite(res.du) and -PARAMS.u_max_n <= offset + res.du <= PARAMS.u_max_n
-    assert np.array_equal(res.psi, rt.psi)
+    offset, region = 8.0, 1
+    res = rt.step(xi, region, innovation=np.zeros(tm.n_states), u_offset_n=offset, tail_bound_n=2.0)
+    assert res.status == "relaxed:outside ellipsoid" and not res.fallback and rt.relaxed == 1
+    assert math.isfinite(res.du) and -PARAMS.u_max_n - 1e-12 <= offset + res.du <= PARAMS.u_max_n + 1e-12
+
+    def cost(du: float) -> float:  # J(du) = xi'Q xi + r du^2 + xi1' P xi1
+        nxt = rt._m[region] @ xi + rt._bx[region] * du
+        return float(xi @ rt._q_orig @ xi + rt.r * du * du + nxt @ rt.P @ nxt)
+
+    # The relaxed move minimises the same J under the input bound: no worse than the clamped tail law.
+    tail = min(max(float((rt.psi @ xi)[0]), -PARAMS.u_max_n - offset), PARAMS.u_max_n - offset)
+    assert res.cost_bound == pytest.approx(cost(res.du), rel=1e-9)
+    assert cost(res.du) <= cost(tail) * (1 + 1e-12)
     res = rt.step(np.full(rt.n, np.nan), 0, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=9.0)
     assert res.fallback and math.isfinite(res.du) and abs(res.du) <= PARAMS.u_max_n
-    assert rt.fallbacks == 2
+    assert rt.fallbacks == 1
     rt.reset()
     assert rt.fallbacks == 0 and rt.solves == 0
 
