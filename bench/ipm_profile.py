@@ -1,20 +1,26 @@
-"""Step latency of qmm-du (cvxpy), qmm-du-fast (Clarabel) and the numpy IPM on the same recorded states.
+"""Step latency of qmm-du (cvxpy), qmm-du-fast (Clarabel) and the IPM (numpy and compiled) on the same recorded states.
 
-    python -m bench.ipm_profile [--states 300] [--repeats 1] [--tight] [--out FILE]
+    python -m bench.ipm_profile [--states 300] [--repeats 1] [--alone-repeats 3] [--tight] [--out FILE]
 
 Records closed-loop states as ``sinusim bench`` does (``bench.run.record_states``),
-then calls the three controllers state by state, interleaved, so that all see
-the same machine load. Prints one JSON object: per controller median, p99 and
-max step time [ms], ratios to qmm-du from the same run, fallbacks and
-iteration counts; the IPM's agreement with the reference (cost bound,
+then calls the four controllers state by state, interleaved, so that all see
+the same machine load (``qmm-du-ipm``: the numpy iterations, ``qmm-du-ipm-jit``:
+the numba kernel, what the stack runs). As in ``bench.run.bench_latency`` and the
+control loop, the garbage collector is kept out of the timed calls. Prints one
+JSON object: per controller median, p99 and max step time [ms], ratios to qmm-du
+from the same run, fallbacks and iteration counts; the same for the kernel alone
+(no other solver between its calls, as in the loop; also the least of the
+repeats per state); its compile (or cache load) time; the IPMs' agreement with the reference (cost bound,
 relative, floored at 1e-6; first move, absolute [N]; ``--tight``: also
-of all three against the reference solved to 1e-9); and, from a second pass with the IPM's
-phase timers on, where its time goes per iteration.
+of all four against the reference solved to 1e-9) and the kernel's with the
+numpy path (also the iteration counts); and, from a second pass with the
+numpy IPM's phase timers on, where its time goes per iteration.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import time
@@ -34,43 +40,64 @@ def _stats(ms: list[float]) -> dict[str, float]:
     return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(np.max(a))}
 
 
-def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False) -> dict[str, Any]:
+def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_repeats: int = 3) -> dict[str, Any]:
     """The measurement; see the module docstring."""
     states = record_states(n_states)
     ref = design_stack(rig_params("qmm-du", "fast"))
     fast = design_stack(rig_params("qmm-du-fast", "fast")).controller
     cp = ref.params.controller
     mpc = MpcParams(**{k: v for k, v in cp.model_dump().items() if k in MpcParams.model_fields})
-    ipm = design_ipm_qmm(ref.tracking, mpc)
+    ipm = design_ipm_qmm(ref.tracking, mpc, compiled=False)
+    t0 = time.perf_counter()
+    jit = design_ipm_qmm(ref.tracking, mpc)
+    design_jit_s = time.perf_counter() - t0
     assert isinstance(fast, FastQmmController) and isinstance(ipm, IpmQmmController)
-    ctls = {"qmm-du": ref.controller, "qmm-du-fast": fast, "qmm-du-ipm": ipm}
+    ctls = {"qmm-du": ref.controller, "qmm-du-fast": fast, "qmm-du-ipm": ipm, "qmm-du-ipm-jit": jit}
+    ipms = {"qmm-du-ipm": ipm, "qmm-du-ipm-jit": jit}
     times: dict[str, list[float]] = {k: [] for k in ctls}
-    iters: dict[str, list[int]] = {"qmm-du-fast": [], "qmm-du-ipm": []}
+    iters: dict[str, list[int]] = {"qmm-du-fast": [], "qmm-du-ipm": [], "qmm-du-ipm-jit": []}
     fallbacks = dict.fromkeys(ctls, 0)
-    err_gamma, err_du, err_gamma_fast, err_du_fast = [], [], [], []
-    full = 0
-    for _ in range(repeats):
-        for s in states:
-            res = {}
-            for name, ctl in ctls.items():
-                t0 = time.perf_counter()
-                r = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
-                times[name].append((time.perf_counter() - t0) * 1e3)
-                res[name] = r
-                fallbacks[name] += int(r.fallback)
-            iters["qmm-du-fast"].append(fast.iterations)
-            iters["qmm-du-ipm"].append(ipm.stats.iterations)
-            full += int(ipm.stats.full)
-            a, f, b = res["qmm-du"], res["qmm-du-fast"], res["qmm-du-ipm"]
-            # Relative cost error, floored: at rest (xi = 0) both bounds are ~1e-16.
-            if not (a.fallback or b.fallback):
-                err_gamma.append(abs(b.cost_bound - a.cost_bound) / max(abs(a.cost_bound), 1e-6))
-                err_du.append(abs(b.du - a.du))
-            if not (a.fallback or f.fallback):
-                err_gamma_fast.append(abs(f.cost_bound - a.cost_bound) / max(abs(a.cost_bound), 1e-6))
-                err_du_fast.append(abs(f.du - a.du))
+    errs_ref: dict[str, tuple[list[float], list[float]]] = {k: ([], []) for k in ("qmm-du-fast", *ipms)}
+    jit_vs_np: tuple[list[float], list[float]] = ([], [])
+    it_diff: list[int] = []
+    full = dict.fromkeys(ipms, 0)
+    gc_was_on = gc.isenabled()
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    try:
+        for _ in range(repeats):
+            for s in states:
+                res = {}
+                for name, ctl in ctls.items():
+                    t0 = time.perf_counter()
+                    r = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
+                    times[name].append((time.perf_counter() - t0) * 1e3)
+                    res[name] = r
+                    fallbacks[name] += int(r.fallback)
+                iters["qmm-du-fast"].append(fast.iterations)
+                for name, c in ipms.items():
+                    iters[name].append(c.stats.iterations)
+                    full[name] += int(c.stats.full)
+                a = res["qmm-du"]
+                # Relative cost error, floored: at rest (xi = 0) both bounds are ~1e-16.
+                for name, (eg, ed) in errs_ref.items():
+                    if not (a.fallback or res[name].fallback):
+                        eg.append(abs(res[name].cost_bound - a.cost_bound) / max(abs(a.cost_bound), 1e-6))
+                        ed.append(abs(res[name].du - a.du))
+                b, j = res["qmm-du-ipm"], res["qmm-du-ipm-jit"]
+                if not (b.fallback or j.fallback):
+                    jit_vs_np[0].append(abs(j.cost_bound - b.cost_bound) / max(abs(b.cost_bound), 1e-6))
+                    jit_vs_np[1].append(abs(j.du - b.du))
+                it_diff.append(jit.stats.iterations - ipm.stats.iterations)
+                gc.collect(0)  # untimed, as in the loop
+    finally:
+        gc.unfreeze()
+        if gc_was_on:
+            gc.enable()
     ref_st = _stats(times["qmm-du"])
     out: dict[str, Any] = {"machine": machine(), "states": len(states), "repeats": repeats, "controllers": {}}
+    out["jit"] = {"compiled": jit.compiled, "warm_up_s": jit.compile_s, "design_s": design_jit_s, **_cache_stats()}
     for name, ts in times.items():
         st = _stats(ts)
         st["ratio_median"] = st["median_ms"] / ref_st["median_ms"]
@@ -82,18 +109,22 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False) -> dict[s
             st["iterations_median"], st["iterations_max"] = float(np.median(it)), int(it.max())
             st["ms_per_iteration_median"] = float(np.median(np.array(ts) / np.maximum(it, 1)))
         out["controllers"][name] = st
-    out["controllers"]["qmm-du-ipm"]["eq13_second_pass"] = full
+    for name in ipms:
+        out["controllers"][name]["eq13_second_pass"] = full[name]
 
     def agree(g: list[float], d: list[float]) -> dict[str, float]:
         return {"n": len(g), "cost_rel_max": max(g, default=np.nan), "cost_rel_median": float(np.median(g)) if g else np.nan,
                 "du_abs_max_n": max(d, default=np.nan), "du_abs_median_n": float(np.median(d)) if d else np.nan}
 
-    out["agreement_vs_qmm_du"] = {"qmm-du-ipm": agree(err_gamma, err_du), "qmm-du-fast": agree(err_gamma_fast, err_du_fast)}
+    out["agreement_vs_qmm_du"] = {k: agree(*v) for k, v in errs_ref.items()}
+    diff = np.array(it_diff)
+    out["agreement_jit_vs_numpy_ipm"] = {**agree(*jit_vs_np), "iterations_diff_min": int(diff.min()), "iterations_diff_max": int(diff.max()),
+                                         "iterations_equal_fraction": float(np.mean(diff == 0))}
     if tight:
         # The same states against the reference at 1e-9 (closer to the exact optimum than either).
         tp = MpcParams(**{**mpc.model_dump(), "solver_tol": 1e-9, "solver_max_iter": 300})
         exact = design_qmm("qmm-du", ref.tracking, tp)
-        errs: dict[str, tuple[list[float], list[float]]] = {"qmm-du": ([], []), "qmm-du-fast": ([], []), "qmm-du-ipm": ([], [])}
+        errs: dict[str, tuple[list[float], list[float]]] = {k: ([], []) for k in ctls}
         for s in states:
             e = exact.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
             for name, ctl in ctls.items():
@@ -102,6 +133,23 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False) -> dict[s
                     errs[name][0].append(abs(r.cost_bound - e.cost_bound) / max(abs(e.cost_bound), 1e-6))
                     errs[name][1].append(abs(r.du - e.du))
         out["agreement_vs_qmm_du_tol_1e-9"] = {k: agree(*v) for k, v in errs.items()}
+    # The kernel alone, state after state, as in the loop (interleaved, the other solvers evict its data from the caches).
+    # Each state alone_repeats times: all samples, and the least per state (what the solve itself takes,
+    # without the machine's interruptions, which hit every solver of a run alike).
+    alone = np.zeros((len(states), alone_repeats))
+    gc.collect()
+    gc.disable()
+    try:
+        for r in range(alone_repeats):
+            for i, s in enumerate(states):
+                t0 = time.perf_counter()
+                jit.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
+                alone[i, r] = (time.perf_counter() - t0) * 1e3
+    finally:
+        if gc_was_on:
+            gc.enable()
+    out["qmm-du-ipm-jit_alone"] = {"repeats": alone_repeats, **_stats(list(alone.ravel())),
+                                   "per_state_min": _stats(list(alone.min(axis=1)))}
     # Second pass, phase timers on (they add a few us per phase, so not mixed into the timings above).
     ipm.profile = True
     phase: dict[str, float] = {}
@@ -112,9 +160,19 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False) -> dict[s
         for k, v in ipm.stats.phase_s.items():
             phase[k] = phase.get(k, 0.0) + v
     ipm.profile = False
-    out["ipm_phase_us_per_iteration"] = {k: 1e6 * v / max(n_it, 1) for k, v in phase.items()}
+    out["ipm_numpy_phase_us_per_iteration"] = {k: 1e6 * v / max(n_it, 1) for k, v in phase.items()}
     out["load_avg_after"] = os.getloadavg()
     return out
+
+
+def _cache_stats() -> dict[str, Any]:
+    """numba's cache hits and misses of the kernel in this process (a hit: loaded from disk, not compiled)."""
+    try:
+        from controller import ipm_kernel
+    except ImportError:
+        return {}
+    st = ipm_kernel.solve.stats
+    return {"cache_hits": sum(st.cache_hits.values()), "cache_misses": sum(st.cache_misses.values())}
 
 
 def main() -> None:
@@ -122,9 +180,10 @@ def main() -> None:
     ap.add_argument("--states", type=int, default=300)
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--out", default=None, help="also write the JSON here")
-    ap.add_argument("--tight", action="store_true", help="also compare all three with the reference at tolerance 1e-9")
+    ap.add_argument("--alone-repeats", type=int, default=3, help="passes of the kernel alone over the states")
+    ap.add_argument("--tight", action="store_true", help="also compare all four with the reference at tolerance 1e-9")
     a = ap.parse_args()
-    res = run(a.states, a.repeats, tight=a.tight)
+    res = run(a.states, a.repeats, tight=a.tight, alone_repeats=a.alone_repeats)
     text = json.dumps(res, indent=2, default=float)
     print(text)
     if a.out:

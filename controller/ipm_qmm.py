@@ -39,16 +39,27 @@ HKM direction and Mehrotra's predictor-corrector:
 * a fixed iteration cap and a wall-time limit; ``step`` never raises and
   falls back (``QmmController._fallback``) if the solve is not accepted.
 
+The iterations run compiled (``controller.ipm_kernel``, numba, without the
+GIL) when numba imports, else, with a logged warning, in numpy
+(``_iterate_numpy``, the reference implementation of the same loop; also
+used while ``profile`` is set, for its phase timers). Both start from the
+same data (``_scaled``) and end in the same acceptance test (``_ipm``).
+
 As in the reference, the data are divided by |T xi|^2 (all LMIs are
 homogeneous of degree 2 in the state) so that gamma is of order one.
 """
 
 from __future__ import annotations
 
+import functools
+import importlib
+import logging
 import math
 import time
 import warnings
 from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -66,6 +77,8 @@ except (ImportError, AttributeError):  # pragma: no cover - other numpy builds
     _chol, _eigvalsh = np.linalg.cholesky, np.linalg.eigvalsh
 
 Array = NDArray[np.float64]
+UArray = NDArray[np.uint64]
+_log = logging.getLogger(__name__)
 _trtri, _trsv = lapack.dtrtri, blas.dtrsv
 #: Starting point S = Z = START I (infeasible start; the scaled data are of order one). On the
 #: recorded states 1, 2, 5, 10 took a median of 11, 11, 12, 11 and at most 15, 13, 13, 13 iterations.
@@ -101,7 +114,11 @@ class IpmStats:
 
 @dataclass(frozen=True)
 class _PackedLmi:
-    """S(x, theta) = f0c + f0t theta + x @ fmat for each region, packed in nb bins of N x N."""
+    """S(x, theta) = f0c + f0t theta + x @ fmat for each region, packed in nb bins of N x N.
+
+    Also, for the compiled kernel, the diagonal blocks of the bins (the padding as 1 x 1 blocks)
+    and F_i sparse per block (see ``controller.ipm_kernel.solve``).
+    """
 
     nb: int
     N: int
@@ -110,10 +127,16 @@ class _PackedLmi:
     fmat: tuple[Array, ...]  # (m, nb N N)
     fcat: tuple[Array, ...]  # (nb, N, m N): [F_1 ... F_m] side by side, for L^-1 [F_1 ... F_m]
     rows: tuple[int, int, int]  # flat packed row of the tail bound's u_tail^2 entry, of u_hi - du, of du - u_lo
+    with_eq13: bool
+    blk: UArray  # (n_blocks, 3): bin, offset, size
+    fptr: tuple[UArray, ...]  # (n_blocks m + 1,): block j's entries of F_i are fptr[j m + i] : fptr[j m + i + 1]
+    fp: tuple[UArray, ...]  # (nnz,): row in the block
+    fq: tuple[UArray, ...]  # (nnz,): column in the block
+    fv: tuple[Array, ...]  # (nnz,): value
 
 
 class IpmQmmController(DirectQmmController):
-    """The qmm-du step solved by a dedicated numpy SDP interior-point method.
+    """The qmm-du step solved by a dedicated SDP interior-point method (numba kernel, or numpy).
 
     Build with ``design_ipm_qmm``. Reuses the reference's vertices, balancing
     transform T, weights, ``reset`` and fallback.
@@ -127,16 +150,23 @@ class IpmQmmController(DirectQmmController):
     stats : IpmStats
         Details of the last solve.
     profile : bool
-        Time the phases of each iteration (into ``stats.phase_s``); off by default.
+        Time the phases of each iteration (into ``stats.phase_s``); off by default. Runs the numpy path.
+    compiled : bool
+        Whether the iterations run in the numba kernel (asked for and numba available).
+    compile_s : float
+        Wall time of ``warm_up`` [s]: compiling the kernel, or loading it from numba's cache.
     """
 
     def __init__(
-        self, tm: TrackingModel, params: MpcParams, *, max_iter: int = 40, tol: float | None = None, time_limit_s: float | None = None
+        self, tm: TrackingModel, params: MpcParams, *, max_iter: int = 40, tol: float | None = None, time_limit_s: float | None = None,
+        compiled: bool = True,
     ) -> None:
-        self.max_iter = min(max_iter, params.solver_max_iter)
-        self.tol = params.solver_tol if tol is None else tol
+        self.max_iter = int(min(max_iter, params.solver_max_iter))
+        self.tol = float(params.solver_tol if tol is None else tol)
         self.time_limit_s = params.solver_time_limit_s if time_limit_s is None else time_limit_s
         self.profile = False
+        self.compiled = compiled and _kernel() is not None
+        self.compile_s = 0.0
         super().__init__("qmm-du", tm, params)
 
     # -- offline --------------------------------------------------------------
@@ -154,6 +184,11 @@ class IpmQmmController(DirectQmmController):
         self._c[self._i_gamma] = 1.0  # minimise gamma
         self._relaxed = self._pack(with_eq13=False)
         self._full = self._pack(with_eq13=True)
+        self._work: dict[bool, Any] = {}  # ipm_kernel.Workspace per packing (by with_eq13)
+        if self.compiled:
+            ws = _kernel().Workspace  # type: ignore[union-attr]
+            for lmi in (self._relaxed, self._full):
+                self._work[lmi.with_eq13] = ws.empty(lmi.nb, lmi.N, self.m, max(len(v) for v in lmi.fv))
         self._theta = np.zeros(self._n_theta)
         self._inn = np.zeros(n)
         self.iterations = 0
@@ -213,7 +248,10 @@ class IpmQmmController(DirectQmmController):
                 out[j, off : off + k, off : off + k] = blk
             return out
 
+        # Diagonal blocks, bin by bin: the LMIs and the padding (1 x 1 each).
+        blk = sorted([(j, off, sizes[k]) for k, (j, off) in enumerate(place)] + [(j, u, 1) for j in range(nb) for u in range(used[j], nn)])
         f0c, f0t, fmat, fcat = [], [], [], []
+        fptr, fp, fq, fv = [], [], [], []
         for region in range(len(self.A_v)):
             f0 = packed(region, x0, t0)
             fi = np.stack([packed(region, e, t0) - f0 for e in np.eye(m)])
@@ -222,8 +260,24 @@ class IpmQmmController(DirectQmmController):
             f0t.append(ft)
             fmat.append(np.ascontiguousarray(fi.reshape(m, -1)))
             fcat.append(np.ascontiguousarray(fi.transpose(1, 2, 0, 3).reshape(nb, nn, m * nn)))
+            ptr, ps, qs, vs = [0], [], [], []
+            for j, off, k in blk:
+                for i in range(m):
+                    sub = fi[i, j, off : off + k, off : off + k]
+                    p, q = np.nonzero(sub)
+                    ps.append(p)
+                    qs.append(q)
+                    vs.append(sub[p, q])
+                    ptr.append(ptr[-1] + len(p))
+            if ptr[-1] != np.count_nonzero(fi):  # every F_i is block-diagonal by construction
+                raise AssertionError("F_i has entries outside the packed blocks")
+            fptr.append(np.array(ptr, dtype=np.uint64))  # unsigned: see controller.ipm_kernel
+            fp.append(np.concatenate(ps).astype(np.uint64))
+            fq.append(np.concatenate(qs).astype(np.uint64))
+            fv.append(np.concatenate(vs).astype(np.float64))
         rows = tuple(place[k][0] * nn + place[k][1] for k in (4, 5, 6))  # see _blocks
-        return _PackedLmi(nb, nn, tuple(f0c), tuple(f0t), tuple(fmat), tuple(fcat), rows)  # type: ignore[arg-type]
+        return _PackedLmi(nb, nn, tuple(f0c), tuple(f0t), tuple(fmat), tuple(fcat), rows, with_eq13,  # type: ignore[arg-type]
+                          np.array(blk, dtype=np.uint64), tuple(fptr), tuple(fp), tuple(fq), tuple(fv))
 
     def _unpack(self, x: Array) -> tuple[Array, Array, float, float]:
         n = self.n
@@ -235,22 +289,56 @@ class IpmQmmController(DirectQmmController):
     # -- the solver -----------------------------------------------------------
     def _ipm(self, lmi: _PackedLmi, region: int, theta: Array, deadline: float, st: IpmStats) -> Array:
         """Solve one packed problem for ``theta``; return x (raise ValueError unless accepted)."""
+        f0, d = self._scaled(lmi, region, theta)
+        if self.compiled and not self.profile:
+            x, status = self._iterate_compiled(lmi, region, f0, d, deadline, st)
+        else:
+            x, status = self._iterate_numpy(lmi, region, f0, d, deadline, st)
+        if status != "solved":
+            if status in ("max_iter", "time_limit") and max(st.pinf, st.dinf, st.gap) <= 100.0 * self.tol:
+                status = "inaccurate"  # a looser tolerance met at the cap
+            else:
+                st.status = status
+                raise ValueError(f"ipm {status} after {st.iterations} it")
+        st.status = status
+        return x
+
+    def _scaled(self, lmi: _PackedLmi, region: int, theta: Array) -> tuple[Array, Array]:
+        """F0(theta) (flat, before the congruence) and the congruence's diagonal d (flat)."""
+        # Diagonal congruence D S D (same feasible set): the tail bound's u_tail^2 and the du
+        # bounds become 1 (they grow as 1/|T xi| for small states), so that the start
+        # S = Z = START I fits every block. Measured on the recorded states: the p99 of the
+        # iteration count fell from 20 to 14 (max 26 to 14), and the state at rest now solves.
+        n = self.n
+        f0 = lmi.f0c[region] + lmi.f0t[region] @ theta
+        d = np.ones(lmi.nb * lmi.N)
+        d[lmi.rows[0]] = 1.0 / math.sqrt(max(theta[n + 3], 1e-12))
+        d[lmi.rows[1]] = 1.0 / math.sqrt(max(abs(theta[n + 2]), 1.0))
+        d[lmi.rows[2]] = 1.0 / math.sqrt(max(abs(theta[n + 1]), 1.0))
+        return f0, d
+
+    def _iterate_compiled(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats) -> tuple[Array, str]:
+        """The loop of ``_iterate_numpy`` in ``controller.ipm_kernel`` (compiled, GIL released); (x, status)."""
+        k = _kernel()
+        assert k is not None
+        ws = self._work[lmi.with_eq13]
+        nb, nn = lmi.nb, lmi.N
+        x = np.zeros(self.m)
+        code = k.solve(f0.reshape(nb, nn, nn), d.reshape(nb, nn), self._c, lmi.blk, lmi.fptr[region], lmi.fp[region], lmi.fq[region],
+                       lmi.fv[region], ws.mats, ws.xh, ws.mc, ws.mm, ws.vecs, ws.e32, ws.first, ws.cand, ws.fvs, ws.fidx, ws.act, x, ws.out, self.max_iter, self.tol,
+                       START, k.now() + (deadline - time.perf_counter()))
+        st.iterations += int(ws.out[0])
+        st.pinf, st.dinf, st.gap = float(ws.out[1]), float(ws.out[2]), float(ws.out[3])
+        return x, str(k.STATUS[code])
+
+    def _iterate_numpy(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats) -> tuple[Array, str]:
+        """The interior-point loop in batched numpy (the reference implementation); (x, status)."""
         prof = self.profile
         ph = st.phase_s
         m, nb, nn = self.m, lmi.nb, lmi.N
         n_tot = nb * nn
         c = self._c
         fmat, fcat = lmi.fmat[region], lmi.fcat[region]
-        f0 = lmi.f0c[region] + lmi.f0t[region] @ theta
-        # Diagonal congruence D S D (same feasible set): the tail bound's u_tail^2 and the du
-        # bounds become 1 (they grow as 1/|T xi| for small states), so that the start
-        # S = Z = START I fits every block. Measured on the recorded states: the p99 of the
-        # iteration count fell from 20 to 14 (max 26 to 14), and the state at rest now solves.
-        n = self.n
-        d = np.ones(nb * nn)
-        d[lmi.rows[0]] = 1.0 / math.sqrt(max(theta[n + 3], 1e-12))
-        d[lmi.rows[1]] = 1.0 / math.sqrt(max(abs(theta[n + 2]), 1.0))
-        d[lmi.rows[2]] = 1.0 / math.sqrt(max(abs(theta[n + 1]), 1.0))
         d2 = d.reshape(nb, nn)
         w = d2[:, :, None] * d2[:, None, :]
         f0 = f0 * w.ravel()
@@ -261,7 +349,7 @@ class IpmQmmController(DirectQmmController):
         sz = np.tile(np.eye(nn) * START, (2 * nb, 1, 1))  # [S; Z] in one stack, for batched calls
         s, z = sz[:nb], sz[nb:]
         dsz = np.empty_like(sz)  # [dS; dZ]
-        tol, loose = self.tol, 100.0 * self.tol
+        tol = self.tol
         lri = np.empty((2 * nb, nn, nn))
         it0 = st.iterations
         status = "max_iter"
@@ -334,14 +422,7 @@ class IpmQmmController(DirectQmmController):
             z += ad * dz
             if prof:
                 t0 = _tick(ph, "corrector", t0)
-        if status != "solved":
-            if status in ("max_iter", "time_limit") and max(st.pinf, st.dinf, st.gap) <= loose:
-                status = "inaccurate"
-            else:
-                st.status = status
-                raise ValueError(f"ipm {status} after {st.iterations} it")
-        st.status = status
-        return x
+        return x, status
 
     def _direction(self, lm: Array, fmat: Array, rp3: Array, sinv: Array, z: Array, w: Array, out: Array) -> Array:
         """HKM direction into ``out`` = [dS; dZ]; returns dx.
@@ -357,6 +438,31 @@ class IpmQmmController(DirectQmmController):
         np.add(dz, dz.transpose(0, 2, 1), out=out[nb:])
         out[nb:] *= 0.5
         return dx
+
+    def warm_up(self) -> None:
+        """Compile the kernel, or load it from numba's on-disk cache, by one solve outside the loop.
+
+        Should that fail (not a rejected solve: an error of numba's), warn and iterate in numpy.
+        Sets ``compile_s``.
+        """
+        if not self.compiled:
+            return
+        t0 = time.perf_counter()
+        free = np.zeros(self.n)
+        free[0] = 1.0
+        kw = {"stage_sqrt": 1.0, "du_lo": -1.0, "du_hi": 1.0, "tail_bound_n": 1.0}
+        saved = self.time_limit_s
+        self.time_limit_s = math.inf  # the first call compiles: the solve itself must not time out
+        try:
+            self.solve_lmi(free, 1, **kw)  # type: ignore[arg-type]
+        except ValueError:
+            pass  # compiled all the same
+        except Exception as exc:  # noqa: BLE001 - numba's typing or lowering errors
+            _log.warning("qmm-du-ipm: numba kernel failed to compile (%s: %s); iterating in numpy", type(exc).__name__, exc)
+            self.compiled = False
+        finally:
+            self.time_limit_s = saved
+        self.compile_s = time.perf_counter() - t0
 
     # -- online ---------------------------------------------------------------
     def solve_lmi(
@@ -397,6 +503,17 @@ def _max_steps(lri: Array, dsz: Array, nb: int) -> tuple[float, float]:
     return (math.inf if lp >= 0.0 else -1.0 / lp), (math.inf if ld >= 0.0 else -1.0 / ld)
 
 
+@functools.cache
+def _kernel() -> ModuleType | None:
+    """``controller.ipm_kernel``, or None (warned once) where numba cannot be imported."""
+    try:
+        ipm_kernel = importlib.import_module("controller.ipm_kernel")
+    except Exception as exc:  # noqa: BLE001 - ImportError, or numba/llvmlite failing to load here
+        _log.warning("qmm-du-ipm: numba kernel unavailable (%s: %s); iterating in numpy (slower)", type(exc).__name__, exc)
+        return None
+    return ipm_kernel
+
+
 def _tick(ph: dict[str, float], name: str, t0: float) -> float:
     t1 = time.perf_counter()
     ph[name] = ph.get(name, 0.0) + t1 - t0
@@ -404,11 +521,17 @@ def _tick(ph: dict[str, float], name: str, t0: float) -> float:
 
 
 def design_ipm_qmm(
-    tm: TrackingModel, params: MpcParams | None = None, *, max_iter: int = 40, tol: float | None = None, time_limit_s: float | None = None
+    tm: TrackingModel, params: MpcParams | None = None, *, max_iter: int = 40, tol: float | None = None, time_limit_s: float | None = None,
+    compiled: bool = True,
 ) -> IpmQmmController:
-    """Build the packed LMI data offline; ``tol`` and ``time_limit_s`` default to ``params.solver_tol`` and
-    ``params.solver_time_limit_s`` (gap and feasibility tolerance, as the reference's Clarabel)."""
-    ctl = IpmQmmController(tm, params if params is not None else MpcParams(), max_iter=max_iter, tol=tol, time_limit_s=time_limit_s)
+    """Build the packed LMI data offline and compile (or load) the kernel; ``tol`` and ``time_limit_s`` default to
+    ``params.solver_tol`` and ``params.solver_time_limit_s`` (gap and feasibility tolerance, as the reference's Clarabel).
+
+    ``compiled=False``: iterate in numpy (the reference implementation).
+    """
+    ctl = IpmQmmController(tm, params if params is not None else MpcParams(), max_iter=max_iter, tol=tol, time_limit_s=time_limit_s,
+                           compiled=compiled)
+    ctl.warm_up()
     ctl.step(np.zeros(ctl.n), 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=1.0)
     ctl.reset()
     return ctl

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import logging
 import math
+import sys
 
 import numpy as np
 import pytest
 
+from controller import ipm_qmm
 from controller.fast_qmm import FastQmmController, design_fast_qmm
 from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
 from controller.mpc import MpcParams, QmmController, design_qmm
@@ -100,3 +103,59 @@ def test_zero_state_solves(trio: tuple[QmmController, FastQmmController, IpmQmmC
     b = ipm.step(np.zeros(ipm.n), 1, **kw)  # type: ignore[arg-type]
     assert a.status == "optimal" and b.status == "optimal"
     assert b.du == pytest.approx(a.du, abs=1e-9) and abs(b.cost_bound) < 1e-12 and abs(a.cost_bound) < 1e-12
+
+
+@pytest.mark.parametrize("epsilon", [PARAMS.epsilon, 5.0], ids=["relaxed", "eq13"])
+def test_compiled_agrees_with_numpy(tm: TrackingModel, epsilon: float) -> None:
+    """The numba kernel runs the numpy loop's algorithm: the same solve up to rounding, on random
+    feasible states of every region (and, at epsilon = 5, through the second pass with eq (13))."""
+    pytest.importorskip("numba")
+    from controller import ipm_kernel
+
+    p = MpcParams.model_construct(**{**PARAMS.model_dump(), "epsilon": epsilon})
+    jit, ref = design_ipm_qmm(tm, p), design_ipm_qmm(tm, p, compiled=False)
+    assert jit.compiled and not ref.compiled
+    rng = np.random.default_rng(23)
+    n_full = 0
+    for k in range(18):
+        region = k % 3
+        kw = _random_inputs(rng, tm)
+        xi = kw.pop("xi")
+        a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
+        b = jit.step(xi, region, **kw)  # type: ignore[arg-type]
+        assert a.status == "optimal" and b.status == "optimal"
+        assert jit.stats.full == ref.stats.full
+        n_full += int(jit.stats.full)
+        assert b.du == pytest.approx(a.du, abs=1e-6)  # same offset: the applied force u within 1e-6 N
+        assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-7)
+        assert abs(jit.iterations - ref.iterations) <= 1
+    assert (n_full > 0) == (epsilon > 1.0)
+    assert len(ipm_kernel.solve.signatures) == 1  # one specialisation: nothing compiled in the loop
+
+
+def test_compiled_iteration_cap_and_zero_state(tm: TrackingModel) -> None:
+    """The kernel's cap and its start at rest, as the numpy path's (test_iteration_cap_falls_back, test_zero_state_solves)."""
+    pytest.importorskip("numba")
+    capped = design_ipm_qmm(tm, PARAMS, max_iter=5)
+    assert capped.compiled
+    kw = _random_inputs(np.random.default_rng(5), tm)
+    xi = kw.pop("xi")
+    res = capped.step(xi, 0, **kw)  # type: ignore[arg-type]
+    assert res.fallback and "max_iter" in res.status and capped.iterations == 5
+    jit, ref = design_ipm_qmm(tm, PARAMS), design_ipm_qmm(tm, PARAMS, compiled=False)
+    rest = {"innovation": np.zeros(tm.n_states), "u_offset_n": 0.0, "tail_bound_n": PARAMS.u_max_n}
+    a = ref.step(np.zeros(ref.n), 1, **rest)  # type: ignore[arg-type]
+    b = jit.step(np.zeros(jit.n), 1, **rest)  # type: ignore[arg-type]
+    assert b.status == "optimal" and b.du == pytest.approx(a.du, abs=1e-9) and abs(b.cost_bound) < 1e-12
+
+
+def test_without_numba_iterates_in_numpy(tm: TrackingModel, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
+    monkeypatch.setitem(sys.modules, "controller.ipm_kernel", None)  # import fails as if numba were missing
+    monkeypatch.setattr(ipm_qmm, "_kernel", ipm_qmm._kernel.__wrapped__)  # uncached
+    with caplog.at_level(logging.WARNING, logger="controller.ipm_qmm"):
+        ipm = design_ipm_qmm(tm, PARAMS)
+    assert not ipm.compiled and "numba kernel unavailable" in caplog.text
+    kw = _random_inputs(np.random.default_rng(8), tm)
+    xi = kw.pop("xi")
+    res = ipm.step(xi, 2, **kw)  # type: ignore[arg-type]
+    assert res.status == "optimal" and ipm.stats.status == "solved"
