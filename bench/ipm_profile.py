@@ -28,16 +28,11 @@ from typing import Any
 
 import numpy as np
 
-from bench.run import machine, record_states, rig_params
+from bench.run import gc_out_of_timing, machine, record_states, rig_params, stats_ms
 from controller.fast_qmm import FastQmmController
 from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
 from controller.mpc import MpcParams, design_qmm
 from controller.stack import design_stack
-
-
-def _stats(ms: list[float]) -> dict[str, float]:
-    a = np.array(ms)
-    return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(np.max(a))}
 
 
 def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_repeats: int = 3) -> dict[str, Any]:
@@ -61,11 +56,7 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
     jit_vs_np: tuple[list[float], list[float]] = ([], [])
     it_diff: list[int] = []
     full = dict.fromkeys(ipms, 0)
-    gc_was_on = gc.isenabled()
-    gc.collect()
-    gc.freeze()
-    gc.disable()
-    try:
+    with gc_out_of_timing():
         for _ in range(repeats):
             for s in states:
                 res = {}
@@ -91,15 +82,11 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
                     jit_vs_np[1].append(abs(j.du - b.du))
                 it_diff.append(jit.stats.iterations - ipm.stats.iterations)
                 gc.collect(0)  # untimed, as in the loop
-    finally:
-        gc.unfreeze()
-        if gc_was_on:
-            gc.enable()
-    ref_st = _stats(times["qmm-du"])
+    ref_st = stats_ms(times["qmm-du"])
     out: dict[str, Any] = {"machine": machine(), "states": len(states), "repeats": repeats, "controllers": {}}
-    out["jit"] = {"compiled": jit.compiled, "warm_up_s": jit.compile_s, "design_s": design_jit_s, **_cache_stats()}
+    out["jit"] = {"compiled": jit.compiled, "warm_up_s": jit.compile_s, "design_s": design_jit_s, **_cachestats_ms()}
     for name, ts in times.items():
-        st = _stats(ts)
+        st = stats_ms(ts)
         st["ratio_median"] = st["median_ms"] / ref_st["median_ms"]
         st["ratio_p99"] = st["p99_ms"] / ref_st["p99_ms"]
         st["speedup_median"] = ref_st["median_ms"] / st["median_ms"]
@@ -137,19 +124,14 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
     # Each state alone_repeats times: all samples, and the least per state (what the solve itself takes,
     # without the machine's interruptions, which hit every solver of a run alike).
     alone = np.zeros((len(states), alone_repeats))
-    gc.collect()
-    gc.disable()
-    try:
+    with gc_out_of_timing(freeze=False):
         for r in range(alone_repeats):
             for i, s in enumerate(states):
                 t0 = time.perf_counter()
                 jit.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
                 alone[i, r] = (time.perf_counter() - t0) * 1e3
-    finally:
-        if gc_was_on:
-            gc.enable()
-    out["qmm-du-ipm-jit_alone"] = {"repeats": alone_repeats, **_stats(list(alone.ravel())),
-                                   "per_state_min": _stats(list(alone.min(axis=1)))}
+    out["qmm-du-ipm-jit_alone"] = {"repeats": alone_repeats, **stats_ms(list(alone.ravel())),
+                                   "per_state_min": stats_ms(list(alone.min(axis=1)))}
     # Second pass, phase timers on (they add a few us per phase, so not mixed into the timings above).
     ipm.profile = True
     phase: dict[str, float] = {}
@@ -165,7 +147,7 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
     return out
 
 
-def _cache_stats() -> dict[str, Any]:
+def _cachestats_ms() -> dict[str, Any]:
     """numba's cache hits and misses of the kernel in this process (a hit: loaded from disk, not compiled)."""
     try:
         from controller import ipm_kernel

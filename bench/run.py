@@ -21,13 +21,14 @@ tracking
 
 from __future__ import annotations
 
+import contextlib
 import gc
 import math
 import os
 import platform
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,8 +75,27 @@ def rmsd_percent(y: NDArray[np.float64], r: NDArray[np.float64]) -> float:
     return float(100.0 * np.sqrt(np.mean((y - r) ** 2)) / (np.max(r) - np.min(r)))
 
 
-def _stats_ms(ms: NDArray[np.float64]) -> dict[str, float]:
-    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)), "max_ms": float(np.max(ms))}
+@contextlib.contextmanager
+def gc_out_of_timing(*, freeze: bool = True) -> Iterator[None]:
+    """As in the control loop: the heap frozen, automatic collection off (collect untimed inside)."""
+    was_on = gc.isenabled()
+    gc.collect()
+    if freeze:
+        gc.freeze()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if freeze:
+            gc.unfreeze()
+        if was_on:
+            gc.enable()
+
+
+def stats_ms(ms: NDArray[np.float64] | list[float]) -> dict[str, float]:
+    """Median, p99 and max of timings [ms]."""
+    a = np.asarray(ms, dtype=float)
+    return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(np.max(a))}
 
 
 def record_states(n_states: int, *, profile: str = "fast", controller: str = "qmm-du-rt") -> list[StepInput]:
@@ -107,11 +127,7 @@ def bench_latency(states: list[StepInput], *, rt_repeats: int = 20) -> dict[str,
     ctls = {name: design_stack(rig_params(name, "fast")).controller for name in LATENCY_CONTROLLERS}
     times: dict[str, list[float]] = {name: [] for name in ctls}
     fallbacks = dict.fromkeys(ctls, 0)
-    gc_was_on = gc.isenabled()
-    gc.collect()
-    gc.freeze()
-    gc.disable()
-    try:
+    with gc_out_of_timing():
         for s in states:
             for name, ctl in ctls.items():
                 reps = rt_repeats if name == "qmm-du-rt" else 1
@@ -122,14 +138,10 @@ def bench_latency(states: list[StepInput], *, rt_repeats: int = 20) -> dict[str,
                     times[name].append((time.perf_counter() - t0) * 1e3)
                 fallbacks[name] += int(res.fallback)
             gc.collect(0)
-    finally:
-        gc.unfreeze()
-        if gc_was_on:
-            gc.enable()
-    ref = _stats_ms(np.array(times["qmm-du"]))
+    ref = stats_ms(np.array(times["qmm-du"]))
     out: dict[str, Any] = {"states": len(states), "controllers": {}}
     for name, ts in times.items():
-        st = _stats_ms(np.array(ts))
+        st = stats_ms(np.array(ts))
         st["ratio_median"] = st["median_ms"] / ref["median_ms"]
         st["ratio_p99"] = st["p99_ms"] / ref["p99_ms"]
         st["fallbacks"] = fallbacks[name]
