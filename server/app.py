@@ -11,10 +11,10 @@ from __future__ import annotations
 
 import asyncio
 import importlib
-import os
 import importlib.util
 import logging
 import math
+import os
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -31,7 +31,8 @@ from controller.params import ControllerName, ControllerParams, RigParams
 from server.auth import load_or_create_token
 from server.routes import auth, health, params, presets, sim, subjects, telemetry, trials
 from server.routes.telemetry import TelemetryHub
-from server.runtime import Runtime, RuntimeConfig
+from server.runtime import Runtime
+from server.runtime_types import RuntimeConfig
 from server.storage import open_store
 
 log = logging.getLogger(__name__)

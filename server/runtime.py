@@ -37,7 +37,6 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime
-from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
@@ -65,6 +64,12 @@ from devices.factory import (
 from devices.sim import SensorDrivenRig, SimRig
 from server.calibration import CalibrationFailed, CalibrationRecorder, arm_mismatch
 from server.loop import ControlLoop, LoopStats
+from server.runtime_types import (
+    ConflictError,
+    RedesignStatus,
+    RuntimeConfig,
+    RuntimeSnapshot,
+)
 from server.schemas import (
     SAMPLE_FIELDS,
     EventCreate,
@@ -76,65 +81,6 @@ from server.storage import NotFoundError, SampleWriter, Store, utc_now
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
-
-
-class ConflictError(RuntimeError):
-    """The request conflicts with the current state (HTTP 409)."""
-
-
-@dataclass(frozen=True)
-class RuntimeConfig:
-    """How the runtime is built.
-
-    ``device`` / ``force_sensor`` are spec strings of :mod:`devices.factory`;
-    ``stale_sensor_s`` the largest force-sample age that still allows force [s];
-    ``ramp_s`` the safety ramp duration [s].
-    """
-
-    params: RigParams
-    data_dir: Path
-    device: str = "sim"
-    force_sensor: str = "sim"
-    rate_hz: float = 200.0
-    stale_sensor_s: float = 0.1
-    miss_threshold: int = 20
-    ramp_s: float = 0.3
-
-
-@dataclass(frozen=True, slots=True)
-class RuntimeSnapshot:
-    """State after one tick (SI units). ``t_s`` is ``time.perf_counter`` time [s];
-    ``u_n`` the force actually commanded (after the safety envelope);
-    ``safety`` why force is being held at zero ('' when it is not)."""
-
-    tick: int
-    t_s: float
-    position_m: float
-    reference_m: float
-    reference_velocity_m_s: float
-    force_n: float
-    u_n: float
-    u_requested_n: float
-    region: int
-    phase: str
-    fracture: bool
-    fracture_just_happened: bool
-    tissue_force_n: float
-    solve_ms: float
-    status: str
-    trial_id: int | None
-    trial_t_s: float | None
-    safety: str
-    device_state: str
-    sensor_state: str
-    sensor_age_s: float
-
-
-@dataclass(frozen=True)
-class RedesignStatus:
-    state: str = "idle"  # idle | running | failed
-    progress: float = 1.0
-    error: str = ""
 
 
 @dataclass(frozen=True)

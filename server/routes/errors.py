@@ -9,7 +9,7 @@ from fastapi import HTTPException, status
 
 from controller.identification import ExcitationError
 from server.calibration import CalibrationFailed, NotApplicableError
-from server.runtime import ConflictError
+from server.runtime_types import ConflictError
 from server.storage import DuplicateError, NotFoundError
 
 T = TypeVar("T")

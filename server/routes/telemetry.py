@@ -22,7 +22,7 @@ from typing import Any, Literal
 import msgpack
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from server.runtime import RuntimeSnapshot
+from server.runtime_types import RuntimeSnapshot
 from server.schemas import FRAME_FIELDS, TelemetryHello
 
 router = APIRouter(tags=["telemetry"])

@@ -11,7 +11,8 @@ import pytest
 from controller.params import ControllerParams, ObserverParams, RigParams
 from controller.tissue import TissueParams
 from devices.base import DeviceState, DeviceStatus, ForceSample
-from server.runtime import ConflictError, Runtime, RuntimeConfig
+from server.runtime import Runtime
+from server.runtime_types import ConflictError, RuntimeConfig
 from server.schemas import TrialCreate
 from server.storage import open_store
 from tests.helpers import wait_until

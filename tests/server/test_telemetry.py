@@ -18,7 +18,7 @@ from starlette.websockets import WebSocketDisconnect
 from websockets.sync.client import connect
 
 from server.routes.telemetry import ClientQueue, TelemetryHub, frame_of
-from server.runtime import RuntimeSnapshot
+from server.runtime_types import RuntimeSnapshot
 
 SNAP = RuntimeSnapshot(
     tick=1, t_s=10.0, position_m=0.001, reference_m=0.002, reference_velocity_m_s=0.0, force_n=math.nan,

@@ -1,0 +1,71 @@
+"""The runtime's value types: its configuration, the per-tick snapshot, the redesign status, its conflict error.
+
+Separate from :mod:`server.runtime` so that readers of the snapshot (the
+telemetry hub, the scene) and the routes need not import the runtime.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from controller.params import RigParams
+
+
+class ConflictError(RuntimeError):
+    """The request conflicts with the current state (HTTP 409)."""
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """How the runtime is built.
+
+    ``device`` / ``force_sensor`` are spec strings of :mod:`devices.factory`;
+    ``stale_sensor_s`` the largest force-sample age that still allows force [s];
+    ``ramp_s`` the safety ramp duration [s].
+    """
+
+    params: RigParams
+    data_dir: Path
+    device: str = "sim"
+    force_sensor: str = "sim"
+    rate_hz: float = 200.0
+    stale_sensor_s: float = 0.1
+    miss_threshold: int = 20
+    ramp_s: float = 0.3
+
+
+@dataclass(frozen=True, slots=True)
+class RuntimeSnapshot:
+    """State after one tick (SI units). ``t_s`` is ``time.perf_counter`` time [s];
+    ``u_n`` the force actually commanded (after the safety envelope);
+    ``safety`` why force is being held at zero ('' when it is not)."""
+
+    tick: int
+    t_s: float
+    position_m: float
+    reference_m: float
+    reference_velocity_m_s: float
+    force_n: float
+    u_n: float
+    u_requested_n: float
+    region: int
+    phase: str
+    fracture: bool
+    fracture_just_happened: bool
+    tissue_force_n: float
+    solve_ms: float
+    status: str
+    trial_id: int | None
+    trial_t_s: float | None
+    safety: str
+    device_state: str
+    sensor_state: str
+    sensor_age_s: float
+
+
+@dataclass(frozen=True)
+class RedesignStatus:
+    state: str = "idle"  # idle | running | failed
+    progress: float = 1.0
+    error: str = ""
