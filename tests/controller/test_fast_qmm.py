@@ -15,6 +15,7 @@ from controller.params import ControllerParams, RigParams
 from controller.plant import model_set
 from controller.stack import design_stack
 from controller.tracking import TrackingModel, build_tracking_model
+from tests.controller.qmm_inputs import random_step_inputs
 
 PARAMS = MpcParams()
 
@@ -29,20 +30,6 @@ def pair(tm: TrackingModel) -> tuple[QmmController, FastQmmController]:
     return design_qmm("qmm-du", tm, PARAMS), design_fast_qmm(tm, PARAMS)
 
 
-def _random_inputs(rng: np.random.Generator, tm: TrackingModel) -> dict[str, object]:
-    """A state of closed-loop size: position error within 1 mm, rates within 10 mm/s, forces within 1 N."""
-    nz = tm.n_states
-    xi = np.concatenate([rng.uniform(-10, 10, nz - 1), rng.uniform(-1, 1, 1), rng.uniform(-1, 1, 1)])
-    xi[2] = rng.uniform(-1, 1)  # spring force state [N]
-    offset = float(rng.uniform(-3, 3))
-    return {
-        "xi": xi,
-        "innovation": rng.normal(0, 0.01, nz),
-        "u_offset_n": offset,
-        "tail_bound_n": PARAMS.u_max_n - abs(offset),
-    }
-
-
 @pytest.mark.parametrize("region", [0, 1, 2])
 def test_agrees_with_reference(pair: tuple[QmmController, FastQmmController], tm: TrackingModel, region: int) -> None:
     """At the shipped tolerance (1e-6 gap and feasibility) gamma agrees to ~1e-4; the optimum is
@@ -50,7 +37,7 @@ def test_agrees_with_reference(pair: tuple[QmmController, FastQmmController], tm
     ref, fast = pair
     rng = np.random.default_rng(100 + region)
     for _ in range(4):
-        kw = _random_inputs(rng, tm)
+        kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
         xi = kw.pop("xi")
         a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
         b = fast.step(xi, region, **kw)  # type: ignore[arg-type]
@@ -64,7 +51,7 @@ def test_agrees_with_reference_tight_tolerance(tm: TrackingModel) -> None:
     ref, fast = design_qmm("qmm-du", tm, tight), design_fast_qmm(tm, tight)
     rng = np.random.default_rng(7)
     for region in (0, 2):
-        kw = _random_inputs(rng, tm)
+        kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
         xi = kw.pop("xi")
         a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
         b = fast.step(xi, region, **kw)  # type: ignore[arg-type]

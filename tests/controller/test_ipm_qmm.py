@@ -15,6 +15,7 @@ from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
 from controller.mpc import MpcParams, QmmController, design_qmm
 from controller.plant import model_set
 from controller.tracking import TrackingModel, build_tracking_model
+from tests.controller.qmm_inputs import random_step_inputs
 
 PARAMS = MpcParams()
 
@@ -29,22 +30,13 @@ def trio(tm: TrackingModel) -> tuple[QmmController, FastQmmController, IpmQmmCon
     return design_qmm("qmm-du", tm, PARAMS), design_fast_qmm(tm, PARAMS), design_ipm_qmm(tm, PARAMS)
 
 
-def _random_inputs(rng: np.random.Generator, tm: TrackingModel) -> dict[str, object]:
-    """A state of closed-loop size (as in test_fast_qmm): errors within 10 mm(/s), forces within 1 N."""
-    nz = tm.n_states
-    xi = np.concatenate([rng.uniform(-10, 10, nz - 1), rng.uniform(-1, 1, 1), rng.uniform(-1, 1, 1)])
-    xi[2] = rng.uniform(-1, 1)
-    offset = float(rng.uniform(-3, 3))
-    return {"xi": xi, "innovation": rng.normal(0, 0.01, nz), "u_offset_n": offset, "tail_bound_n": PARAMS.u_max_n - abs(offset)}
-
-
 @pytest.mark.parametrize("region", [0, 1, 2])
 def test_agrees_with_reference_and_fast(trio: tuple[QmmController, FastQmmController, IpmQmmController], tm: TrackingModel, region: int) -> None:
     """Shipped tolerance (1e-6): the same bounds as qmm-du-fast's test (the optimum is flat in du)."""
     ref, fast, ipm = trio
     rng = np.random.default_rng(200 + region)
     for _ in range(4):
-        kw = _random_inputs(rng, tm)
+        kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
         xi = kw.pop("xi")
         a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
         f = fast.step(xi, region, **kw)  # type: ignore[arg-type]
@@ -62,7 +54,7 @@ def test_agrees_with_reference_tight_tolerance(tm: TrackingModel) -> None:
     ref, ipm = design_qmm("qmm-du", tm, tight), design_ipm_qmm(tm, tight, max_iter=80)
     rng = np.random.default_rng(17)
     for region in (0, 1, 2):
-        kw = _random_inputs(rng, tm)
+        kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
         xi = kw.pop("xi")
         a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
         b = ipm.step(xi, region, **kw)  # type: ignore[arg-type]
@@ -78,7 +70,7 @@ def test_eq13_second_pass_when_violated(tm: TrackingModel) -> None:
     p = MpcParams.model_construct(**{**PARAMS.model_dump(), "epsilon": 5.0})
     ref, ipm = design_qmm("qmm-du", tm, p), design_ipm_qmm(tm, p)
     rng = np.random.default_rng(3)
-    kw = _random_inputs(rng, tm)
+    kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
     xi = kw.pop("xi")
     a = ref.step(xi, 1, **kw)  # type: ignore[arg-type]
     b = ipm.step(xi, 1, **kw)  # type: ignore[arg-type]
@@ -88,7 +80,7 @@ def test_eq13_second_pass_when_violated(tm: TrackingModel) -> None:
 
 def test_iteration_cap_falls_back(tm: TrackingModel) -> None:
     ipm = design_ipm_qmm(tm, PARAMS, max_iter=5)
-    kw = _random_inputs(np.random.default_rng(5), tm)
+    kw = random_step_inputs(np.random.default_rng(5), tm, u_max_n=PARAMS.u_max_n)
     xi = kw.pop("xi")
     res = ipm.step(xi, 0, **kw)  # type: ignore[arg-type]
     assert res.fallback and "max_iter" in res.status and math.isfinite(res.du)
@@ -119,7 +111,7 @@ def test_compiled_agrees_with_numpy(tm: TrackingModel, epsilon: float) -> None:
     n_full = 0
     for k in range(18):
         region = k % 3
-        kw = _random_inputs(rng, tm)
+        kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
         xi = kw.pop("xi")
         a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
         b = jit.step(xi, region, **kw)  # type: ignore[arg-type]
@@ -138,7 +130,7 @@ def test_compiled_iteration_cap_and_zero_state(tm: TrackingModel) -> None:
     pytest.importorskip("numba")
     capped = design_ipm_qmm(tm, PARAMS, max_iter=5)
     assert capped.compiled
-    kw = _random_inputs(np.random.default_rng(5), tm)
+    kw = random_step_inputs(np.random.default_rng(5), tm, u_max_n=PARAMS.u_max_n)
     xi = kw.pop("xi")
     res = capped.step(xi, 0, **kw)  # type: ignore[arg-type]
     assert res.fallback and "max_iter" in res.status and capped.iterations == 5
@@ -155,7 +147,7 @@ def test_without_numba_iterates_in_numpy(tm: TrackingModel, monkeypatch: pytest.
     with caplog.at_level(logging.WARNING, logger="controller.ipm_qmm"):
         ipm = design_ipm_qmm(tm, PARAMS)
     assert not ipm.compiled and "numba kernel unavailable" in caplog.text
-    kw = _random_inputs(np.random.default_rng(8), tm)
+    kw = random_step_inputs(np.random.default_rng(8), tm, u_max_n=PARAMS.u_max_n)
     xi = kw.pop("xi")
     res = ipm.step(xi, 2, **kw)  # type: ignore[arg-type]
     assert res.status == "optimal" and ipm.stats.status == "solved"
