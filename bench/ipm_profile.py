@@ -28,7 +28,8 @@ from typing import Any
 
 import numpy as np
 
-from bench.run import gc_out_of_timing, machine, record_states, rig_params, stats_ms
+from bench.run import machine, record_states, rig_params
+from bench.timing import gc_out_of_timing, stats_ms
 from controller.fast_qmm import FastQmmController
 from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
 from controller.mpc import MpcParams, design_qmm

@@ -1,18 +1,25 @@
 """``sinusim bench``: solver latency, loop timing and tracking of the controllers, in one run.
 
-Three sections, each compared against a baseline measured in the same run
+Four sections, each compared against a baseline measured in the same run
 (the machine is shared and noisy, so only same-run ratios are meaningful):
 
 latency
     Per-step wall time (median, p99, max) of the cvxpy reference (qmm-du),
-    the direct Clarabel solve (qmm-du-fast) and the 1 kHz law (qmm-du-rt) on
-    one common set of recorded closed-loop states; calls are interleaved
-    state by state so that all three see the same machine load.
+    the direct Clarabel solve (qmm-du-fast), the interior-point solve
+    (qmm-du-ipm) and the 1 kHz law (qmm-du-rt) on one common set of recorded
+    closed-loop states; calls are interleaved state by state so that all see
+    the same machine load.
+host
+    The machine's timing floor (``bench.host_floor``), before and after the
+    loop cases: stalls seen by a thread that only reads the clock, the
+    lateness and misses of an ideal loop with no work, and (per loop row)
+    the misses those stalls alone cause to a tick of that row's compute time.
 loop
     ``server.loop.ControlLoop`` driving the simulated rig (``devices.sim``)
-    through the full ``ControlStack`` at 200 Hz (qmm-du-fast and qmm-du-rt)
-    and 1 kHz (qmm-du-rt), alone and with a thread that holds the GIL in
-    2 ms pure-Python bursts.
+    through the full ``ControlStack`` at 200 Hz (qmm-du-fast, qmm-du-ipm,
+    qmm-du-rt) and 1 kHz (qmm-du-rt), alone and with a thread that holds the
+    GIL in 2 ms pure-Python bursts; at 1 kHz also without real-time
+    scheduling and with an empty tick.
 tracking
     RMSD [% of the reference span] of every controller on the shipped
     profiles (``--quick``: the 'fast' profile only, since the cvxpy
@@ -21,20 +28,21 @@ tracking
 
 from __future__ import annotations
 
-import contextlib
 import gc
 import math
 import os
 import platform
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from bench.host_floor import probe_host, replay_misses
+from bench.timing import gc_out_of_timing, stats_ms
 from controller.params import ControllerParams, OperatorParams, RigParams
 from controller.plant import ArmParams
 from controller.profiles import SHIPPED_PROFILES, load_profile
@@ -73,29 +81,6 @@ def rig_params(controller: str, profile: str) -> RigParams:
 def rmsd_percent(y: NDArray[np.float64], r: NDArray[np.float64]) -> float:
     """100 RMS(y - r) / (max r - min r)."""
     return float(100.0 * np.sqrt(np.mean((y - r) ** 2)) / (np.max(r) - np.min(r)))
-
-
-@contextlib.contextmanager
-def gc_out_of_timing(*, freeze: bool = True) -> Iterator[None]:
-    """As in the control loop: the heap frozen, automatic collection off (collect untimed inside)."""
-    was_on = gc.isenabled()
-    gc.collect()
-    if freeze:
-        gc.freeze()
-    gc.disable()
-    try:
-        yield
-    finally:
-        if freeze:
-            gc.unfreeze()
-        if was_on:
-            gc.enable()
-
-
-def stats_ms(ms: NDArray[np.float64] | list[float]) -> dict[str, float]:
-    """Median, p99 and max of timings [ms]."""
-    a = np.asarray(ms, dtype=float)
-    return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(np.max(a))}
 
 
 def record_states(n_states: int, *, profile: str = "fast", controller: str = "qmm-du-rt") -> list[StepInput]:
@@ -158,11 +143,52 @@ def _gil_hog(stop: threading.Event) -> None:
         time.sleep(GIL_PAUSE_S)
 
 
+def _timed_loop(tick: Callable[[int, float], None], rate_hz: float, duration_s: float, *,
+                gil_bursts: bool, realtime: bool) -> tuple[Any, str]:
+    """``tick`` under ``ControlLoop`` for ``duration_s`` (optionally beside the GIL hog); its stats and priority."""
+    from server.loop import ControlLoop
+
+    loop = ControlLoop(tick, rate_hz=rate_hz, miss_threshold=10**9, window=int(rate_hz * duration_s) + 16,
+                       realtime=realtime)
+    stop = threading.Event()
+    hog = threading.Thread(target=_gil_hog, args=(stop,), daemon=True) if gil_bursts else None
+    if hog is not None:
+        hog.start()
+    loop.start()
+    try:
+        time.sleep(duration_s)
+    finally:
+        loop.stop()
+        stop.set()
+        if hog is not None:
+            hog.join()
+    return loop.stats(), loop.priority
+
+
+def _loop_row(st: Any, priority: str, *, rate_hz: float, controller: str, duration_s: float,
+              gil_bursts: bool, fallbacks: int) -> dict[str, Any]:
+    return {
+        "rate_hz": rate_hz,
+        "controller": controller,
+        "gil_bursts": gil_bursts,
+        "priority": priority,
+        "duration_s": duration_s,
+        "ticks": st.ticks,
+        "period_error_p50_ms": st.period_error_p50_ms,
+        "period_error_p99_ms": st.period_error_p99_ms,
+        "compute_p50_ms": st.compute_p50_ms,
+        "compute_p99_ms": st.compute_p99_ms,
+        "deadline_misses": st.deadline_misses,
+        "miss_percent": 100.0 * st.deadline_misses / max(1, st.ticks),
+        "controller_fallbacks": fallbacks,
+        "load_avg_1min": os.getloadavg()[0],
+    }
+
+
 def bench_loop(rate_hz: float, controller: str, duration_s: float, *, gil_bursts: bool,
                realtime: bool = True) -> dict[str, Any]:
     """Run the stack on the simulated rig under ``ControlLoop`` for ``duration_s``; its stats."""
     from devices.sim import SimRig
-    from server.loop import ControlLoop
 
     profile = "fast"
     params = rig_params(controller, profile)
@@ -179,38 +205,19 @@ def bench_loop(rate_hz: float, controller: str, duration_s: float, *, gil_bursts
         rig.haptic.command_force(out.u_n)
         fallbacks[0] += out.status.startswith("fallback")
 
-    loop = ControlLoop(tick, rate_hz=rate_hz, miss_threshold=10**9, window=int(rate_hz * duration_s) + 16,
-                       realtime=realtime)
-    stop = threading.Event()
-    hog = threading.Thread(target=_gil_hog, args=(stop,), daemon=True) if gil_bursts else None
-    if hog is not None:
-        hog.start()
-    loop.start()
     try:
-        time.sleep(duration_s)
+        st, priority = _timed_loop(tick, rate_hz, duration_s, gil_bursts=gil_bursts, realtime=realtime)
     finally:
-        loop.stop()
-        stop.set()
-        if hog is not None:
-            hog.join()
         rig.haptic.close()
-    st = loop.stats()
-    return {
-        "rate_hz": rate_hz,
-        "controller": controller,
-        "gil_bursts": gil_bursts,
-        "priority": loop.priority,
-        "duration_s": duration_s,
-        "ticks": st.ticks,
-        "period_error_p50_ms": st.period_error_p50_ms,
-        "period_error_p99_ms": st.period_error_p99_ms,
-        "compute_p50_ms": st.compute_p50_ms,
-        "compute_p99_ms": st.compute_p99_ms,
-        "deadline_misses": st.deadline_misses,
-        "miss_percent": 100.0 * st.deadline_misses / max(1, st.ticks),
-        "controller_fallbacks": fallbacks[0],
-        "load_avg_1min": os.getloadavg()[0],
-    }
+    return _loop_row(st, priority, rate_hz=rate_hz, controller=controller, duration_s=duration_s,
+                     gil_bursts=gil_bursts, fallbacks=fallbacks[0])
+
+
+def bench_empty_loop(rate_hz: float, duration_s: float, *, gil_bursts: bool) -> dict[str, Any]:
+    """``ControlLoop`` with a tick that does nothing: the loop's own timing, without controller or rig."""
+    st, priority = _timed_loop(lambda _i, _t: None, rate_hz, duration_s, gil_bursts=gil_bursts, realtime=True)
+    return _loop_row(st, priority, rate_hz=rate_hz, controller="(empty tick)", duration_s=duration_s,
+                     gil_bursts=gil_bursts, fallbacks=0)
 
 
 def bench_tracking(profiles: tuple[str, ...], controllers: tuple[str, ...]) -> dict[str, Any]:
@@ -260,14 +267,25 @@ def run(*, quick: bool, progress: Callable[[str], None] | None = None) -> dict[s
     say("latency")
     out["latency"] = bench_latency(states)
     duration = 10.0 if quick else 30.0
+    # The machine's floor, before and after the loop cases: what a loop with no work at all would see.
+    out["host"] = []
+    say("host timing floor")
+    out["host"].append(probe_host(duration_s=duration))
     out["loop"] = []
     for rate, name in LOOP_CASES:
         for gil in (False, True):
             say(f"loop {rate:g} Hz {name} gil={gil}")
             out["loop"].append(bench_loop(rate, name, duration, gil_bursts=gil))
-    for gil in (False, True):  # baseline of the same run: the 1 kHz loop without real-time scheduling
+    for gil in (False, True):  # baselines of the same run: no real-time scheduling; no work in the tick
         say(f"loop 1000 Hz qmm-du-rt gil={gil}, niceness only")
         out["loop"].append(bench_loop(1000.0, "qmm-du-rt", duration, gil_bursts=gil, realtime=False))
+        say(f"loop 1000 Hz empty tick gil={gil}")
+        out["loop"].append(bench_empty_loop(1000.0, duration, gil_bursts=gil))
+    say("host timing floor")
+    out["host"].append(probe_host(duration_s=duration))
+    for row in out["loop"]:  # the misses this machine alone would cause to a tick of that compute time
+        replays = [replay_misses(h, rate_hz=row["rate_hz"], compute_ms=row["compute_p50_ms"]) for h in out["host"]]
+        row["floor_miss_percent"] = float(np.mean([r["miss_percent"] for r in replays]))
     profiles = ("fast",) if quick else tuple(SHIPPED_PROFILES)
     say(f"tracking on {', '.join(profiles)}")
     out["tracking"] = bench_tracking(profiles, TRACKING_CONTROLLERS)
@@ -292,17 +310,36 @@ def format_report(res: dict[str, Any]) -> str:
         )
     lines += [
         "",
+        "### Host timing floor (a thread at the loop's priority spinning on the clock, no work)",
+        "",
+        ("| when | priority | s | stalls > 0.2 / 1 / 5 ms | max stall ms | time stalled % | of it charged as CPU % "
+         "| rate Hz | deadlines | lateness p50 ms | p99 ms | floor misses (%) |"),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for when, h in zip(("before the loop cases", "after"), res.get("host", []), strict=False):
+        st = h["stalls"]
+        for r in h["rates"]:
+            lines.append(
+                f"| {when} | {h['priority']} | {h['spun_s']:.0f} "
+                f"| {st['over_0.2_ms']} / {st['over_1_ms']} / {st['over_5_ms']} | {h['max_stall_ms']:.1f} "
+                f"| {h['stalled_percent']:.2f} | {h.get('stall_charged_as_cpu_percent', math.nan):.0f} | {r['rate_hz']:g} | {r['deadlines']} | {r['lateness_p50_ms']:.3f} "
+                f"| {r['lateness_p99_ms']:.3f} | {r['floor_misses']} ({r['floor_miss_percent']:.2f}) |"
+            )
+    lines += [
+        "",
         "### Control loop (ControlLoop + ControlStack + SimRig)",
         "",
-        "| rate Hz | controller | GIL bursts | priority | s | ticks | period err p50 ms | p99 ms | compute p50 ms | p99 ms | misses (%) | load |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ("| rate Hz | controller | GIL bursts | priority | s | ticks | period err p50 ms | p99 ms | compute p50 ms "
+         "| p99 ms | misses (%) | host floor % | load |"),
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["loop"]:
         lines.append(
             f"| {r['rate_hz']:g} | {r['controller']} | {'yes' if r['gil_bursts'] else 'no'} | {r.get('priority', '-')} "
             f"| {r['duration_s']:g} | {r['ticks']} "
             f"| {r['period_error_p50_ms']:.3f} | {r['period_error_p99_ms']:.3f} | {r['compute_p50_ms']:.3f} "
-            f"| {r['compute_p99_ms']:.3f} | {r['deadline_misses']} ({r['miss_percent']:.1f}) | {r.get('load_avg_1min', math.nan):.1f} |"
+            f"| {r['compute_p99_ms']:.3f} | {r['deadline_misses']} ({r['miss_percent']:.1f}) "
+            f"| {r.get('floor_miss_percent', math.nan):.2f} | {r.get('load_avg_1min', math.nan):.1f} |"
         )
     lines += [
         "",

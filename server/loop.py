@@ -52,6 +52,28 @@ GC_SLACK_S = (0.0008, 0.0015, 0.003)
 GC_EVERY_TICKS = (20, 400, 12000)
 
 
+
+def raise_thread_priority(*, realtime: bool) -> str:
+    """Raise the calling thread's scheduling priority (Linux, best effort); what it got.
+
+    Real-time FIFO first (``realtime``): no other process's thread preempts it
+    (the kernel's RT throttling still leaves 5 % to the rest); else niceness;
+    else normal priority. Returns ``"SCHED_FIFO 10"``, ``"nice -10"`` or ``"normal"``.
+    """
+    if realtime:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(LOOP_RT_PRIORITY))  # 0: this thread
+            return f"SCHED_FIFO {LOOP_RT_PRIORITY}"
+        except (AttributeError, PermissionError, OSError):
+            pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOOP_NICENESS)
+        return f"nice {LOOP_NICENESS}"
+    except (PermissionError, OSError) as exc:
+        log.info("thread runs at normal priority (%s)", exc)
+        return "normal"
+
+
 @dataclass(frozen=True, slots=True)
 class LoopStats:
     """Published timing statistics over the last ``window`` ticks (times in ms).
@@ -235,25 +257,8 @@ class ControlLoop:
             except Exception:  # noqa: BLE001 - the loop must survive a bad callback
                 log.exception("on_watchdog callback failed")
 
-    def _raise_priority(self) -> None:
-        # Real-time FIFO first: no other process's thread preempts the loop (the kernel's RT
-        # throttling still leaves 5 % to the rest); else niceness; else normal priority.
-        if self.realtime:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(LOOP_RT_PRIORITY))  # 0: this thread
-                self.priority = f"SCHED_FIFO {LOOP_RT_PRIORITY}"
-                return
-            except (AttributeError, PermissionError, OSError):
-                pass
-        try:
-            os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), LOOP_NICENESS)
-            self.priority = f"nice {LOOP_NICENESS}"
-        except (PermissionError, OSError) as exc:
-            log.info("control loop runs at normal priority (%s)", exc)
-            self.priority = "normal"
-
     def _run(self) -> None:
-        self._raise_priority()
+        self.priority = raise_thread_priority(realtime=self.realtime)
         period = self.period_s
         size = self._compute_ms.shape[0]
         t0 = time.perf_counter() + period
