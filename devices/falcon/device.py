@@ -6,6 +6,14 @@ firmware reports all three encoders homed. Until then forces are refused.
 After homing the ``ForceLimiter`` is engaged, so output ramps in over
 ``ramp_s`` and never exceeds ``force_limit_n``.
 
+Command watchdog: the I/O thread keeps sending the last requested force, so
+a control loop that hangs or dies would leave it on the hand. When no new
+command has arrived for ``command_timeout_s``, the I/O thread fades the
+commanded force to zero over ``COMMAND_FADE_S`` and the state becomes
+``stale`` (the runtime treats that as a reason to hold zero force and ramps
+back in once the device is ``ok`` again); the next command makes it ``ok``.
+The off-axis hold spring of 1-axis mode stays on: it is computed here.
+
 Axis convention (see docs/FALCON.md): positions are in metres in libnifalcon's
 device frame shifted to the workspace centre (x to the user's right, y up,
 z away from the user). The paper's single axis is ``axis`` ("x" by default,
@@ -45,6 +53,8 @@ HOMING_MESSAGE = (
 _AXES = {"x": 0, "y": 1, "z": 2}
 _MAX_CONSECUTIVE_ERRORS = 100
 _SILENCE_FAULT_S = 0.5
+#: Fade-out of the commanded force once the command watchdog fires [s].
+COMMAND_FADE_S = 0.05
 
 
 @dataclass(frozen=True)
@@ -117,6 +127,9 @@ class FalconDevice:
         Spring [N/m] and damper [N s/m] holding the off axes in 1-axis mode.
     velocity_cutoff_hz : float
         Cut-off of the first-order low-pass on the differentiated position [Hz].
+    command_timeout_s : float
+        Age of the last force command after which it is faded out (see the
+        module docstring) [s]; 0.1 s is 20 periods of the 200 Hz loop.
     firmware_retries : int
         Upload attempts before giving up.
     transport_opener : callable
@@ -138,6 +151,7 @@ class FalconDevice:
         hold_stiffness_n_m: float = 800.0,
         hold_damping_n_s_m: float = 4.0,
         velocity_cutoff_hz: float = 40.0,
+        command_timeout_s: float = 0.1,
         firmware_retries: int = 10,
         transport_opener: Callable[[int], FtdiTransport] = open_usb_transport,
     ) -> None:
@@ -145,7 +159,8 @@ class FalconDevice:
             raise ValueError(f"axes must be 1 or 3, got {axes!r}")
         if axis not in _AXES:
             raise ValueError(f"axis must be 'x', 'y' or 'z', got {axis!r}")
-        for name, value in (("loop_hz", loop_hz), ("homing_timeout_s", homing_timeout_s), ("velocity_cutoff_hz", velocity_cutoff_hz)):
+        for name, value in (("loop_hz", loop_hz), ("homing_timeout_s", homing_timeout_s), ("velocity_cutoff_hz", velocity_cutoff_hz),
+                            ("command_timeout_s", command_timeout_s)):
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name} must be a positive finite number, got {value!r}")
         self.index = index
@@ -160,6 +175,7 @@ class FalconDevice:
         self._k_hold = hold_stiffness_n_m
         self._b_hold = hold_damping_n_s_m
         self._vel_cutoff_hz = velocity_cutoff_hz
+        self._command_timeout_s = float(command_timeout_s)
         self._firmware_retries = firmware_retries
         self._opener = transport_opener
 
@@ -175,6 +191,8 @@ class FalconDevice:
         self._homed = False
         self._limiter.disengage()
         self._requested_n = np.zeros(3)
+        self._t_command: float | None = None  # armed by the first command: nothing is held before it
+        self._command_stale = False
         self._output_n = np.zeros(3)
         self._pos_m = kin.WORKSPACE_CENTRE_M.copy()
         self._vel_m_s = np.zeros(3)
@@ -310,6 +328,10 @@ class FalconDevice:
             if not self._homed:
                 raise FalconNotHomedError(f"the Falcon is not homed yet, so forces are refused: {HOMING_MESSAGE}")
             self._requested_n = force
+            self._t_command = time.monotonic()
+            if self._command_stale:
+                self._command_stale = False
+                self._status = DeviceStatus(DeviceState.OK)
 
     def _set_status(self, state: DeviceState, reason: str = "") -> None:
         with self._lock:
@@ -336,13 +358,29 @@ class FalconDevice:
         """Total force for this cycle [N] (called with the lock held)."""
         if not self._homed:
             return np.zeros(3)
-        force = self._requested_n.copy()
+        force = self._requested_n * self._command_fade(t)
         if self.axes == 1:
             off = [k for k in range(3) if k != self._axis_i]
             force[off] = -self._k_hold * (self._pos_m[off] - kin.WORKSPACE_CENTRE_M[off]) - self._b_hold * self._vel_m_s[off]
         magnitude = float(np.linalg.norm(force))
         allowed = self._limiter.apply(magnitude, t)
         return force * (allowed / magnitude) if magnitude > 0 else force
+
+    def _command_fade(self, t: float) -> float:
+        """1 while the last command is fresh, fading to 0 past the timeout (called with the lock held)."""
+        if self._t_command is None:
+            return 1.0
+        age = t - self._t_command
+        if age <= self._command_timeout_s:
+            return 1.0
+        if not self._command_stale and self._status.state is DeviceState.OK:
+            self._command_stale = True
+            self._status = DeviceStatus(
+                DeviceState.STALE,
+                f"no force command for {self._command_timeout_s * 1e3:.0f} ms (the control loop stalled or stopped): "
+                "commanded force faded out")
+            log.warning("Falcon %d: %s", self.index, self._status.reason)
+        return max(0.0, 1.0 - (age - self._command_timeout_s) / COMMAND_FADE_S)
 
     def _exchange(self, link: FtdiLink, units: NDArray[np.int64], leds: int) -> bool:
         """Send one command packet and take its status packet; True if one arrived."""

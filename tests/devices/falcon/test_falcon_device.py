@@ -96,7 +96,7 @@ def test_one_axis_mode_holds_y_and_z_with_a_spring(make_device: Make) -> None:
 
 
 def test_force_is_clamped_to_8n_and_ramped(make_device: Make) -> None:
-    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(ramp_s=0.4))
+    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(ramp_s=0.4, command_timeout_s=10.0))
     dev.open()
     dev.command_force(20.0)
     seen: list[tuple[float, float]] = []
@@ -116,8 +116,31 @@ def test_force_is_clamped_to_8n_and_ramped(make_device: Make) -> None:
     assert wait_for(lambda: abs(dev.output_force_n[0]) < 0.05)
 
 
+def test_command_watchdog_fades_a_force_the_loop_stopped_renewing(make_device: Make) -> None:
+    # A control loop that hangs leaves its last command behind: the I/O thread must not hold it on the hand.
+    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(ramp_s=0.0, command_timeout_s=0.1))
+    dev.open()
+    time.sleep(0.3)  # no command yet: nothing to fade, the device stays ok
+    assert dev.state.state is DeviceState.OK
+    t_end = time.monotonic() + 0.3
+    while time.monotonic() < t_end:  # a loop renewing its command every 5 ms keeps the force on
+        dev.command_force(4.0)
+        t_last = time.monotonic()
+        time.sleep(0.005)
+    assert dev.state.state is DeviceState.OK and dev.output_force_n[0] == pytest.approx(4.0, abs=0.05)
+    assert wait_for(lambda: dev.state.state is DeviceState.STALE, timeout_s=2.0)
+    assert time.monotonic() - t_last >= 0.1
+    assert "no force command for 100 ms" in dev.state.reason and "faded out" in dev.state.reason
+    assert wait_for(lambda: abs(fake.last_motor_force_n[0]) < 0.05, timeout_s=2.0)
+    assert time.monotonic() - t_last < 0.1 + 0.05 + 0.5  # timeout + fade, with slack for a loaded machine
+    assert abs(dev.output_force_n[0]) < 0.05 and dev.state.state is DeviceState.STALE  # stays off
+    dev.command_force(2.0)  # the loop is back: ok again, the new command applies
+    assert dev.state.state is DeviceState.OK
+    assert wait_for(lambda: dev.output_force_n[0] == pytest.approx(2.0, abs=0.05))
+
+
 def test_three_axis_mode(make_device: Make) -> None:
-    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(axes=3, ramp_s=0.0))
+    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(axes=3, ramp_s=0.0, command_timeout_s=10.0))
     dev.open()
     dev.command_force_3d([0.0, 3.0, 4.0])
     assert wait_for(lambda: np.allclose(fake.last_motor_force_n, [0, 3, 4], atol=0.05))
@@ -142,7 +165,7 @@ def test_disconnect_faults_with_reason(make_device: Make) -> None:
 
 
 def test_close_zeros_motors_and_joins_thread(make_device: Make) -> None:
-    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(ramp_s=0.0))
+    dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(ramp_s=0.0, command_timeout_s=10.0))
     dev.open()
     dev.command_force(5.0)
     assert wait_for(lambda: abs(fake.last_motor_force_n[0]) > 4.5)
@@ -159,3 +182,5 @@ def test_constructor_validates_options() -> None:
         FalconDevice(0, axis="w")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="loop_hz"):
         FalconDevice(0, loop_hz=0)
+    with pytest.raises(ValueError, match="command_timeout_s"):
+        FalconDevice(0, command_timeout_s=float("nan"))
