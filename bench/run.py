@@ -54,6 +54,9 @@ LATENCY_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "
 #: (rate [Hz], controller) pairs of the loop section.
 LOOP_CASES: tuple[tuple[float, str], ...] = (
     (200.0, "qmm-du-fast"), (200.0, "qmm-du-ipm"), (200.0, "qmm-du-rt"), (1000.0, "qmm-du-rt"))
+#: The 1 kHz loop's targets (issue 4): deadline misses [%] and period error p99 [ms], under load over 30 s.
+LOOP_TARGET_MISS_PERCENT = 0.1
+LOOP_TARGET_P99_MS = 0.2
 GIL_BURST_S = 0.002
 GIL_PAUSE_S = 0.003
 
@@ -258,6 +261,41 @@ def machine() -> dict[str, Any]:
     return {"nproc": os.cpu_count(), "cpu": cpu, "python": platform.python_version(), "load_avg": os.getloadavg()}
 
 
+def _add_floor(out: dict[str, Any]) -> None:
+    """Each loop row's ``floor_miss_percent``: the misses the recorded stalls alone cause to a tick of its compute time."""
+    for row in out["loop"]:
+        replays = [replay_misses(h, rate_hz=row["rate_hz"], compute_ms=row["compute_p50_ms"]) for h in out["host"]]
+        row["floor_miss_percent"] = float(np.mean([r["miss_percent"] for r in replays]))
+
+
+def run_floor(duration_s: float, *, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Only this machine's timing floor: the host probe, then an empty-tick loop at 1 kHz, ``duration_s`` each.
+
+    For checking a machine (the rig's, say) before the full benchmark: if the
+    empty tick already misses the 1 kHz loop targets, no controller will do
+    better on it.
+    """
+    say = progress if progress is not None else (lambda _msg: None)
+    out: dict[str, Any] = {"floor_only": True, "machine": machine()}
+    say("host timing floor")
+    out["host"] = [probe_host(duration_s=duration_s)]
+    say("loop 1000 Hz empty tick")
+    out["loop"] = [bench_empty_loop(1000.0, duration_s, gil_bursts=False)]
+    _add_floor(out)
+    out["verdict"] = [floor_verdict(row) for row in out["loop"]]
+    return out
+
+
+def floor_verdict(row: dict[str, Any]) -> str:
+    """One line: does a 1 kHz empty-tick loop row meet the 1 kHz loop targets?"""
+    max_miss, max_p99 = LOOP_TARGET_MISS_PERCENT, LOOP_TARGET_P99_MS
+    ok = row["miss_percent"] <= max_miss and row["period_error_p99_ms"] <= max_p99
+    return (f"{row['rate_hz']:g} Hz: an empty tick misses {row['miss_percent']:.2f} % (target <= {max_miss:g} %), "
+            f"period error p99 {row['period_error_p99_ms']:.3f} ms (target <= {max_p99:g} ms): "
+            + ("this machine can meet the loop targets" if ok else "this machine cannot meet the loop targets, "
+               "whatever the controller"))
+
+
 def run(*, quick: bool, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
     """All three sections; ``quick``: fewer states, 10 s loops, the 'fast' profile only."""
     say = progress if progress is not None else (lambda _msg: None)
@@ -283,9 +321,7 @@ def run(*, quick: bool, progress: Callable[[str], None] | None = None) -> dict[s
         out["loop"].append(bench_empty_loop(1000.0, duration, gil_bursts=gil))
     say("host timing floor")
     out["host"].append(probe_host(duration_s=duration))
-    for row in out["loop"]:  # the misses this machine alone would cause to a tick of that compute time
-        replays = [replay_misses(h, rate_hz=row["rate_hz"], compute_ms=row["compute_p50_ms"]) for h in out["host"]]
-        row["floor_miss_percent"] = float(np.mean([r["miss_percent"] for r in replays]))
+    _add_floor(out)
     profiles = ("fast",) if quick else tuple(SHIPPED_PROFILES)
     say(f"tracking on {', '.join(profiles)}")
     out["tracking"] = bench_tracking(profiles, TRACKING_CONTROLLERS)
@@ -296,8 +332,18 @@ def format_report(res: dict[str, Any]) -> str:
     """Markdown tables of a ``run`` result."""
     m = res["machine"]
     lines = [f"machine: {m['nproc']} x {m['cpu']}, Python {m['python']}, load {m['load_avg']}", ""]
-    lat = res["latency"]
-    lines += [
+    if "latency" in res:
+        lines += _latency_lines(res["latency"])
+    lines += _host_lines(res.get("host", [])) + _loop_lines(res["loop"])
+    if "tracking" in res:
+        lines += _tracking_lines(res["tracking"])
+    if "verdict" in res:
+        lines += ["", *res["verdict"]]
+    return "\n".join(lines)
+
+
+def _latency_lines(lat: dict[str, Any]) -> list[str]:
+    lines = [
         f"### Step latency ({lat['states']} recorded states, interleaved)",
         "",
         "| controller | median ms | p99 ms | max ms | median / qmm-du | p99 / qmm-du | fallbacks |",
@@ -308,7 +354,11 @@ def format_report(res: dict[str, Any]) -> str:
             f"| {name} | {s['median_ms']:.4f} | {s['p99_ms']:.4f} | {s['max_ms']:.3f} | {s['ratio_median']:.4f} "
             f"| {s['ratio_p99']:.4f} | {s['fallbacks']} |"
         )
-    lines += [
+    return lines
+
+
+def _host_lines(hosts: list[dict[str, Any]]) -> list[str]:
+    lines = [
         "",
         "### Host timing floor (a thread at the loop's priority spinning on the clock, no work)",
         "",
@@ -316,7 +366,7 @@ def format_report(res: dict[str, Any]) -> str:
          "| rate Hz | deadlines | lateness p50 ms | p99 ms | floor misses (%) |"),
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for when, h in zip(("before the loop cases", "after"), res.get("host", []), strict=False):
+    for when, h in zip(("before the loop cases", "after"), hosts, strict=False):
         st = h["stalls"]
         for r in h["rates"]:
             lines.append(
@@ -325,7 +375,11 @@ def format_report(res: dict[str, Any]) -> str:
                 f"| {h['stalled_percent']:.2f} | {h.get('stall_charged_as_cpu_percent', math.nan):.0f} | {r['rate_hz']:g} | {r['deadlines']} | {r['lateness_p50_ms']:.3f} "
                 f"| {r['lateness_p99_ms']:.3f} | {r['floor_misses']} ({r['floor_miss_percent']:.2f}) |"
             )
-    lines += [
+    return lines
+
+
+def _loop_lines(rows: list[dict[str, Any]]) -> list[str]:
+    lines = [
         "",
         "### Control loop (ControlLoop + ControlStack + SimRig)",
         "",
@@ -333,7 +387,7 @@ def format_report(res: dict[str, Any]) -> str:
          "| p99 ms | misses (%) | host floor % | load |"),
         "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for r in res["loop"]:
+    for r in rows:
         lines.append(
             f"| {r['rate_hz']:g} | {r['controller']} | {'yes' if r['gil_bursts'] else 'no'} | {r.get('priority', '-')} "
             f"| {r['duration_s']:g} | {r['ticks']} "
@@ -341,16 +395,20 @@ def format_report(res: dict[str, Any]) -> str:
             f"| {r['compute_p99_ms']:.3f} | {r['deadline_misses']} ({r['miss_percent']:.1f}) "
             f"| {r.get('floor_miss_percent', math.nan):.2f} | {r.get('load_avg_1min', math.nan):.1f} |"
         )
-    lines += [
+    return lines
+
+
+def _tracking_lines(tracking: dict[str, Any]) -> list[str]:
+    lines = [
         "",
         "### Tracking at 200 Hz",
         "",
         "| profile | controller | RMSD % | / qmm-du | fallbacks (relaxed) / steps | max abs u N | solve median ms | p99 ms |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for r in res["tracking"]["rows"]:
+    for r in tracking["rows"]:
         lines.append(
             f"| {r['profile']} | {r['controller']} | {r['rmsd_percent']:.3f} | {r['rmsd_vs_qmm_du']:.3f} "
             f"| {r['fallbacks']} ({r.get('relaxed', 0)}) / {r['steps']} | {r['max_abs_u_n']:.2f} | {r['solve_median_ms']:.3f} | {r['solve_p99_ms']:.3f} |"
         )
-    return "\n".join(lines)
+    return lines
