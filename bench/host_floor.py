@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from bench.timing import gc_out_of_timing
-from server.loop import raise_thread_priority
+from server.loop import next_slot, raise_thread_priority
 
 #: Gaps longer than these are counted as stalls [ms].
 STALL_EDGES_MS: tuple[float, ...] = (0.2, 1.0, 5.0)
@@ -43,10 +43,10 @@ def _spin(rates_hz: tuple[float, ...], duration_s: float, burst_s: float, rest_s
     clock = time.perf_counter
     cpu = time.thread_time
     charged = 0.0  # thread CPU time the kernel counted during the gaps [s]
+    periods = [1.0 / r for r in rates_hz]
     while spun < duration_s:
         span = min(burst_s, duration_s - spun)
         t0 = clock()
-        periods = [1.0 / r for r in rates_hz]
         slots = [1] * len(rates_hz)
         deadlines = [t0 + p for p in periods]
         last = t0
@@ -66,7 +66,7 @@ def _spin(rates_hz: tuple[float, ...], duration_s: float, burst_s: float, rest_s
                     lateness[j].append(late * 1e3)
                     if late > periods[j]:
                         misses[j] += 1
-                    slots[j] = max(slots[j] + 1, math.ceil((t - t0) / periods[j]))
+                    slots[j] = next_slot(slots[j], t, t0, periods[j])
                     deadlines[j] = t0 + slots[j] * periods[j]
         spun += t - t0
         bursts.append((t0, t))
@@ -92,8 +92,8 @@ def probe_host(*, rates_hz: tuple[float, ...] = (200.0, 1000.0), duration_s: flo
     ``bursts`` are the raw (start, end) ``perf_counter`` spans, for
     :func:`replay_misses`.
     """
-    if duration_s <= 0 or burst_s <= 0 or rest_s < 0:
-        raise ValueError(f"durations must be positive, got duration_s={duration_s}, burst_s={burst_s}")
+    if not all(math.isfinite(v) for v in (duration_s, burst_s, rest_s)) or duration_s <= 0 or burst_s <= 0 or rest_s < 0:
+        raise ValueError(f"need duration_s > 0, burst_s > 0 and rest_s >= 0 (finite), got {duration_s!r}, {burst_s!r}, {rest_s!r}")
     raw: dict[str, Any] = {}
     with gc_out_of_timing():
         th = threading.Thread(target=_spin, args=(rates_hz, duration_s, burst_s, rest_s, realtime, raw),
@@ -169,7 +169,7 @@ def replay_misses(probe: dict[str, Any], *, rate_hz: float, compute_ms: float) -
             ticks += 1
             if t > deadline + period:
                 misses += 1
-                slot = max(slot + 1, math.ceil((t - b0) / period))
+                slot = next_slot(slot, t, b0, period)
             else:
                 slot += 1
     return {"ticks": ticks, "misses": misses, "miss_percent": 100.0 * misses / max(1, ticks)}

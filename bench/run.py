@@ -36,7 +36,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -48,6 +48,9 @@ from controller.plant import ArmParams
 from controller.profiles import SHIPPED_PROFILES, load_profile
 from controller.simulation import simulate
 from controller.stack import ControlStack, design_stack
+
+if TYPE_CHECKING:
+    from server.loop import LoopStats
 
 TRACKING_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd")
 LATENCY_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt")
@@ -147,7 +150,7 @@ def _gil_hog(stop: threading.Event) -> None:
 
 
 def _timed_loop(tick: Callable[[int, float], None], rate_hz: float, duration_s: float, *,
-                gil_bursts: bool, realtime: bool) -> tuple[Any, str]:
+                gil_bursts: bool, realtime: bool) -> tuple[LoopStats, str]:
     """``tick`` under ``ControlLoop`` for ``duration_s`` (optionally beside the GIL hog); its stats and priority."""
     from server.loop import ControlLoop
 
@@ -168,7 +171,7 @@ def _timed_loop(tick: Callable[[int, float], None], rate_hz: float, duration_s: 
     return loop.stats(), loop.priority
 
 
-def _loop_row(st: Any, priority: str, *, rate_hz: float, controller: str, duration_s: float,
+def _loop_row(st: LoopStats, priority: str, *, rate_hz: float, controller: str, duration_s: float,
               gil_bursts: bool, fallbacks: int) -> dict[str, Any]:
     return {
         "rate_hz": rate_hz,

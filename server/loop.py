@@ -74,6 +74,14 @@ def raise_thread_priority(*, realtime: bool) -> str:
         return "normal"
 
 
+def next_slot(slot: int, t_s: float, t0_s: float, period_s: float) -> int:
+    """The slot after a tick of ``slot`` that ended late at ``t_s``: the slots already gone are skipped.
+
+    The schedule stays on the ideal timeline ``t0_s + k period_s``; missed slots are never replayed.
+    """
+    return max(slot + 1, math.ceil((t_s - t0_s) / period_s))
+
+
 @dataclass(frozen=True, slots=True)
 class LoopStats:
     """Published timing statistics over the last ``window`` ticks (times in ms).
@@ -282,8 +290,7 @@ class ControlLoop:
             if failed or t_end > next_deadline:
                 self._misses += 1
                 self._consecutive += 1
-                # Skip the slots already gone: the schedule stays on the ideal timeline.
-                slot = max(slot + 1, math.ceil((t_end - t0) / period))
+                slot = next_slot(slot, t_end, t0, period)
                 if self._consecutive >= self.miss_threshold and not self._tripped:
                     self._trip()
             else:

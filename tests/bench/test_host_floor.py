@@ -45,9 +45,10 @@ def test_replay_rejects_a_bad_compute_time(bad: float) -> None:
         replay_misses(_probe([]), rate_hz=1000.0, compute_ms=bad)
 
 
-def test_probe_rejects_a_non_positive_duration() -> None:
-    with pytest.raises(ValueError, match="duration"):
-        probe_host(duration_s=0.0)
+@pytest.mark.parametrize("bad", [0.0, -1.0, math.nan])
+def test_probe_rejects_a_bad_duration(bad: float) -> None:
+    with pytest.raises(ValueError, match="duration_s > 0"):
+        probe_host(duration_s=bad)
 
 
 def test_probe_sees_a_thread_that_holds_the_gil_as_stalls_and_floor_misses() -> None:
