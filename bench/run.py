@@ -54,6 +54,8 @@ if TYPE_CHECKING:
 
 TRACKING_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd")
 LATENCY_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt")
+#: Controllers also timed as the least of several calls per state (the reference and the fast solve).
+MIN_OF_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-ipm")
 #: (rate [Hz], controller) pairs of the loop section.
 LOOP_CASES: tuple[tuple[float, str], ...] = (
     (200.0, "qmm-du-fast"), (200.0, "qmm-du-ipm"), (200.0, "qmm-du-rt"), (1000.0, "qmm-du-rt"))
@@ -108,34 +110,48 @@ def record_states(n_states: int, *, profile: str = "fast", controller: str = "qm
     return [seen[i] for i in pick]
 
 
-def bench_latency(states: list[StepInput], *, rt_repeats: int = 20) -> dict[str, Any]:
+def bench_latency(states: list[StepInput], *, rt_repeats: int = 20, min_of: int = 3) -> dict[str, Any]:
     """Per-step latency of each controller on the same states, interleaved; ratios to qmm-du.
 
     As in the control loop (``server.loop``), the garbage collector is kept
     out of the timed calls: the heap is frozen, automatic collection is off
-    and generation 0 is collected between states, untimed.
+    and generation 0 is collected between states, untimed. For the
+    controllers of :data:`MIN_OF_CONTROLLERS`, each state is also solved
+    ``min_of`` - 1 more times after the interleaved call, and the least of
+    the ``min_of`` times is kept (``per_state_min``): a host stall seldom
+    hits every one of them, so its p99 is the solve's own tail.
     """
     ctls = {name: design_stack(rig_params(name, "fast")).controller for name in LATENCY_CONTROLLERS}
     times: dict[str, list[float]] = {name: [] for name in ctls}
+    least: dict[str, list[float]] = {name: [] for name in MIN_OF_CONTROLLERS}
     fallbacks = dict.fromkeys(ctls, 0)
+
+    def timed(ctl: Any, s: StepInput) -> tuple[float, Any]:
+        t0 = time.perf_counter()
+        res = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
+        return (time.perf_counter() - t0) * 1e3, res
+
     with gc_out_of_timing():
         for s in states:
             for name, ctl in ctls.items():
-                reps = rt_repeats if name == "qmm-du-rt" else 1
-                for _ in range(reps):
-                    t0 = time.perf_counter()
-                    res = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n,
-                                   tail_bound_n=s.tail_bound_n)
-                    times[name].append((time.perf_counter() - t0) * 1e3)
+                for _ in range(rt_repeats if name == "qmm-du-rt" else 1):
+                    ms, res = timed(ctl, s)
+                    times[name].append(ms)
                 fallbacks[name] += int(res.fallback)
+            for name, kept in least.items():
+                kept.append(min([times[name][-1]] + [timed(ctls[name], s)[0] for _ in range(min_of - 1)]))
             gc.collect(0)
     ref = stats_ms(np.array(times["qmm-du"]))
-    out: dict[str, Any] = {"states": len(states), "controllers": {}}
+    ref_least = stats_ms(np.array(least["qmm-du"]))
+    out: dict[str, Any] = {"states": len(states), "min_of": min_of, "controllers": {}}
     for name, ts in times.items():
-        st = stats_ms(np.array(ts))
+        st: dict[str, Any] = stats_ms(np.array(ts))
         st["ratio_median"] = st["median_ms"] / ref["median_ms"]
         st["ratio_p99"] = st["p99_ms"] / ref["p99_ms"]
         st["fallbacks"] = fallbacks[name]
+        if name in least:
+            st["per_state_min"] = stats_ms(np.array(least[name]))
+            st["per_state_min"]["ratio_p99"] = st["per_state_min"]["p99_ms"] / ref_least["p99_ms"]
         out["controllers"][name] = st
     return out
 
@@ -357,6 +373,12 @@ def _latency_lines(lat: dict[str, Any]) -> list[str]:
             f"| {name} | {s['median_ms']:.4f} | {s['p99_ms']:.4f} | {s['max_ms']:.3f} | {s['ratio_median']:.4f} "
             f"| {s['ratio_p99']:.4f} | {s['fallbacks']} |"
         )
+    mins = {name: s["per_state_min"] for name, s in lat["controllers"].items() if "per_state_min" in s}
+    if mins:
+        lines += ["", f"Least of {lat.get('min_of', 3)} calls per state (host stalls mostly filtered out):", "",
+                  "| controller | median ms | p99 ms | max ms | p99 / qmm-du |", "|---|---|---|---|---|"]
+        lines += [f"| {name} | {m['median_ms']:.4f} | {m['p99_ms']:.4f} | {m['max_ms']:.3f} | {m['ratio_p99']:.4f} |"
+                  for name, m in mins.items()]
     return lines
 
 
