@@ -18,7 +18,7 @@ import time
 from typing import Any
 
 from bench.host_floor import probe_host, replay_misses
-from bench.run import _gil_hog, bench_loop
+from bench.run import bench_loop, gil_hog
 
 #: Time the child needs to design its stack before the parent's bursts start [s].
 CHILD_DESIGN_S = 3.0
@@ -35,7 +35,7 @@ def loop_in_child(duration_s: float, *, parent_bursts: bool) -> dict[str, Any]:
     proc = ctx.Process(target=_child, args=(queue, duration_s))
     proc.start()
     stop = threading.Event()
-    hog = threading.Thread(target=_gil_hog, args=(stop,), daemon=True) if parent_bursts else None
+    hog = threading.Thread(target=gil_hog, args=(stop,), daemon=True) if parent_bursts else None
     if hog is not None:
         time.sleep(CHILD_DESIGN_S)
         hog.start()

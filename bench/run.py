@@ -156,7 +156,7 @@ def bench_latency(states: list[StepInput], *, rt_repeats: int = 20, min_of: int 
     return out
 
 
-def _gil_hog(stop: threading.Event) -> None:
+def gil_hog(stop: threading.Event) -> None:
     """Hold the GIL in ~2 ms pure-Python bursts (what a busy web thread does)."""
     while not stop.is_set():
         t_end = time.perf_counter() + GIL_BURST_S
@@ -173,7 +173,7 @@ def _timed_loop(tick: Callable[[int, float], None], rate_hz: float, duration_s: 
     loop = ControlLoop(tick, rate_hz=rate_hz, miss_threshold=10**9, window=int(rate_hz * duration_s) + 16,
                        realtime=realtime)
     stop = threading.Event()
-    hog = threading.Thread(target=_gil_hog, args=(stop,), daemon=True) if gil_bursts else None
+    hog = threading.Thread(target=gil_hog, args=(stop,), daemon=True) if gil_bursts else None
     if hog is not None:
         hog.start()
     loop.start()
