@@ -46,17 +46,22 @@ def test_agrees_with_reference(pair: tuple[QmmController, FastQmmController], tm
         assert b.du == pytest.approx(a.du, abs=2e-2)
 
 
-def test_agrees_with_reference_tight_tolerance(tm: TrackingModel) -> None:
+@pytest.mark.parametrize(("design", "seed", "regions", "cost_rel"), [
+    (design_fast_qmm, 7, (0, 2), 1e-5),
+    (lambda tm, p: design_ipm_qmm(tm, p, max_iter=80), 17, (0, 1, 2), 1e-6),
+], ids=["clarabel", "ipm"])
+def test_agrees_with_reference_tight_tolerance(tm: TrackingModel, design: Callable[..., DirectQmmController], seed: int,
+                                               regions: tuple[int, ...], cost_rel: float) -> None:
     tight = MpcParams(solver_tol=1e-9, solver_max_iter=300)
-    ref, fast = design_qmm("qmm-du", tm, tight), design_fast_qmm(tm, tight)
-    rng = np.random.default_rng(7)
-    for region in (0, 2):
+    ref, direct = design_qmm("qmm-du", tm, tight), design(tm, tight)
+    rng = np.random.default_rng(seed)
+    for region in regions:
         kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
         xi = kw.pop("xi")
         a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
-        b = fast.step(xi, region, **kw)  # type: ignore[arg-type]
+        b = direct.step(xi, region, **kw)  # type: ignore[arg-type]
         assert a.status == "optimal" and b.status == "optimal"
-        assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-5)
+        assert b.cost_bound == pytest.approx(a.cost_bound, rel=cost_rel)
         assert b.du == pytest.approx(a.du, abs=1e-3)
         assert np.allclose(b.psi, a.psi, rtol=1e-2, atol=1e-2 * np.abs(a.psi).max())
 

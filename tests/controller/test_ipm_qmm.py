@@ -49,21 +49,6 @@ def test_agrees_with_reference_and_fast(trio: tuple[QmmController, FastQmmContro
         assert -PARAMS.u_max_n - 1e-9 <= kw["u_offset_n"] + b.du <= PARAMS.u_max_n + 1e-9  # type: ignore[operator]
 
 
-def test_agrees_with_reference_tight_tolerance(tm: TrackingModel) -> None:
-    tight = MpcParams(solver_tol=1e-9, solver_max_iter=300)
-    ref, ipm = design_qmm("qmm-du", tm, tight), design_ipm_qmm(tm, tight, max_iter=80)
-    rng = np.random.default_rng(17)
-    for region in (0, 1, 2):
-        kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
-        xi = kw.pop("xi")
-        a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
-        b = ipm.step(xi, region, **kw)  # type: ignore[arg-type]
-        assert a.status == "optimal" and b.status == "optimal"
-        assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-6)
-        assert b.du == pytest.approx(a.du, abs=1e-3)
-        assert np.allclose(b.psi, a.psi, rtol=1e-2, atol=1e-2 * np.abs(a.psi).max())
-
-
 def test_eq13_second_pass_when_violated(tm: TrackingModel) -> None:
     """eq (13) is implied for epsilon <= 1 (module docstring); at epsilon = 5 (past the validated
     range, hence model_construct) it binds, the relaxed optimum violates it and the full problem is solved."""
