@@ -53,6 +53,10 @@ HOMING_MESSAGE = (
 _AXES = {"x": 0, "y": 1, "z": 2}
 _MAX_CONSECUTIVE_ERRORS = 100
 _SILENCE_FAULT_S = 0.5
+#: Sleep after a cycle that overran its period. A cycle is ~1-2 ms of Python (FK, Jacobian) on a
+#: slow host; without any sleep the thread re-took the GIL between numpy calls before a waiting
+#: thread could (the control loop, the server) and starved them: a 5 ms sleep took 35-325 ms.
+_OVERRUN_YIELD_S = 0.0002
 #: Fade-out of the commanded force once the command watchdog fires [s].
 COMMAND_FADE_S = 0.05
 
@@ -462,9 +466,8 @@ class FalconDevice:
                 return
             next_t += self._period_s
             delay = next_t - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            elif delay < -self._period_s:
+            time.sleep(max(delay, _OVERRUN_YIELD_S))
+            if delay < -self._period_s:
                 next_t = time.monotonic()  # fell behind: do not burst to catch up
         self._zero_motors(link)
 

@@ -58,13 +58,17 @@ def test_homing_timeout_error_names_the_fix(make_device: Make) -> None:
     assert fake.last_motor_units == (0, 0, 0)
 
 
-def test_io_loop_runs_near_1khz(make_device: Make) -> None:
+def test_io_loop_paces_itself_at_1khz_at_most(make_device: Make) -> None:
     dev, fake = make_device(firmware_loaded=True, homed=True)
     dev.open()
+    before, t0 = dev.stats.loops, time.monotonic()
     time.sleep(1.5)
     stats = dev.stats
-    # Generous: a loaded 2-core CI box may lose cycles; the loop never bursts above its rate.
-    assert 500 <= stats.loop_rate_hz <= 1100, stats
+    rate_hz = (stats.loops - before) / (time.monotonic() - t0)
+    # The loop never bursts above its rate. The lower bound is only liveness: the rate itself
+    # (913-950 Hz against this fake on an idle VM, under 500 Hz on a contended one, see
+    # docs/FALCON.md) is the machine's, not something a unit test on a shared box can hold.
+    assert 200 <= rate_hz <= 1100, (rate_hz, stats)
     assert stats.errors == 0 and stats.malformed == 0
     assert fake.packets_answered >= stats.loops
 
@@ -123,11 +127,21 @@ def test_command_watchdog_fades_a_force_the_loop_stopped_renewing(make_device: M
     time.sleep(0.3)  # no command yet: nothing to fade, the device stays ok
     assert dev.state.state is DeviceState.OK
     t_end = time.monotonic() + 0.3
+    checked = 0
     while time.monotonic() < t_end:  # a loop renewing its command every 5 ms keeps the force on
         dev.command_force(4.0)
         t_last = time.monotonic()
         time.sleep(0.005)
-    assert dev.state.state is DeviceState.OK and dev.output_force_n[0] == pytest.approx(4.0, abs=0.05)
+        state = dev.state.state
+        # Judged only when this thread really renewed within half the timeout: a host stall of
+        # over 100 ms between two commands is a stalled loop, and STALE is then the right answer.
+        if time.monotonic() - t_last < 0.05:
+            checked += 1
+            assert state is DeviceState.OK
+    assert checked >= 10
+    dev.command_force(4.0)
+    t_last = time.monotonic()
+    assert wait_for(lambda: dev.output_force_n[0] == pytest.approx(4.0, abs=0.05))
     assert wait_for(lambda: dev.state.state is DeviceState.STALE, timeout_s=2.0)
     assert time.monotonic() - t_last >= 0.1
     assert "no force command for 100 ms" in dev.state.reason and "faded out" in dev.state.reason
