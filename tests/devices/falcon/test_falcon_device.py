@@ -73,6 +73,20 @@ def test_io_loop_paces_itself_at_1khz_at_most(make_device: Make) -> None:
     assert fake.packets_answered >= stats.loops
 
 
+def test_io_loop_leaves_the_gil_to_other_threads(make_device: Make) -> None:
+    # The control loop and the server share the GIL with this thread. On a slow host a cycle
+    # overruns its 1 ms; without a sleep the thread kept the GIL and a 5 ms sleep elsewhere
+    # took 35-325 ms (measured), longer than the command watchdog's timeout.
+    dev, _ = make_device(firmware_loaded=True, homed=True, device=dict(command_timeout_s=10.0))
+    dev.open()
+    slept = []
+    for _ in range(40):
+        t0 = time.monotonic()
+        time.sleep(0.005)
+        slept.append(time.monotonic() - t0)
+    assert float(np.median(slept)) < 0.03, slept
+
+
 def test_position_and_velocity_follow_the_grip(make_device: Make) -> None:
     dev, fake = make_device(firmware_loaded=True, homed=True, device=dict(axes=3))
     dev.open()
@@ -91,7 +105,8 @@ def test_one_axis_mode_holds_y_and_z_with_a_spring(make_device: Make) -> None:
     assert wait_for(lambda: np.all(np.abs(fake.position_m[1:] - kin.WORKSPACE_CENTRE_M[1:]) < 1e-3), timeout_s=5.0)
     # ... and held against a 2 N push: about 2 N / 800 N/m = 2.5 mm.
     fake.set_hand_force([0.0, 2.0, -2.0])
-    time.sleep(1.0)
+    n0 = fake.packets_answered  # 1 s of the fake's time (1 ms per packet), however slow the host runs it
+    assert wait_for(lambda: fake.packets_answered - n0 >= 1000, timeout_s=10.0)
     offset = fake.position_m - kin.WORKSPACE_CENTRE_M
     assert 1.5e-3 < offset[1] < 3.5e-3 and -3.5e-3 < offset[2] < -1.5e-3
     # x stays free: a push on x moves it to the stop.
