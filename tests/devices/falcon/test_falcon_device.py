@@ -66,9 +66,9 @@ def test_io_loop_paces_itself_at_1khz_at_most(make_device: Make) -> None:
     stats = dev.stats
     rate_hz = (stats.loops - before) / (time.monotonic() - t0)
     # The loop never bursts above its rate. The lower bound is only liveness: the rate itself
-    # (913-950 Hz against this fake on an idle VM, under 500 Hz on a contended one, see
+    # (913-950 Hz against this fake on an idle VM, 177-500 Hz on a contended one, see
     # docs/FALCON.md) is the machine's, not something a unit test on a shared box can hold.
-    assert 200 <= rate_hz <= 1100, (rate_hz, stats)
+    assert 50 <= rate_hz <= 1100, (rate_hz, stats)
     assert stats.errors == 0 and stats.malformed == 0
     assert fake.packets_answered >= stats.loops
 
