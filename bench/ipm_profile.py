@@ -5,7 +5,8 @@
 Records closed-loop states as ``sinusim bench`` does (``bench.run.record_states``),
 then calls the four controllers state by state, interleaved, so that all see
 the same machine load (``qmm-du-ipm``: the numpy iterations, ``qmm-du-ipm-jit``:
-the numba kernel, what the stack runs). As in ``bench.run.bench_latency`` and the
+the numba kernel, what the stack runs; both from the cold start, see
+``bench.run.bench_latency`` for the warm start). As in ``bench.run.bench_latency`` and the
 control loop, the garbage collector is kept out of the timed calls. Prints one
 JSON object: per controller median, p99 and max step time [ms], ratios to qmm-du
 from the same run, fallbacks and iteration counts; the same for the kernel alone
@@ -43,9 +44,10 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
     fast = design_stack(rig_params("qmm-du-fast", "fast")).controller
     cp = ref.params.controller
     mpc = MpcParams(**{k: v for k, v in cp.model_dump().items() if k in MpcParams.model_fields})
-    ipm = design_ipm_qmm(ref.tracking, mpc, compiled=False)
+    # Cold starts: the states are spread over the run, and warm iterates would make the two paths' histories differ.
+    ipm = design_ipm_qmm(ref.tracking, mpc, compiled=False, warm_start=False)
     t0 = time.perf_counter()
-    jit = design_ipm_qmm(ref.tracking, mpc)
+    jit = design_ipm_qmm(ref.tracking, mpc, warm_start=False)
     design_jit_s = time.perf_counter() - t0
     assert isinstance(fast, FastQmmController) and isinstance(ipm, IpmQmmController)
     ctls = {"qmm-du": ref.controller, "qmm-du-fast": fast, "qmm-du-ipm": ipm, "qmm-du-ipm-jit": jit}

@@ -35,7 +35,7 @@ import platform
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 
 from bench.host_floor import probe_host, replay_misses
 from bench.timing import gc_out_of_timing, stats_ms
+from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
 from controller.params import ControllerParams, OperatorParams, RigParams
 from controller.plant import ArmParams
 from controller.profiles import SHIPPED_PROFILES, load_profile
@@ -54,8 +55,10 @@ if TYPE_CHECKING:
 
 TRACKING_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd")
 LATENCY_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt")
+#: The same-run baseline of the IPM's warm start: qmm-du-ipm with every solve from the fixed start.
+IPM_COLD = "qmm-du-ipm (cold start)"
 #: Controllers also timed as the least of several calls per state (the reference and the fast solve).
-MIN_OF_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-ipm")
+MIN_OF_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-ipm", IPM_COLD)
 #: (rate [Hz], controller) pairs of the loop section.
 LOOP_CASES: tuple[tuple[float, str], ...] = (
     (200.0, "qmm-du-fast"), (200.0, "qmm-du-ipm"), (200.0, "qmm-du-rt"), (1000.0, "qmm-du-rt"))
@@ -75,6 +78,7 @@ class StepInput:
     innovation: NDArray[np.float64]
     u_offset_n: float
     tail_bound_n: float
+    previous: StepInput | None = None  # the tick before, for controllers that carry state over (warm start)
 
 
 def rig_params(controller: str, profile: str) -> RigParams:
@@ -92,7 +96,7 @@ def rmsd_percent(y: NDArray[np.float64], r: NDArray[np.float64]) -> float:
 
 
 def record_states(n_states: int, *, profile: str = "fast", controller: str = "qmm-du-rt") -> list[StepInput]:
-    """Closed-loop controller inputs of a simulated run, ``n_states`` spread evenly over the profile."""
+    """Closed-loop controller inputs of a simulated run, ``n_states`` spread evenly over the profile, each with its predecessor."""
     params = rig_params(controller, profile)
     design = design_stack(params)
     ctl = design.controller
@@ -107,7 +111,7 @@ def record_states(n_states: int, *, profile: str = "fast", controller: str = "qm
     prof = load_profile(profile)
     simulate(prof.force_at, prof.duration_s, params=params, design=design)
     pick = np.linspace(0, len(seen) - 1, min(n_states, len(seen))).astype(int)
-    return [seen[i] for i in pick]
+    return [replace(seen[i], previous=seen[i - 1] if i > 0 else None) for i in pick]
 
 
 def bench_latency(states: list[StepInput], *, rt_repeats: int = 20, min_of: int = 3) -> dict[str, Any]:
@@ -119,14 +123,23 @@ def bench_latency(states: list[StepInput], *, rt_repeats: int = 20, min_of: int 
     controllers of :data:`MIN_OF_CONTROLLERS`, each state is also solved
     ``min_of`` - 1 more times after the interleaved call, and the least of
     the ``min_of`` times is kept (``per_state_min``): a host stall seldom
-    hits every one of them, so its p99 is the solve's own tail.
+    hits every one of them, so its p99 is the solve's own tail. Before each
+    timed call the controller steps, untimed, through the state's
+    predecessor, as in the loop (the IPM's warm start starts from it).
     """
     ctls = {name: design_stack(rig_params(name, "fast")).controller for name in LATENCY_CONTROLLERS}
+    ipm = ctls["qmm-du-ipm"]
+    if not isinstance(ipm, IpmQmmController):
+        raise TypeError(f"qmm-du-ipm designed a {type(ipm).__name__}")
+    ctls[IPM_COLD] = design_ipm_qmm(ipm.tm, ipm.params, warm_start=False)
     times: dict[str, list[float]] = {name: [] for name in ctls}
     least: dict[str, list[float]] = {name: [] for name in MIN_OF_CONTROLLERS}
     fallbacks = dict.fromkeys(ctls, 0)
 
     def timed(ctl: Any, s: StepInput) -> tuple[float, Any]:
+        if s.previous is not None:
+            p = s.previous
+            ctl.step(p.xi, p.region, innovation=p.innovation, u_offset_n=p.u_offset_n, tail_bound_n=p.tail_bound_n)
         t0 = time.perf_counter()
         res = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
         return (time.perf_counter() - t0) * 1e3, res

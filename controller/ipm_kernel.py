@@ -425,8 +425,11 @@ def _max_steps(mats: Array, blk: UArray, e32: NDArray[np.float32], first: UArray
 @numba.njit(**_JIT)
 def solve(f0: Array, d: Array, c: Array, blk: UArray, fptr: UArray, fp: UArray, fq: UArray, fv: Array,
           mats: Array, xh: Array, mc: Array, mm: Array, vecs: Array, e32: NDArray[np.float32], first: UArray, cand: Array, fvs: Array, fidx: UArray,
-          act: UArray, x: Array, out: Array, max_iter: int, tol: float, start: float, deadline: float) -> int:
+          act: UArray, x: Array, out: Array, max_iter: int, tol: float, start: float, warm: bool, deadline: float) -> int:
     """Solve min c'x s.t. D (F0 + sum x_i F_i) D >= 0 from S = Z = start I; x in place; a status code.
+
+    ``warm``: from the given x and S + start I, Z + start I, with S and Z as the last call on these
+    arrays left them (the numpy path's warm start).
 
     f0 is (nb, N, N), d (nb, N) the diagonal congruence, blk (bin, offset, size) per block, and
     F_i's entries of block j are e in [fptr[j m + i], fptr[j m + i + 1]): (fp[e], fq[e]) -> fv[e].
@@ -450,10 +453,16 @@ def solve(f0: Array, d: Array, c: Array, blk: UArray, fptr: UArray, fp: UArray, 
             for q in range(o, o + k):
                 f0s[bb, p, q] = f0[bb, p, q] * (d[bb, p] * d[bb, q])
                 norm2 += f0s[bb, p, q] * f0s[bb, p, q]
-                s[bb, p, q] = start if p == q else 0.0
-                z[bb, p, q] = start if p == q else 0.0
+                if warm:
+                    if p == q:
+                        s[bb, p, q] += start
+                        z[bb, p, q] += start
+                else:
+                    s[bb, p, q] = start if p == q else 0.0
+                    z[bb, p, q] = start if p == q else 0.0
     norm_f0 = 1.0 + math.sqrt(norm2)
-    x[:] = 0.0
+    if not warm:
+        x[:] = 0.0
     status = MAX_ITER
     ap_prev = ad_prev = 1.0
     for it in range(max_iter + 1):

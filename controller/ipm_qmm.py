@@ -37,7 +37,13 @@ HKM direction and Mehrotra's predictor-corrector:
   sets the centring parameter, reuses the last iteration's;
 * per tick, a diagonal congruence brings the state-dependent bounds to 1;
 * a fixed iteration cap and a wall-time limit; ``step`` never raises and
-  falls back (``QmmController._fallback``) if the solve is not accepted.
+  falls back (``QmmController._fallback``) if the solve is not accepted;
+* warm start (``warm_start``, on by default): each solve starts from the last
+  accepted solve's iterate (x, S, Z) with S and Z shifted by ``WARM_SHIFT`` I
+  into the cone's interior; the infeasible-start method accepts any such
+  point, and the problem and stopping test are unchanged, so the optimum is
+  the same to the tolerance. A warm solve that is not accepted is retried
+  from the cold start; ``reset`` forgets the iterate.
 
 The iterations run compiled (``controller.ipm_kernel``, numba, without the
 GIL) when numba imports, else, with a logged warning, in numpy
@@ -83,6 +89,10 @@ _trtri, _trsv = lapack.dtrtri, blas.dtrsv
 #: Starting point S = Z = START I (infeasible start; the scaled data are of order one). On the
 #: recorded states 1, 2, 5, 10 took a median of 11, 11, 12, 11 and at most 15, 13, 13, 13 iterations.
 START = 10.0
+#: Warm start: the last iterate's S and Z plus this times I. On 400 consecutive 200 Hz ticks of the
+#: ``fast`` profile the iterations fell from a median of 12 (p99 13) to 7 (p99 11) for 0.01 and 0.1,
+#: 8 (12) for 1e-3 and 10 (12) for 1; the first move differed from the cold start's by <= 1.4e-4 N.
+WARM_SHIFT = 0.1
 
 
 @dataclass
@@ -155,12 +165,17 @@ class IpmQmmController(DirectQmmController):
         Whether the iterations run in the numba kernel (asked for and numba available).
     compile_s : float
         Wall time of ``warm_up`` [s]: compiling the kernel, or loading it from numba's cache.
+    warm_start : bool
+        Start each solve from the last accepted one (see the module docstring).
     """
 
     def __init__(
         self, tm: TrackingModel, params: MpcParams, *, max_iter: int = 40, tol: float | None = None, time_limit_s: float | None = None,
-        compiled: bool = True,
+        compiled: bool = True, warm_start: bool = True,
     ) -> None:
+        self.warm_start = warm_start
+        self._warm: dict[bool, tuple[bool, Array]] = {}  # per packing: (compiled, x) of the last accepted solve
+        self._sz_warm: dict[bool, Array] = {}  # per packing: the numpy path's last [S; Z]
         self.max_iter = int(min(max_iter, params.solver_max_iter))
         self.tol = float(params.solver_tol if tol is None else tol)
         self.time_limit_s = params.solver_time_limit_s if time_limit_s is None else time_limit_s
@@ -286,21 +301,33 @@ class IpmQmmController(DirectQmmController):
         phi = phi + np.triu(phi, 1).T
         return phi, x[self._i_y : self._i_gamma].reshape(1, n), float(x[self._i_gamma]), float(x[self._i_du])
 
+    def reset(self) -> None:
+        """Forget the last feasible law, the counters and the warm-start iterate."""
+        super().reset()
+        self._warm.clear()
+        self._sz_warm.clear()
+
     # -- the solver -----------------------------------------------------------
     def _ipm(self, lmi: _PackedLmi, region: int, theta: Array, deadline: float, st: IpmStats) -> Array:
         """Solve one packed problem for ``theta``; return x (raise ValueError unless accepted)."""
         f0, d = self._scaled(lmi, region, theta)
-        if self.compiled and not self.profile:
-            x, status = self._iterate_compiled(lmi, region, f0, d, deadline, st)
-        else:
-            x, status = self._iterate_numpy(lmi, region, f0, d, deadline, st)
-        if status != "solved":
-            if status in ("max_iter", "time_limit") and max(st.pinf, st.dinf, st.gap) <= 100.0 * self.tol:
-                status = "inaccurate"  # a looser tolerance met at the cap
+        compiled = self.compiled and not self.profile
+        last = self._warm.pop(lmi.with_eq13, None)
+        x0 = last[1] if self.warm_start and last is not None and last[0] == compiled else None
+        while True:
+            if compiled:
+                x, status = self._iterate_compiled(lmi, region, f0, d, deadline, st, x0)
             else:
-                st.status = status
-                raise ValueError(f"ipm {status} after {st.iterations} it")
+                x, status = self._iterate_numpy(lmi, region, f0, d, deadline, st, x0)
+            if status != "solved" and status in ("max_iter", "time_limit") and max(st.pinf, st.dinf, st.gap) <= 100.0 * self.tol:
+                status = "inaccurate"  # a looser tolerance met at the cap
+            if status in ("solved", "inaccurate") or x0 is None or status == "time_limit":
+                break
+            x0 = None  # a warm start that failed: once more from the cold start
         st.status = status
+        if status not in ("solved", "inaccurate"):
+            raise ValueError(f"ipm {status} after {st.iterations} it")
+        self._warm[lmi.with_eq13] = (compiled, x.copy())
         return x
 
     def _scaled(self, lmi: _PackedLmi, region: int, theta: Array) -> tuple[Array, Array]:
@@ -317,22 +344,30 @@ class IpmQmmController(DirectQmmController):
         d[lmi.rows[2]] = 1.0 / math.sqrt(max(abs(theta[n + 1]), 1.0))
         return f0, d
 
-    def _iterate_compiled(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats) -> tuple[Array, str]:
-        """The loop of ``_iterate_numpy`` in ``controller.ipm_kernel`` (compiled, GIL released); (x, status)."""
+    def _iterate_compiled(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats,
+                          x0: Array | None) -> tuple[Array, str]:
+        """The loop of ``_iterate_numpy`` in ``controller.ipm_kernel`` (compiled, GIL released); (x, status).
+
+        Warm (``x0`` given): S and Z are the workspace's, where the last solve left them.
+        """
         k = _kernel()
         assert k is not None
         ws = self._work[lmi.with_eq13]
         nb, nn = lmi.nb, lmi.N
-        x = np.zeros(self.m)
+        x = np.zeros(self.m) if x0 is None else x0.copy()
         code = k.solve(f0.reshape(nb, nn, nn), d.reshape(nb, nn), self._c, lmi.blk, lmi.fptr[region], lmi.fp[region], lmi.fq[region],
                        lmi.fv[region], ws.mats, ws.xh, ws.mc, ws.mm, ws.vecs, ws.e32, ws.first, ws.cand, ws.fvs, ws.fidx, ws.act, x, ws.out, self.max_iter, self.tol,
-                       START, k.now() + (deadline - time.perf_counter()))
+                       START if x0 is None else WARM_SHIFT, x0 is not None, k.now() + (deadline - time.perf_counter()))
         st.iterations += int(ws.out[0])
         st.pinf, st.dinf, st.gap = float(ws.out[1]), float(ws.out[2]), float(ws.out[3])
         return x, str(k.STATUS[code])
 
-    def _iterate_numpy(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats) -> tuple[Array, str]:
-        """The interior-point loop in batched numpy (the reference implementation); (x, status)."""
+    def _iterate_numpy(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats,
+                       x0: Array | None) -> tuple[Array, str]:
+        """The interior-point loop in batched numpy (the reference implementation); (x, status).
+
+        Warm (``x0`` given): from x0 and the last [S; Z] of this packing plus ``WARM_SHIFT`` I.
+        """
         prof = self.profile
         ph = st.phase_s
         m, nb, nn = self.m, lmi.nb, lmi.N
@@ -345,8 +380,13 @@ class IpmQmmController(DirectQmmController):
         fmat = fmat * w.ravel()
         fcat = (fcat.reshape(nb, nn, m, nn) * w[:, :, None, :]).reshape(nb, nn, m * nn)
         norm_f0 = 1.0 + float(np.sqrt(f0 @ f0))
-        x = np.zeros(m)
-        sz = np.tile(np.eye(nn) * START, (2 * nb, 1, 1))  # [S; Z] in one stack, for batched calls
+        if x0 is None:
+            x = np.zeros(m)
+            sz = np.tile(np.eye(nn) * START, (2 * nb, 1, 1))  # [S; Z] in one stack, for batched calls
+        else:
+            x = x0.copy()
+            sz = self._sz_warm[lmi.with_eq13] + WARM_SHIFT * np.eye(nn)
+        self._sz_warm[lmi.with_eq13] = sz  # updated in place: the last iterate, for the next warm start
         s, z = sz[:nb], sz[nb:]
         dsz = np.empty_like(sz)  # [dS; dZ]
         tol = self.tol
@@ -490,7 +530,9 @@ class IpmQmmController(DirectQmmController):
                     phi, y, gamma, du = self._unpack(x)
         finally:
             self.iterations = st.iterations
-        return phi, y, gamma, du
+        # The bounds on du hold to the solver's tolerance (a warm start may end 1e-6 N outside,
+        # measured); the force bound |u| <= u_max is exact, so the move is clipped to it.
+        return phi, y, gamma, min(max(du, du_lo), du_hi)
 
 
 def _max_steps(lri: Array, dsz: Array, nb: int) -> tuple[float, float]:
@@ -522,15 +564,16 @@ def _tick(ph: dict[str, float], name: str, t0: float) -> float:
 
 def design_ipm_qmm(
     tm: TrackingModel, params: MpcParams | None = None, *, max_iter: int = 40, tol: float | None = None, time_limit_s: float | None = None,
-    compiled: bool = True,
+    compiled: bool = True, warm_start: bool = True,
 ) -> IpmQmmController:
     """Build the packed LMI data offline and compile (or load) the kernel; ``tol`` and ``time_limit_s`` default to
     ``params.solver_tol`` and ``params.solver_time_limit_s`` (gap and feasibility tolerance, as the reference's Clarabel).
 
-    ``compiled=False``: iterate in numpy (the reference implementation).
+    ``compiled=False``: iterate in numpy (the reference implementation); ``warm_start=False``: every solve
+    from the fixed starting point.
     """
     ctl = IpmQmmController(tm, params if params is not None else MpcParams(), max_iter=max_iter, tol=tol, time_limit_s=time_limit_s,
-                           compiled=compiled)
+                           compiled=compiled, warm_start=warm_start)
     ctl.warm_up()
     ctl.step(np.zeros(ctl.n), 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=1.0)
     ctl.reset()

@@ -95,17 +95,21 @@ def test_compiled_agrees_with_numpy(tm: TrackingModel, epsilon: float) -> None:
     rng = np.random.default_rng(23)
     n_full = 0
     for k in range(18):
-        region = k % 3
-        kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
-        xi = kw.pop("xi")
-        a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
-        b = jit.step(xi, region, **kw)  # type: ignore[arg-type]
-        assert a.status == "optimal" and b.status == "optimal"
-        assert jit.stats.full == ref.stats.full
-        n_full += int(jit.stats.full)
-        assert b.du == pytest.approx(a.du, abs=1e-6)  # same offset: the applied force u within 1e-6 N
-        assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-7)
-        assert abs(jit.iterations - ref.iterations) <= 1
+        # A cold solve, then a warm one from its iterate: both paths from the same point each time
+        # (over a longer history their iterates drift apart within the tolerance).
+        jit.reset()
+        ref.reset()
+        for region in (k % 3, (k + 1) % 3):
+            kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
+            xi = kw.pop("xi")
+            a = ref.step(xi, region, **kw)  # type: ignore[arg-type]
+            b = jit.step(xi, region, **kw)  # type: ignore[arg-type]
+            assert a.status == "optimal" and b.status == "optimal"
+            assert jit.stats.full == ref.stats.full
+            n_full += int(jit.stats.full)
+            assert b.du == pytest.approx(a.du, abs=1e-6)  # same offset: the applied force u within 1e-6 N
+            assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-7)
+            assert abs(jit.iterations - ref.iterations) <= 1
     assert (n_full > 0) == (epsilon > 1.0)
     assert len(ipm_kernel.solve.signatures) == 1  # one specialisation: nothing compiled in the loop
 
@@ -136,3 +140,43 @@ def test_without_numba_iterates_in_numpy(tm: TrackingModel, monkeypatch: pytest.
     xi = kw.pop("xi")
     res = ipm.step(xi, 2, **kw)  # type: ignore[arg-type]
     assert res.status == "optimal" and ipm.stats.status == "solved"
+
+
+@pytest.mark.parametrize("compiled", [True, False], ids=["kernel", "numpy"])
+def test_warm_start_same_optimum_fewer_iterations_and_reset(tm: TrackingModel, compiled: bool) -> None:
+    """Slowly moving inputs, as consecutive ticks are: the warm start lands on the cold start's optimum
+    (to the tolerance) in fewer iterations; after reset() a solve is the cold one again."""
+    if compiled:
+        pytest.importorskip("numba")
+    warm, cold = design_ipm_qmm(tm, PARAMS, compiled=compiled), design_ipm_qmm(tm, PARAMS, compiled=compiled, warm_start=False)
+    rng = np.random.default_rng(41)
+    kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
+    xi0 = kw.pop("xi")
+    it_warm = it_cold = 0
+    for k in range(30):
+        xi = xi0 * (1.0 + 0.01 * k) + rng.normal(0, 0.01, xi0.shape)
+        a = cold.step(xi, 1, **kw)  # type: ignore[arg-type]
+        b = warm.step(xi, 1, **kw)  # type: ignore[arg-type]
+        assert a.status == "optimal" and b.status == "optimal"
+        assert b.cost_bound == pytest.approx(a.cost_bound, rel=2e-4)
+        assert b.du == pytest.approx(a.du, abs=2e-2)  # the optimum is flat in du (as against the reference)
+        it_warm += warm.iterations
+        it_cold += cold.iterations
+    assert it_warm < 0.8 * it_cold, (it_warm, it_cold)
+    warm.reset()
+    a = cold.step(xi0, 1, **kw)  # type: ignore[arg-type]
+    b = warm.step(xi0, 1, **kw)  # type: ignore[arg-type]
+    assert warm.iterations == cold.iterations and b.du == pytest.approx(a.du, abs=1e-9)
+
+
+def test_failed_warm_start_is_retried_cold(tm: TrackingModel) -> None:
+    ipm, cold = design_ipm_qmm(tm, PARAMS), design_ipm_qmm(tm, PARAMS, warm_start=False)
+    kw = random_step_inputs(np.random.default_rng(43), tm, u_max_n=PARAMS.u_max_n)
+    xi = kw.pop("xi")
+    assert ipm.step(xi, 0, **kw).status == "optimal"  # type: ignore[arg-type]
+    compiled, x = ipm._warm[False]
+    ipm._warm[False] = (compiled, np.full_like(x, np.nan))  # an iterate the warm solve cannot start from
+    b = ipm.step(xi, 0, **kw)  # type: ignore[arg-type]
+    a = cold.step(xi, 0, **kw)  # type: ignore[arg-type]
+    assert b.status == "optimal" and ipm.stats.status == "solved" and ipm.fallbacks == 0
+    assert b.du == pytest.approx(a.du, abs=1e-9) and ipm.iterations >= cold.iterations
