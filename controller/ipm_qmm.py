@@ -319,7 +319,7 @@ class IpmQmmController(DirectQmmController):
                 x, status = self._iterate_compiled(lmi, region, f0, d, deadline, st, x0)
             else:
                 x, status = self._iterate_numpy(lmi, region, f0, d, deadline, st, x0)
-            if status != "solved" and status in ("max_iter", "time_limit") and max(st.pinf, st.dinf, st.gap) <= 100.0 * self.tol:
+            if status in ("max_iter", "time_limit") and max(st.pinf, st.dinf, st.gap) <= 100.0 * self.tol:
                 status = "inaccurate"  # a looser tolerance met at the cap
             if status in ("solved", "inaccurate") or x0 is None or status == "time_limit":
                 break
