@@ -82,14 +82,18 @@ class DirectQmmController(QmmController):
             zeta = self.T @ xi
             scale = max(float(zeta @ zeta), 1e-8)
             root = math.sqrt(scale)
+            du_lo, du_hi = (-p.u_max_n - u_offset_n - base) / root, (p.u_max_n - u_offset_n - base) / root
             phi, y, gamma, du = self.solve_lmi(
                 (self.A_v[region] @ zeta + self.T @ self._inn) / root,
                 region,
                 stage_sqrt=math.sqrt(max(float(xi @ self._q_orig @ xi), 0.0)) / root,
-                du_lo=(-p.u_max_n - u_offset_n - base) / root,
-                du_hi=(p.u_max_n - u_offset_n - base) / root,
+                du_lo=du_lo,
+                du_hi=du_hi,
                 tail_bound_n=max(tail_bound_n, p.tail_bound_min_n) / root,
             )
+            # The solver meets the du bounds to its tolerance (a warm-started IPM solve ended 1.7e-6 N
+            # outside, measured); the force bound |u| <= u_max is exact, so the move is clipped to it.
+            du = min(max(du, du_lo), du_hi)
             return self._accept(base, self.psi_of(phi, y), du * root, gamma * scale, t0)
         except Exception as exc:  # noqa: BLE001 - step() must never raise
             self.fallbacks += 1

@@ -530,9 +530,7 @@ class IpmQmmController(DirectQmmController):
                     phi, y, gamma, du = self._unpack(x)
         finally:
             self.iterations = st.iterations
-        # The bounds on du hold to the solver's tolerance (a warm start may end 1e-6 N outside,
-        # measured); the force bound |u| <= u_max is exact, so the move is clipped to it.
-        return phi, y, gamma, min(max(du, du_lo), du_hi)
+        return phi, y, gamma, du
 
 
 def _max_steps(lri: Array, dsz: Array, nb: int) -> tuple[float, float]:
