@@ -65,7 +65,7 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
                 res = {}
                 for name, ctl in ctls.items():
                     t0 = time.perf_counter()
-                    r = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
+                    r = s.step(ctl)
                     times[name].append((time.perf_counter() - t0) * 1e3)
                     res[name] = r
                     fallbacks[name] += int(r.fallback)
@@ -116,9 +116,9 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
         exact = design_qmm("qmm-du", ref.tracking, tp)
         errs: dict[str, tuple[list[float], list[float]]] = {k: ([], []) for k in ctls}
         for s in states:
-            e = exact.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
+            e = s.step(exact)
             for name, ctl in ctls.items():
-                r = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
+                r = s.step(ctl)
                 if not (e.fallback or r.fallback):
                     errs[name][0].append(abs(r.cost_bound - e.cost_bound) / max(abs(e.cost_bound), 1e-6))
                     errs[name][1].append(abs(r.du - e.du))
@@ -131,7 +131,7 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
         for r in range(alone_repeats):
             for i, s in enumerate(states):
                 t0 = time.perf_counter()
-                jit.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
+                s.step(jit)
                 alone[i, r] = (time.perf_counter() - t0) * 1e3
     out["qmm-du-ipm-jit_alone"] = {"repeats": alone_repeats, **stats_ms(list(alone.ravel())),
                                    "per_state_min": stats_ms(list(alone.min(axis=1)))}
@@ -140,7 +140,7 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
     phase: dict[str, float] = {}
     n_it = 0
     for s in states:
-        ipm.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
+        s.step(ipm)
         n_it += ipm.stats.iterations
         for k, v in ipm.stats.phase_s.items():
             phase[k] = phase.get(k, 0.0) + v

@@ -80,6 +80,11 @@ class StepInput:
     tail_bound_n: float
     previous: StepInput | None = None  # the tick before, for controllers that carry state over (warm start)
 
+    def step(self, ctl: Any) -> Any:
+        """``ctl.step`` on this input; its MpcStep."""
+        return ctl.step(self.xi, self.region, innovation=self.innovation, u_offset_n=self.u_offset_n,
+                        tail_bound_n=self.tail_bound_n)
+
 
 def rig_params(controller: str, profile: str) -> RigParams:
     """Rig parameters of a shipped profile (its arm) with ``controller``."""
@@ -138,10 +143,9 @@ def bench_latency(states: list[StepInput], *, rt_repeats: int = 20, min_of: int 
 
     def timed(ctl: Any, s: StepInput) -> tuple[float, Any]:
         if s.previous is not None:
-            p = s.previous
-            ctl.step(p.xi, p.region, innovation=p.innovation, u_offset_n=p.u_offset_n, tail_bound_n=p.tail_bound_n)
+            s.previous.step(ctl)
         t0 = time.perf_counter()
-        res = ctl.step(s.xi, s.region, innovation=s.innovation, u_offset_n=s.u_offset_n, tail_bound_n=s.tail_bound_n)
+        res = s.step(ctl)
         return (time.perf_counter() - t0) * 1e3, res
 
     with gc_out_of_timing():
