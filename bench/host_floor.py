@@ -1,9 +1,9 @@
 """The timing floor of this machine: what an ideal loop with no work would see.
 
-A thread at the control loop's priority (``server.loop.raise_thread_priority``)
+A thread at the control loop's priority (``sinusim.server.loop.raise_thread_priority``)
 spins on ``time.perf_counter`` and keeps the deadlines of ideal loops at the
 given rates, on the same ideal timeline and with the same skipping of slots
-gone as ``server.loop.ControlLoop``. Every gap between two consecutive clock
+gone as ``sinusim.server.loop.ControlLoop``. Every gap between two consecutive clock
 readings longer than 0.2 ms is time the thread did not run (the probe does no
 work and holds no lock: the OS or the hypervisor took the CPU away; the
 thread CPU time the kernel charged during the gaps tells which of the two). A
@@ -25,8 +25,8 @@ from typing import Any
 
 import numpy as np
 
-from bench.timing import gc_out_of_timing
-from server.loop import next_slot, raise_thread_priority
+from sinusim.bench.timing import gc_out_of_timing
+from sinusim.server.loop import next_slot, raise_thread_priority
 
 #: Gaps longer than these are counted as stalls [ms].
 STALL_EDGES_MS: tuple[float, ...] = (0.2, 1.0, 5.0)
@@ -135,7 +135,7 @@ def replay_misses(probe: dict[str, Any], *, rate_hz: float, compute_ms: float) -
     starts at its deadline or when the stall covering it ends, and runs for
     ``compute_ms`` of CPU, lengthened by every stall it overlaps; it misses
     when it ends after the next deadline, and the slots gone are skipped, as
-    in ``server.loop``. ``compute_ms = 0`` gives the probe's own floor.
+    in ``sinusim.server.loop``. ``compute_ms = 0`` gives the probe's own floor.
     """
     if not (math.isfinite(compute_ms) and compute_ms >= 0 and rate_hz > 0):
         raise ValueError(f"need compute_ms >= 0 and rate_hz > 0, got {compute_ms!r}, {rate_hz!r}")

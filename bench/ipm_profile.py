@@ -1,12 +1,12 @@
 """Step latency of qmm-du (cvxpy), qmm-du-fast (Clarabel) and the IPM (numpy and compiled) on the same recorded states.
 
-    python -m bench.ipm_profile [--states 300] [--repeats 1] [--alone-repeats 3] [--tight] [--out FILE]
+    python -m sinusim.bench.ipm_profile [--states 300] [--repeats 1] [--alone-repeats 3] [--tight] [--out FILE]
 
-Records closed-loop states as ``sinusim bench`` does (``bench.run.record_states``),
+Records closed-loop states as ``sinusim bench`` does (``sinusim.bench.run.record_states``),
 then calls the four controllers state by state, interleaved, so that all see
 the same machine load (``qmm-du-ipm``: the numpy iterations, ``qmm-du-ipm-jit``:
 the numba kernel, what the stack runs; both from the cold start, see
-``bench.run.bench_latency`` for the warm start). As in ``bench.run.bench_latency`` and the
+``sinusim.bench.run.bench_latency`` for the warm start). As in ``sinusim.bench.run.bench_latency`` and the
 control loop, the garbage collector is kept out of the timed calls. Prints one
 JSON object: per controller median, p99 and max step time [ms], ratios to qmm-du
 from the same run, fallbacks and iteration counts; the same for the kernel alone
@@ -29,12 +29,12 @@ from typing import Any
 
 import numpy as np
 
-from bench.run import machine, record_states, rig_params
-from bench.timing import gc_out_of_timing, stats_ms
-from controller.fast_qmm import FastQmmController
-from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
-from controller.mpc import MpcParams, design_qmm
-from controller.stack import design_stack
+from sinusim.bench.run import machine, record_states, rig_params
+from sinusim.bench.timing import gc_out_of_timing, stats_ms
+from sinusim.controller.mpc.fast_qmm import FastQmmController
+from sinusim.controller.mpc.ipm_qmm import IpmQmmController, design_ipm_qmm
+from sinusim.controller.mpc.qmm import MpcParams, design_qmm
+from sinusim.controller.stack import design_stack
 
 
 def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_repeats: int = 3) -> dict[str, Any]:
@@ -153,7 +153,7 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
 def _cachestats_ms() -> dict[str, Any]:
     """numba's cache hits and misses of the kernel in this process (a hit: loaded from disk, not compiled)."""
     try:
-        from controller import ipm_kernel
+        from sinusim.controller.mpc import ipm_kernel
     except ImportError:
         return {}
     st = ipm_kernel.solve.stats

@@ -5,7 +5,7 @@ temporary data dir, records ``/api/health`` loop figures over ``--seconds``
 with no client, then over ``--seconds`` with ``--clients`` telemetry clients
 reading as fast as they can, and prints one JSON object::
 
-    python -m bench.load_test [--clients 20] [--seconds 20] [--rate 200]
+    python -m sinusim.bench.load_test [--clients 20] [--seconds 20] [--rate 200]
 
 Deadline misses are the increase over each phase; the p99 figures cover the
 loop's last 2048 ticks (the stats window) at the end of the phase.
@@ -83,7 +83,7 @@ def main() -> None:
     url = f"http://127.0.0.1:{port}"
     with tempfile.TemporaryDirectory() as data_dir:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--viser-port", "0",
+            [sys.executable, "-m", "sinusim.cli", "serve", "--port", str(port), "--viser-port", "0",
              "--controller", "pd", "--rate", str(args.rate), "--data-dir", data_dir],
             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
         )

@@ -1,10 +1,10 @@
-"""Would the 1 kHz loop gain from its own process? ``python -m bench.process_isolation [--seconds 20]``.
+"""Would the 1 kHz loop gain from its own process? ``python -m sinusim.bench.process_isolation [--seconds 20]``.
 
-Runs the 1 kHz qmm-du-rt case of ``bench.run.bench_loop`` four ways, in one
+Runs the 1 kHz qmm-du-rt case of ``sinusim.bench.run.bench_loop`` four ways, in one
 run: in a thread beside the GIL-burst thread (what the server does today),
 in a spawned child process while the parent runs the GIL-burst thread (its
 own interpreter, so its own GIL), and both again without the bursts; then
-the host floor (``bench.host_floor``) replayed for the loop's tick. Prints
+the host floor (``sinusim.bench.host_floor``) replayed for the loop's tick. Prints
 one JSON object.
 """
 
@@ -17,8 +17,8 @@ import threading
 import time
 from typing import Any
 
-from bench.host_floor import probe_host, replay_misses
-from bench.run import bench_loop, gil_hog
+from sinusim.bench.host_floor import probe_host, replay_misses
+from sinusim.bench.run import bench_loop, gil_hog
 
 #: Time the child needs to design its stack before the parent's bursts start [s].
 CHILD_DESIGN_S = 3.0

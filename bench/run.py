@@ -10,12 +10,12 @@ latency
     closed-loop states; calls are interleaved state by state so that all see
     the same machine load.
 host
-    The machine's timing floor (``bench.host_floor``), before and after the
+    The machine's timing floor (``sinusim.bench.host_floor``), before and after the
     loop cases: stalls seen by a thread that only reads the clock, the
     lateness and misses of an ideal loop with no work, and (per loop row)
     the misses those stalls alone cause to a tick of that row's compute time.
 loop
-    ``server.loop.ControlLoop`` driving the simulated rig (``devices.sim``)
+    ``sinusim.server.loop.ControlLoop`` driving the simulated rig (``sinusim.devices.sim``)
     through the full ``ControlStack`` at 200 Hz (qmm-du-fast, qmm-du-ipm,
     qmm-du-rt) and 1 kHz (qmm-du-rt), alone and with a thread that holds the
     GIL in 2 ms pure-Python bursts; at 1 kHz also without real-time
@@ -41,17 +41,17 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
-from bench.host_floor import probe_host, replay_misses
-from bench.timing import gc_out_of_timing, stats_ms
-from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
-from controller.params import ControllerParams, OperatorParams, RigParams
-from controller.plant import ArmParams
-from controller.profiles import SHIPPED_PROFILES, load_profile
-from controller.simulation import simulate
-from controller.stack import ControlStack, design_stack
+from sinusim.bench.host_floor import probe_host, replay_misses
+from sinusim.bench.timing import gc_out_of_timing, stats_ms
+from sinusim.controller.models.plant import ArmParams
+from sinusim.controller.mpc.ipm_qmm import IpmQmmController, design_ipm_qmm
+from sinusim.controller.params import ControllerParams, OperatorParams, RigParams
+from sinusim.controller.simulation.closed_loop import simulate
+from sinusim.controller.simulation.profiles import SHIPPED_PROFILES, load_profile
+from sinusim.controller.stack import ControlStack, design_stack
 
 if TYPE_CHECKING:
-    from server.loop import LoopStats
+    from sinusim.server.loop import LoopStats
 
 TRACKING_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd")
 LATENCY_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt")
@@ -122,7 +122,7 @@ def record_states(n_states: int, *, profile: str = "fast", controller: str = "qm
 def bench_latency(states: list[StepInput], *, rt_repeats: int = 20, min_of: int = 3) -> dict[str, Any]:
     """Per-step latency of each controller on the same states, interleaved; ratios to qmm-du.
 
-    As in the control loop (``server.loop``), the garbage collector is kept
+    As in the control loop (``sinusim.server.loop``), the garbage collector is kept
     out of the timed calls: the heap is frozen, automatic collection is off
     and generation 0 is collected between states, untimed. For the
     controllers of :data:`MIN_OF_CONTROLLERS`, each state is also solved
@@ -185,7 +185,7 @@ def gil_hog(stop: threading.Event) -> None:
 def _timed_loop(tick: Callable[[int, float], None], rate_hz: float, duration_s: float, *,
                 gil_bursts: bool, realtime: bool) -> tuple[LoopStats, str]:
     """``tick`` under ``ControlLoop`` for ``duration_s`` (optionally beside the GIL hog); its stats and priority."""
-    from server.loop import ControlLoop
+    from sinusim.server.loop import ControlLoop
 
     loop = ControlLoop(tick, rate_hz=rate_hz, miss_threshold=10**9, window=int(rate_hz * duration_s) + 16,
                        realtime=realtime)
@@ -227,7 +227,7 @@ def _loop_row(st: LoopStats, priority: str, *, rate_hz: float, controller: str, 
 def bench_loop(rate_hz: float, controller: str, duration_s: float, *, gil_bursts: bool,
                realtime: bool = True) -> dict[str, Any]:
     """Run the stack on the simulated rig under ``ControlLoop`` for ``duration_s``; its stats."""
-    from devices.sim import SimRig
+    from sinusim.devices.sim import SimRig
 
     profile = "fast"
     params = rig_params(controller, profile)

@@ -13,10 +13,10 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.mpc import MpcParams
-from controller.plant import ArmParams
-from controller.tissue import TissueParams
-from controller.virtual_env import VirtualToolParams
+from sinusim.controller.models.plant import ArmParams
+from sinusim.controller.models.tissue import TissueParams
+from sinusim.controller.models.virtual_env import VirtualToolParams
+from sinusim.controller.mpc.qmm import MpcParams
 
 ControllerName = Literal["qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd"]
 CONTROLLER_NAMES: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd")

@@ -18,17 +18,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.fast_qmm import design_fast_qmm
-from controller.ipm_qmm import design_ipm_qmm
-from controller.mpc import MpcParams, MpcStep, QmmController, design_qmm
-from controller.observer import ObserverDesign, decay_rate_at, design_observer
-from controller.params import RigParams
-from controller.pd import PdController, design_pd
-from controller.rt_qmm import design_rt_qmm
-from controller.plant import model_set
-from controller.tissue import TissuePhase
-from controller.tracking import MM_PER_M, TrackingModel, build_tracking_model
-from controller.virtual_env import VirtualEnvironment
+from sinusim.controller.estimation.observer import ObserverDesign, decay_rate_at, design_observer
+from sinusim.controller.models.plant import model_set
+from sinusim.controller.models.tissue import TissuePhase
+from sinusim.controller.models.tracking import MM_PER_M, TrackingModel, build_tracking_model
+from sinusim.controller.models.virtual_env import VirtualEnvironment
+from sinusim.controller.mpc.fast_qmm import design_fast_qmm
+from sinusim.controller.mpc.ipm_qmm import design_ipm_qmm
+from sinusim.controller.mpc.pd import PdController, design_pd
+from sinusim.controller.mpc.qmm import MpcParams, MpcStep, QmmController, design_qmm
+from sinusim.controller.mpc.rt_qmm import design_rt_qmm
+from sinusim.controller.params import RigParams
 
 Controller = QmmController | PdController
 

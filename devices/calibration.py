@@ -25,7 +25,7 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from controller.paper import GRAM_FORCE_N, LOAD_CELL_CAPACITY_KGF
+from sinusim.controller.paper import GRAM_FORCE_N, LOAD_CELL_CAPACITY_KGF
 
 #: Standard gravity [N/kg] (1 kgf = 1000 gf).
 STANDARD_GRAVITY_N_PER_KG: float = 1000.0 * GRAM_FORCE_N

@@ -14,7 +14,7 @@ gets a new ``/dev/pts/N``; pass ``link_path`` and the emulator keeps a symlink
 there pointing at the current pty, so a reader given the link finds the new
 one after a reconnect.
 
-Run ``python -m devices.emulator --force 3.0`` to serve a constant force; it
+Run ``python -m sinusim.devices.emulator --force 3.0`` to serve a constant force; it
 prints the path for ``sinusim serve --force-sensor serial:PATH``.
 """
 
@@ -33,9 +33,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-from controller.paper import SERIAL_BAUD
-from devices.calibration import Calibration
-from devices.serial_sensor import PROTOCOLS, SEQ_MODULUS, WireProtocol, encode_ascii, encode_framed
+from sinusim.controller.paper import SERIAL_BAUD
+from sinusim.devices.calibration import Calibration
+from sinusim.devices.serial_sensor import PROTOCOLS, SEQ_MODULUS, WireProtocol, encode_ascii, encode_framed
 
 #: Bits on the wire per byte with 8N1 framing (start + 8 data + stop).
 BITS_PER_BYTE_8N1: int = 10
@@ -281,7 +281,7 @@ class FakeArduino:
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
-        prog="python -m devices.emulator",
+        prog="python -m sinusim.devices.emulator",
         description="Emulate the load-cell Arduino on a pseudo-terminal.",
     )
     parser.add_argument("--force", type=float, default=0.0, help="constant force [N]")

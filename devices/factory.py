@@ -13,7 +13,7 @@ Force sensor specs:
     :class:`~devices.replay.ReplayForceSensor` playing ``FILE.csv``.
 
 Haptic device specs: ``sim`` (returns ``None``, the simulated rig's device)
-and ``falcon[:INDEX]`` (``devices.falcon.open_falcon(INDEX)``, default 0).
+and ``falcon[:INDEX]`` (``sinusim.devices.falcon.open_falcon(INDEX)``, default 0).
 
 To add a device: implement the Protocol of :mod:`devices.base`, add a spec
 dataclass with a ``parse_*`` function here, and a branch in the ``make_*``
@@ -28,11 +28,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from controller.paper import SERIAL_BAUD
-from devices.base import DeviceStatus, ForceSensor, HapticDevice
-from devices.calibration import load_or_default
-from devices.replay import ReplayForceSensor
-from devices.serial_sensor import PROTOCOLS, SerialForceSensor, WireProtocol
+from sinusim.controller.paper import SERIAL_BAUD
+from sinusim.devices.base import DeviceStatus, ForceSensor, HapticDevice
+from sinusim.devices.calibration import load_or_default
+from sinusim.devices.replay import ReplayForceSensor
+from sinusim.devices.serial_sensor import PROTOCOLS, SerialForceSensor, WireProtocol
 
 FORCE_SENSOR_FORMS = "sim, serial:PORT[@BAUD][,framed], replay:FILE.csv"
 HAPTIC_DEVICE_FORMS = "sim, falcon[:INDEX]"
@@ -175,11 +175,11 @@ def make_haptic_device(spec: str, **kw: Any) -> HapticDevice | None:
     """Build the haptic device for ``spec``; ``None`` for ``sim`` (the rig's own).
 
     ``falcon[:INDEX]`` imports :mod:`devices.falcon` only here, so nothing else
-    needs it installed, and returns ``devices.falcon.open_falcon(INDEX, **kw)``.
+    needs it installed, and returns ``sinusim.devices.falcon.open_falcon(INDEX, **kw)``.
     """
     parsed = parse_haptic_spec(spec)
     if isinstance(parsed, SimSpec):
         return None
-    falcon = importlib.import_module("devices.falcon")
+    falcon = importlib.import_module("sinusim.devices.falcon")
     device: HapticDevice = falcon.open_falcon(parsed.index, **kw)
     return device

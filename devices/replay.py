@@ -2,7 +2,7 @@
 
 File format: CSV with a header row naming the columns ``t`` and ``force``
 (time [s], force [N]; other columns are ignored), at least one data row, finite
-values and strictly increasing ``t``, read by ``controller.profiles.read_force_csv``;
+values and strictly increasing ``t``, read by ``sinusim.controller.simulation.profiles.read_force_csv``;
 any violation raises a ``ValueError`` naming the file and the line (the header is line 1).
 
 Playback is real time from :meth:`ReplayForceSensor.open` on the injected
@@ -23,8 +23,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from controller.profiles import read_force_csv
-from devices.base import DeviceState, DeviceStatus, ForceSample
+from sinusim.controller.simulation.profiles import read_force_csv
+from sinusim.devices.base import DeviceState, DeviceStatus, ForceSample
 
 
 class ReplayForceSensor:

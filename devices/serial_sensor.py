@@ -37,9 +37,9 @@ from typing import Literal, NamedTuple
 
 import serial
 
-from controller.paper import SERIAL_BAUD
-from devices.base import DeviceState, DeviceStatus, ForceSample
-from devices.calibration import LOAD_CELL_CAPACITY_N, Calibration
+from sinusim.controller.paper import SERIAL_BAUD
+from sinusim.devices.base import DeviceState, DeviceStatus, ForceSample
+from sinusim.devices.calibration import LOAD_CELL_CAPACITY_N, Calibration
 
 WireProtocol = Literal["ascii", "framed"]
 PROTOCOLS: tuple[WireProtocol, ...] = ("ascii", "framed")

@@ -1,9 +1,9 @@
 """The simulated rig: true plant, simulated operator and load cell behind the device interfaces.
 
-``SimRig`` owns the physics from ``controller.simulation`` and runs in
+``SimRig`` owns the physics from ``sinusim.controller.simulation.closed_loop`` and runs in
 lockstep with the control loop: each force command holds for one control
 period ``step_s`` of simulated time, integrated at >= 2 kHz substeps, exactly
-as ``controller.simulation.simulate`` does. A late tick on a busy host thus
+as ``sinusim.controller.simulation.closed_loop.simulate`` does. A late tick on a busy host thus
 slows the simulation down instead of feeding the controller a plant that
 jumped by an unmodelled interval (which destabilises any discrete design).
 Its ``haptic`` and ``sensor`` attributes implement ``HapticDevice`` and
@@ -22,11 +22,11 @@ from __future__ import annotations
 import math
 import threading
 
-from controller.identification import HeldHandlePlant
-from controller.params import OperatorParams
-from controller.profiles import Profile, load_profile
-from controller.simulation import LoadCell, TruePlant
-from devices.base import DeviceReading, DeviceState, DeviceStatus, ForceLimiter, ForceSample, ForceSensor
+from sinusim.controller.estimation.identification import HeldHandlePlant
+from sinusim.controller.params import OperatorParams
+from sinusim.controller.simulation.closed_loop import LoadCell, TruePlant
+from sinusim.controller.simulation.profiles import Profile, load_profile
+from sinusim.devices.base import DeviceReading, DeviceState, DeviceStatus, ForceLimiter, ForceSample, ForceSensor
 
 SUBSTEP_S = 5e-4
 

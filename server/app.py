@@ -1,24 +1,24 @@
-"""The FastAPI application: settings, lifespan (store, runtime, telemetry, viser) and routers.
+"""The FastAPI application: settings, lifespan (store, runtime, telemetry, 3-D scene) and routers.
 
 ``create_app(settings)`` builds the app; its lifespan opens the store
 (recovering trials left ``running``), loads or generates the instructor
-token, starts the runtime and the telemetry hub, and, if ``web/scene.py``
-exists, the viser scene with ``start_scene(runtime.snapshot, port=...)``.
-The dashboard in ``web/static`` is served when ``index.html`` exists.
+token, starts the runtime and the telemetry hub. The presentation layer
+sits above this one, so it is handed in, never imported: ``static_dir``
+(the dashboard, served when it holds ``index.html``) and ``start_scene``
+(called as ``start_scene(runtime.snapshot, port=...)``). ``sinusim.web.app``
+passes both.
 """
 
 from __future__ import annotations
 
 import asyncio
-import importlib
-import importlib.util
 import logging
 import math
 import os
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
@@ -27,17 +27,28 @@ from fastapi.responses import FileResponse, JSONResponse
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.params import ControllerName, ControllerParams, RigParams
-from server.auth import load_or_create_token
-from server.routes import auth, health, params, presets, sim, subjects, telemetry, trials
-from server.routes.telemetry import TelemetryHub
-from server.runtime import Runtime
-from server.runtime_types import RuntimeConfig
-from server.storage import open_store
+from sinusim.controller.params import ControllerName, ControllerParams, RigParams
+from sinusim.server.auth import load_or_create_token
+from sinusim.server.routes import auth, health, params, presets, sim, subjects, telemetry, trials
+from sinusim.server.routes.telemetry import TelemetryHub
+from sinusim.server.runtime import Runtime
+from sinusim.server.runtime_types import RuntimeConfig
+from sinusim.server.storage import open_store
 
 log = logging.getLogger(__name__)
 
-STATIC_DIR = Path(__file__).resolve().parent.parent / "web" / "static"
+
+
+class SceneHandle(Protocol):
+    """A running 3-D scene, as ``start_scene`` returns it."""
+
+    url: str
+
+    def stop(self) -> None: ...
+
+
+#: ``start_scene(snapshot_fn, *, port)``: starts the scene thread, reading ``snapshot_fn()`` at its own rate.
+SceneStarter = Callable[..., SceneHandle]
 
 
 class Settings(BaseModel):
@@ -88,21 +99,21 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": _finite_json(jsonable_encoder(errors))}, status_code=422)
 
 
-def _start_scene(runtime: Runtime, port: int | None) -> tuple[Any, str | None]:
-    """Start ``web.scene`` if the web engineer's module exists; (handle, url) or (None, None)."""
-    if port is None or importlib.util.find_spec("web.scene") is None:
+def _start_scene(start_scene: SceneStarter | None, runtime: Runtime, port: int | None) -> tuple[Any, str | None]:
+    """Start the scene if one was given and a port is set; (handle, url) or (None, None)."""
+    if start_scene is None or port is None:
         return None, None
     try:
-        scene = importlib.import_module("web.scene")
-        handle = scene.start_scene(runtime.snapshot, port=port)
+        handle = start_scene(runtime.snapshot, port=port)
     except Exception:  # noqa: BLE001 - the scene is optional; the rig runs without it
         log.exception("viser scene failed to start; continuing without it")
         return None, None
     return handle, str(getattr(handle, "url", f"http://127.0.0.1:{port}"))
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
-    """The SinuSim app for ``settings``."""
+def create_app(settings: Settings | None = None, *, static_dir: Path | None = None,
+               start_scene: SceneStarter | None = None) -> FastAPI:
+    """The SinuSim app for ``settings``, serving ``static_dir`` and starting ``start_scene`` if given."""
     settings = settings if settings is not None else Settings()
 
     @asynccontextmanager
@@ -129,7 +140,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             os._exit(2)  # uvicorn would print a traceback for any exception raised here
         hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz)
         hub.start()
-        scene, viser_url = _start_scene(runtime, settings.viser_port)
+        scene, viser_url = _start_scene(start_scene, runtime, settings.viser_port)
         app.state.settings, app.state.store, app.state.runtime = settings, store, runtime
         app.state.instructor_token, app.state.telemetry, app.state.viser_url = token, hub, viser_url
         try:
@@ -146,11 +157,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_exception_handler(RequestValidationError, _validation_error)
     for module in (health, params, presets, trials, subjects, sim, telemetry, auth):
         app.include_router(module.router)
-    if (STATIC_DIR / "index.html").is_file():
-        app.mount("/static", StaticFiles(directory=STATIC_DIR), name="static")
+    if static_dir is not None and (static_dir / "index.html").is_file():
+        app.mount("/static", StaticFiles(directory=static_dir), name="static")
+        index_html = static_dir / "index.html"
 
         @app.get("/", include_in_schema=False)
         def index() -> FileResponse:
-            return FileResponse(STATIC_DIR / "index.html")
+            return FileResponse(index_html)
 
     return app

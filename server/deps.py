@@ -6,9 +6,9 @@ from typing import Annotated
 
 from fastapi import Depends, Header, HTTPException, Request, status
 
-from server.auth import bearer_token, token_matches
-from server.runtime import Runtime
-from server.storage import Store
+from sinusim.server.auth import bearer_token, token_matches
+from sinusim.server.runtime import Runtime
+from sinusim.server.storage import Store
 
 
 def get_runtime(request: Request) -> Runtime:

@@ -27,7 +27,7 @@ from typing import Any, Literal
 
 from mcap.writer import Writer
 
-from server.schemas import SAMPLE_FIELDS, SAMPLE_UNITS, SampleRow, TrialPublic
+from sinusim.server.schemas import SAMPLE_FIELDS, SAMPLE_UNITS, SampleRow, TrialPublic
 
 ExportFormat = Literal["csv", "json", "mcap", "zip"]
 MEDIA_TYPES: dict[str, str] = {

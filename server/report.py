@@ -19,9 +19,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from controller import paper  # noqa: E402
-from controller.metrics import compute_metrics  # noqa: E402
-from controller.reproduction import (  # noqa: E402
+from sinusim.controller import paper  # noqa: E402
+from sinusim.controller.assessment.metrics import compute_metrics  # noqa: E402
+from sinusim.controller.simulation.reproduction import (  # noqa: E402
     BenefitRow,
     IdentificationRow,
     observer_step_experiment,
@@ -40,9 +40,8 @@ def split_model(model: str) -> tuple[str, str]:
 
 def _run_one(profile: str, controller: str, model: str, rate_hz: float, out: str) -> str:
     """Worker: simulate one run and cache its traces (returns the cache path)."""
-    from controller.profiles import load_profile
-    from controller.simulation import simulate
-    from server.commands.simulate import rig_params_for
+    from sinusim.controller.simulation.closed_loop import simulate
+    from sinusim.controller.simulation.profiles import load_profile, rig_params_for
 
     prof = load_profile(profile)
     name, plant = split_model(model)

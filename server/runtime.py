@@ -42,42 +42,42 @@ from typing import Any, TypeVar
 import numpy as np
 from pydantic import BaseModel
 
-from controller.identification import CalibrationData
-from controller.metrics import compute_metrics
-from controller.params import REDESIGN_GROUPS, RigParams
-from controller.plant import ArmParams
-from controller.profiles import load_profile
-from controller.stack import ControlStack, StackDesign, design_stack
-from devices.base import (
+from sinusim.controller.assessment.metrics import compute_metrics
+from sinusim.controller.estimation.identification import CalibrationData
+from sinusim.controller.models.plant import ArmParams
+from sinusim.controller.params import REDESIGN_GROUPS, RigParams
+from sinusim.controller.simulation.profiles import load_profile
+from sinusim.controller.stack import ControlStack, StackDesign, design_stack
+from sinusim.devices.base import (
     DeviceState,
     DeviceStatus,
     ForceSample,
     ForceSensor,
     HapticDevice,
 )
-from devices.factory import (
+from sinusim.devices.factory import (
     make_force_sensor,
     make_haptic_device,
     parse_force_sensor_spec,
     parse_haptic_spec,
 )
-from devices.sim import SensorDrivenRig, SimRig
-from server.calibration import CalibrationFailed, CalibrationRecorder, arm_mismatch
-from server.loop import ControlLoop, LoopStats
-from server.runtime_types import (
+from sinusim.devices.sim import SensorDrivenRig, SimRig
+from sinusim.server.calibration import CalibrationFailed, CalibrationRecorder, arm_mismatch
+from sinusim.server.loop import ControlLoop, LoopStats
+from sinusim.server.runtime_types import (
     ConflictError,
     RedesignStatus,
     RuntimeConfig,
     RuntimeSnapshot,
 )
-from server.schemas import (
+from sinusim.server.schemas import (
     SAMPLE_FIELDS,
     EventCreate,
     SampleRow,
     TrialMetrics,
     TrialPublic,
 )
-from server.storage import NotFoundError, SampleWriter, Store, utc_now
+from sinusim.server.storage import NotFoundError, SampleWriter, Store, utc_now
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -91,7 +91,7 @@ class _ActiveTrial:
 
 
 def trial_metrics(rows: list[SampleRow], params: RigParams, *, rate_hz: float) -> TrialMetrics | None:
-    """``controller.metrics.compute_metrics`` of stored samples; ``None`` without samples."""
+    """``sinusim.controller.assessment.metrics.compute_metrics`` of stored samples; ``None`` without samples."""
     if not rows:
         return None
     col = dict(zip(SAMPLE_FIELDS, zip(*rows)))

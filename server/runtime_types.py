@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from controller.params import RigParams
+from sinusim.controller.params import RigParams
 
 
 class ConflictError(RuntimeError):

@@ -13,9 +13,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from controller.identification import MAX_EXCITATION_N, MULTISINE_PERIOD_S
-from controller.params import RigParams
-from controller.plant import ArmParams
+from sinusim.controller.estimation.identification import MAX_EXCITATION_N, MULTISINE_PERIOD_S
+from sinusim.controller.models.plant import ArmParams
+from sinusim.controller.params import RigParams
 
 TrialState = Literal["pending", "running", "completed", "aborted"]
 TRIAL_STATES: tuple[str, ...] = ("pending", "running", "completed", "aborted")
@@ -54,7 +54,7 @@ class EventPublic(EventBase):
 
 # -- metrics ----------------------------------------------------------------------
 class TrialMetrics(BaseModel):
-    """Metrics of one trial (``controller.metrics.compute_metrics`` of its stored samples; null where undefined)."""
+    """Metrics of one trial (``sinusim.controller.assessment.metrics.compute_metrics`` of its stored samples; null where undefined)."""
 
     model_config = ConfigDict(extra="forbid")
 

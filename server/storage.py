@@ -23,8 +23,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from controller.params import RigParams
-from server.schemas import (
+from sinusim.controller.params import RigParams
+from sinusim.server.schemas import (
     SAMPLE_FIELDS,
     ArmCalibrationPublic,
     EventCreate,

@@ -24,7 +24,7 @@ import numpy as np
 import numpy.typing as npt
 import viser
 
-from controller.tissue import TissueParams
+from sinusim.controller.models.tissue import TissueParams
 
 #: Scene update rate [Hz].
 SCENE_RATE_HZ: float = 30.0

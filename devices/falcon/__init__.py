@@ -4,7 +4,7 @@
 (unopened); ``list_falcons()`` lists the Falcons on USB. See docs/FALCON.md.
 """
 
-from devices.falcon.device import FalconDevice, FalconReading3D, FalconStats, open_falcon
-from devices.falcon.transport import FalconInfo, list_falcons
+from sinusim.devices.falcon.device import FalconDevice, FalconReading3D, FalconStats, open_falcon
+from sinusim.devices.falcon.transport import FalconInfo, list_falcons
 
 __all__ = ["FalconDevice", "FalconInfo", "FalconReading3D", "FalconStats", "list_falcons", "open_falcon"]

@@ -37,12 +37,12 @@ import numpy as np
 import usb.core
 from numpy.typing import ArrayLike, NDArray
 
-from devices.base import DeviceReading, DeviceState, DeviceStatus, ForceLimiter
-from devices.falcon import kinematics as kin
-from devices.falcon.errors import FalconError, FalconHomingError, FalconNotHomedError
-from devices.falcon.firmware import ensure_firmware
-from devices.falcon.protocol import LED_BLUE, LED_GREEN, LED_RED, FalconStatus, PacketAssembler, encode_command
-from devices.falcon.transport import FtdiLink, FtdiTransport, open_usb_transport
+from sinusim.devices.base import DeviceReading, DeviceState, DeviceStatus, ForceLimiter
+from sinusim.devices.falcon import kinematics as kin
+from sinusim.devices.falcon.errors import FalconError, FalconHomingError, FalconNotHomedError
+from sinusim.devices.falcon.firmware import ensure_firmware
+from sinusim.devices.falcon.protocol import LED_BLUE, LED_GREEN, LED_RED, FalconStatus, PacketAssembler, encode_command
+from sinusim.devices.falcon.transport import FtdiLink, FtdiTransport, open_usb_transport
 
 log = logging.getLogger(__name__)
 
@@ -103,7 +103,7 @@ class FalconReading3D:
 
 
 class FalconDevice:
-    """Novint Falcon over USB, implementing ``devices.base.HapticDevice``.
+    """Novint Falcon over USB, implementing ``sinusim.devices.base.HapticDevice``.
 
     Parameters
     ----------

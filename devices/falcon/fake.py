@@ -28,10 +28,10 @@ import numpy as np
 import usb.core
 from numpy.typing import ArrayLike, NDArray
 
-from devices.falcon import kinematics as kin
-from devices.falcon import transport as ft
-from devices.falcon.errors import FalconProtocolError
-from devices.falcon.protocol import PACKET_SIZE, START_BYTE, decode_command, encode_status
+from sinusim.devices.falcon import kinematics as kin
+from sinusim.devices.falcon import transport as ft
+from sinusim.devices.falcon.errors import FalconProtocolError
+from sinusim.devices.falcon.protocol import PACKET_SIZE, START_BYTE, decode_command, encode_status
 
 _MODEM_STATUS = bytes([0x31, 0x60])  # typical FT232 modem/line status bytes
 

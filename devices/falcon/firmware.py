@@ -16,9 +16,9 @@ from pathlib import Path
 
 import usb.core
 
-from devices.falcon.errors import FalconFirmwareMissingError, FalconFirmwareUploadError
-from devices.falcon.protocol import PacketAssembler, encode_command
-from devices.falcon.transport import FtdiLink
+from sinusim.devices.falcon.errors import FalconFirmwareMissingError, FalconFirmwareUploadError
+from sinusim.devices.falcon.protocol import PacketAssembler, encode_command
+from sinusim.devices.falcon.transport import FtdiLink
 
 FIRMWARE_ENV_VAR = "SINUSIM_FALCON_FIRMWARE"
 UPLOAD_CHUNK_BYTES = 62  # FalconFirmware.cpp: 64-byte USB packets minus the FTDI header

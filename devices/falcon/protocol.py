@@ -20,7 +20,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from devices.falcon.errors import FalconProtocolError
+from sinusim.devices.falcon.errors import FalconProtocolError
 
 PACKET_SIZE = 16
 START_BYTE = 0x3C  # '<'

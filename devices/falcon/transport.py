@@ -4,7 +4,7 @@ Two layers:
 
 * ``FtdiTransport`` - the raw USB calls (vendor control-out, bulk write to
   endpoint 0x02, bulk read from endpoint 0x81). ``PyUsbFtdiTransport``
-  implements it with pyusb; ``devices.falcon.fake.FakeFalcon`` replaces it.
+  implements it with pyusb; ``sinusim.devices.falcon.fake.FakeFalcon`` replaces it.
 * ``FtdiLink`` - the FTDI set-up and framing on top of it, as libnifalcon's
   ``src/comm/FalconCommLibUSB.cpp`` does it: purge, latency timer, baud
   divisor, the DTR/RTS sequence and handshake for the firmware loader, and
@@ -25,7 +25,7 @@ from typing import Any, Protocol
 import usb.core
 import usb.util
 
-from devices.falcon.errors import (
+from sinusim.devices.falcon.errors import (
     UDEV_HINT,
     FalconFirmwareUploadError,
     FalconNotFoundError,

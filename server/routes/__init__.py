@@ -1,1 +1,1 @@
-"""One ``APIRouter`` per resource; ``server.app`` includes them all."""
+"""One ``APIRouter`` per resource; ``sinusim.server.app`` includes them all."""

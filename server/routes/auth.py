@@ -6,7 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, Header, HTTPException, Request, status
 
-from server.auth import bearer_token, token_matches
+from sinusim.server.auth import bearer_token, token_matches
 
 router = APIRouter(prefix="/api/auth", tags=["auth"])
 

@@ -7,10 +7,11 @@ from typing import TypeVar
 
 from fastapi import HTTPException, status
 
-from controller.identification import ExcitationError
-from server.calibration import CalibrationFailed, NotApplicableError
-from server.runtime_types import ConflictError
-from server.storage import DuplicateError, NotFoundError
+from sinusim.controller.estimation.identification import ExcitationError
+from sinusim.server.calibration import CalibrationFailed
+from sinusim.server.calibration_workflow import NotApplicableError
+from sinusim.server.runtime_types import ConflictError
+from sinusim.server.storage import DuplicateError, NotFoundError
 
 T = TypeVar("T")
 

@@ -6,9 +6,9 @@ import math
 
 from fastapi import APIRouter, Request
 
-from devices.base import DeviceState
-from server.deps import RuntimeDep, StoreDep
-from server.schemas import (
+from sinusim.devices.base import DeviceState
+from sinusim.server.deps import RuntimeDep, StoreDep
+from sinusim.server.schemas import (
     CalibrationHealth,
     ControllerHealth,
     DeviceHealth,
@@ -19,7 +19,7 @@ from server.schemas import (
     TrialRef,
     WatchdogPublic,
 )
-from server.storage import NotFoundError
+from sinusim.server.storage import NotFoundError
 
 router = APIRouter(prefix="/api", tags=["health"])
 

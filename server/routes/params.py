@@ -11,10 +11,10 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body
 from pydantic import BaseModel
 
-from controller.params import GROUPS, RigParams
-from server.deps import InstructorDep, RuntimeDep
-from server.routes.errors import as_http
-from server.schemas import ParamsUpdatePublic
+from sinusim.controller.params import GROUPS, RigParams
+from sinusim.server.deps import InstructorDep, RuntimeDep
+from sinusim.server.routes.errors import as_http
+from sinusim.server.schemas import ParamsUpdatePublic
 
 router = APIRouter(prefix="/api/params", tags=["params"])
 

@@ -6,9 +6,9 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Path, Response, status
 
-from server.deps import InstructorDep, RuntimeDep, StoreDep
-from server.routes.errors import as_http
-from server.schemas import PresetPublic
+from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
+from sinusim.server.routes.errors import as_http
+from sinusim.server.schemas import PresetPublic
 
 router = APIRouter(prefix="/api/presets", tags=["presets"])
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from fastapi import APIRouter
 
-from server.deps import RuntimeDep
-from server.routes.errors import as_http
-from server.schemas import PushCreate, PushPublic
+from sinusim.server.deps import RuntimeDep
+from sinusim.server.routes.errors import as_http
+from sinusim.server.schemas import PushCreate, PushPublic
 
 router = APIRouter(prefix="/api/sim", tags=["sim"])
 

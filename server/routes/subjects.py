@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
 
-from server.calibration import apply_subject, calibrate_subject
-from server.deps import InstructorDep, RuntimeDep, StoreDep
-from server.routes.errors import as_http
-from server.schemas import CalibrationCreate, SubjectCreate, SubjectPublic, SubjectsPublic
+from sinusim.server.calibration_workflow import apply_subject, calibrate_subject
+from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
+from sinusim.server.routes.errors import as_http
+from sinusim.server.schemas import CalibrationCreate, SubjectCreate, SubjectPublic, SubjectsPublic
 
 router = APIRouter(prefix="/api/subjects", tags=["subjects"])
 

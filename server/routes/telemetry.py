@@ -22,8 +22,8 @@ from typing import Any, Literal
 import msgpack
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect
 
-from server.runtime_types import RuntimeSnapshot
-from server.schemas import FRAME_FIELDS, TelemetryHello
+from sinusim.server.runtime_types import RuntimeSnapshot
+from sinusim.server.schemas import FRAME_FIELDS, TelemetryHello
 
 router = APIRouter(tags=["telemetry"])
 

@@ -8,10 +8,18 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 
-from server.deps import InstructorDep, RuntimeDep, StoreDep
-from server.export import MEDIA_TYPES, build_export, clean_row, export_name
-from server.routes.errors import as_http
-from server.schemas import SAMPLE_FIELDS, SAMPLE_UNITS, SamplesPublic, TrialCreate, TrialPublic, TrialsPublic, TrialState
+from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
+from sinusim.server.export import MEDIA_TYPES, build_export, clean_row, export_name
+from sinusim.server.routes.errors import as_http
+from sinusim.server.schemas import (
+    SAMPLE_FIELDS,
+    SAMPLE_UNITS,
+    SamplesPublic,
+    TrialCreate,
+    TrialPublic,
+    TrialsPublic,
+    TrialState,
+)
 
 router = APIRouter(prefix="/api/trials", tags=["trials"])
 

@@ -8,7 +8,7 @@ import threading
 
 import pytest
 
-from bench.host_floor import probe_host, replay_misses
+from sinusim.bench.host_floor import probe_host, replay_misses
 
 
 def _probe(gaps: list[tuple[float, float]], *, burst: tuple[float, float] = (0.0, 1.0)) -> dict:

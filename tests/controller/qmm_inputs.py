@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.tracking import TrackingModel
+from sinusim.controller.models.tracking import TrackingModel
 
 
 def random_step_inputs(rng: np.random.Generator, tm: TrackingModel, *, u_max_n: float) -> dict[str, object]:

@@ -8,13 +8,13 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from controller.fast_qmm import DirectQmmController, FastQmmController, design_fast_qmm
-from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
-from controller.mpc import MpcParams, QmmController, design_qmm
-from controller.params import ControllerParams, RigParams
-from controller.plant import model_set
-from controller.stack import design_stack
-from controller.tracking import TrackingModel, build_tracking_model
+from sinusim.controller.models.plant import model_set
+from sinusim.controller.models.tracking import TrackingModel, build_tracking_model
+from sinusim.controller.mpc.fast_qmm import DirectQmmController, FastQmmController, design_fast_qmm
+from sinusim.controller.mpc.ipm_qmm import IpmQmmController, design_ipm_qmm
+from sinusim.controller.mpc.qmm import MpcParams, QmmController, design_qmm
+from sinusim.controller.params import ControllerParams, RigParams
+from sinusim.controller.stack import design_stack
 from tests.controller.qmm_inputs import random_step_inputs
 
 PARAMS = MpcParams()

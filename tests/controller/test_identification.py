@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from controller.identification import (
+from sinusim.controller.estimation.identification import (
     MAX_EXCITATION_N,
     MULTISINE_FREQS_HZ,
     ArmRls,
@@ -20,7 +20,7 @@ from controller.identification import (
     simulate_calibration,
     theta_of_arm,
 )
-from controller.plant import ArmParams
+from sinusim.controller.models.plant import ArmParams
 
 # Arms 30 % away from Table 3 whose grip zero -k1/b1 does not sit on a pole of eq (33).
 AWAY = ArmParams().scaled((1.3, 0.7, 1.3, 1.3, 0.7))

@@ -9,12 +9,12 @@ import sys
 import numpy as np
 import pytest
 
-from controller import ipm_qmm
-from controller.fast_qmm import FastQmmController, design_fast_qmm
-from controller.ipm_qmm import IpmQmmController, design_ipm_qmm
-from controller.mpc import MpcParams, QmmController, design_qmm
-from controller.plant import model_set
-from controller.tracking import TrackingModel, build_tracking_model
+from sinusim.controller.models.plant import model_set
+from sinusim.controller.models.tracking import TrackingModel, build_tracking_model
+from sinusim.controller.mpc import ipm_qmm
+from sinusim.controller.mpc.fast_qmm import FastQmmController, design_fast_qmm
+from sinusim.controller.mpc.ipm_qmm import IpmQmmController, design_ipm_qmm
+from sinusim.controller.mpc.qmm import MpcParams, QmmController, design_qmm
 from tests.controller.qmm_inputs import random_step_inputs
 
 PARAMS = MpcParams()
@@ -87,7 +87,7 @@ def test_compiled_agrees_with_numpy(tm: TrackingModel, epsilon: float) -> None:
     """The numba kernel runs the numpy loop's algorithm: the same solve up to rounding, on random
     feasible states of every region (and, at epsilon = 5, through the second pass with eq (13))."""
     pytest.importorskip("numba")
-    from controller import ipm_kernel
+    from sinusim.controller.mpc import ipm_kernel
 
     p = MpcParams.model_construct(**{**PARAMS.model_dump(), "epsilon": epsilon})
     jit, ref = design_ipm_qmm(tm, p), design_ipm_qmm(tm, p, compiled=False)
@@ -131,9 +131,9 @@ def test_compiled_iteration_cap_and_zero_state(tm: TrackingModel) -> None:
 
 
 def test_without_numba_iterates_in_numpy(tm: TrackingModel, monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture) -> None:
-    monkeypatch.setitem(sys.modules, "controller.ipm_kernel", None)  # import fails as if numba were missing
+    monkeypatch.setitem(sys.modules, "sinusim.controller.mpc.ipm_kernel", None)  # import fails as if numba were missing
     monkeypatch.setattr(ipm_qmm, "_kernel", ipm_qmm._kernel.__wrapped__)  # uncached
-    with caplog.at_level(logging.WARNING, logger="controller.ipm_qmm"):
+    with caplog.at_level(logging.WARNING, logger="sinusim.controller.mpc.ipm_qmm"):
         ipm = design_ipm_qmm(tm, PARAMS)
     assert not ipm.compiled and "numba kernel unavailable" in caplog.text
     kw = random_step_inputs(np.random.default_rng(8), tm, u_max_n=PARAMS.u_max_n)

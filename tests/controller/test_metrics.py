@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from controller.metrics import compute_metrics, rmsd_percent
+from sinusim.controller.assessment.metrics import compute_metrics, rmsd_percent
 
 
 def test_rmsd_percent_definition():

@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from controller.mpc import MpcParams, design_qmm
-from controller.pd import design_pd
-from controller.plant import model_set
-from controller.tracking import build_tracking_model
+from sinusim.controller.models.plant import model_set
+from sinusim.controller.models.tracking import build_tracking_model
+from sinusim.controller.mpc.pd import design_pd
+from sinusim.controller.mpc.qmm import MpcParams, design_qmm
 
 TM = build_tracking_model(model_set("derived"))
 U_MAX = MpcParams().u_max_n

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from controller import paper
-from controller.observer import (
+from sinusim.controller import paper
+from sinusim.controller.estimation.observer import (
     Observer,
     certify,
     design_observer,
@@ -12,8 +12,8 @@ from controller.observer import (
     smallest_certified_rho,
     spectral_radii,
 )
-from controller.plant import model_set
-from controller.tracking import build_tracking_model
+from sinusim.controller.models.plant import model_set
+from sinusim.controller.models.tracking import build_tracking_model
 
 
 def _vertices(name):
@@ -72,7 +72,7 @@ def test_observer_converges_under_switching_and_rejects_nan():
 
 
 def test_closed_loop_observer_on_the_position_model_is_certified_at_default():
-    from controller.params import ObserverParams
+    from sinusim.controller.params import ObserverParams
 
     tm = build_tracking_model(model_set("derived"))
     d = design_observer(list(tm.A), list(tm.C), rho=ObserverParams().decay_rate)

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from controller import paper
-from controller.plant import (
+from sinusim.controller import paper
+from sinusim.controller.models.plant import (
     ArmParams,
     DeviceParams,
     ModelSet,

@@ -7,14 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from controller.mpc import MpcParams
-from controller.params import ControllerParams, RigParams
-from controller.plant import model_set
-from controller.profiles import load_profile
-from controller.rt_qmm import RtQmmController, design_rt_qmm
-from controller.simulation import simulate
-from controller.stack import design_stack
-from controller.tracking import TrackingModel, build_tracking_model
+from sinusim.controller.models.plant import model_set
+from sinusim.controller.models.tracking import TrackingModel, build_tracking_model
+from sinusim.controller.mpc.qmm import MpcParams
+from sinusim.controller.mpc.rt_qmm import RtQmmController, design_rt_qmm
+from sinusim.controller.params import ControllerParams, RigParams
+from sinusim.controller.simulation.closed_loop import simulate
+from sinusim.controller.simulation.profiles import load_profile
+from sinusim.controller.stack import design_stack
 
 PARAMS = MpcParams()
 

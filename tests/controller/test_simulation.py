@@ -5,10 +5,10 @@ import math
 import numpy as np
 import pytest
 
-from controller.params import ControllerParams, OperatorParams, RigParams
-from controller.plant import ArmParams
-from controller.profiles import load_profile
-from controller.simulation import LoadCell, TruePlant, simulate
+from sinusim.controller.models.plant import ArmParams
+from sinusim.controller.params import ControllerParams, OperatorParams, RigParams
+from sinusim.controller.simulation.closed_loop import LoadCell, TruePlant, simulate
+from sinusim.controller.simulation.profiles import load_profile
 
 
 def test_plant_at_rest_stays_at_rest():
@@ -76,7 +76,7 @@ def test_short_closed_loop_run_tracks_and_stays_finite(model):
 
 
 def test_paper_plant_reproduces_eqs_35_to_37_at_5ms():
-    from controller.plant import paper_model_set
+    from sinusim.controller.models.plant import paper_model_set
 
     ms = paper_model_set()
     p = TruePlant(ArmParams(), substep_s=0.005, model="paper")

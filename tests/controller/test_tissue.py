@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from pydantic import ValidationError
 
-from controller import paper
-from controller.tissue import (
+from sinusim.controller import paper
+from sinusim.controller.models.tissue import (
     TissueModel,
     TissueParams,
     TissuePhase,

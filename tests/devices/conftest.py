@@ -4,18 +4,18 @@ from __future__ import annotations
 
 import os
 import threading
-import types
 import tty
+import types
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from devices.base import DeviceState
-from devices.calibration import Calibration
-from devices.emulator import FakeArduino
-from devices.serial_sensor import SerialForceSensor
+from sinusim.devices.base import DeviceState
+from sinusim.devices.calibration import Calibration
+from sinusim.devices.emulator import FakeArduino
+from sinusim.devices.serial_sensor import SerialForceSensor
 from tests import helpers
 
 #: Emulator calibration used by the tests (not the default, so a mix-up shows).

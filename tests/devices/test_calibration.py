@@ -8,7 +8,8 @@ import sys
 
 import pytest
 
-from devices.calibration import (
+from sinusim.cli.main import main
+from sinusim.devices.calibration import (
     LOAD_CELL_CAPACITY_N,
     SKETCH_FULL_SCALE_COUNTS,
     STANDARD_GRAVITY_N_PER_KG,
@@ -21,7 +22,6 @@ from devices.calibration import (
     scale_from_known_mass,
     tare,
 )
-from server.cli import main
 
 
 def test_tare_and_scale_round_trip():

@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from controller.paper import SERIAL_BAUD
-from devices.calibration import Calibration, save_calibration
-from devices.factory import (
+from sinusim.controller.paper import SERIAL_BAUD
+from sinusim.devices.calibration import Calibration, save_calibration
+from sinusim.devices.factory import (
     FalconSpec,
     ReplaySpec,
     SerialSpec,
@@ -21,8 +21,8 @@ from devices.factory import (
     parse_haptic_spec,
     parse_serial_spec,
 )
-from devices.replay import ReplayForceSensor
-from devices.serial_sensor import SerialForceSensor
+from sinusim.devices.replay import ReplayForceSensor
+from sinusim.devices.serial_sensor import SerialForceSensor
 
 
 @pytest.mark.parametrize(
@@ -101,9 +101,9 @@ def test_parse_haptic_spec():
 def test_make_haptic_device_imports_falcon_lazily(monkeypatch):
     assert make_haptic_device("sim") is None
     opened: list[tuple[int, dict]] = []
-    fake = types.ModuleType("devices.falcon")
+    fake = types.ModuleType("sinusim.devices.falcon")
     fake.open_falcon = lambda index, **kw: opened.append((index, kw)) or f"falcon{index}"  # type: ignore[attr-defined]
-    monkeypatch.setitem(sys.modules, "devices.falcon", fake)
+    monkeypatch.setitem(sys.modules, "sinusim.devices.falcon", fake)
     assert make_haptic_device("falcon:1") == "falcon1"
     assert make_haptic_device("falcon", limit_n=5.0) == "falcon0"
     assert opened == [(1, {}), (0, {"limit_n": 5.0})]

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from devices.base import DeviceState, ForceSensor
-from controller.profiles import read_force_csv
-from devices.replay import ReplayForceSensor
+from sinusim.controller.simulation.profiles import read_force_csv
+from sinusim.devices.base import DeviceState, ForceSensor
+from sinusim.devices.replay import ReplayForceSensor
 
 
 class FakeClock:

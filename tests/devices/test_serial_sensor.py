@@ -6,12 +6,11 @@ import time
 
 import pytest
 
-from controller.paper import SERIAL_BAUD
-from devices.base import DeviceState, DeviceStatus, ForceSensor
-from devices.calibration import LOAD_CELL_CAPACITY_N
-from devices.emulator import BITS_PER_BYTE_8N1
-from devices.serial_sensor import SerialForceSensor, encode_framed, frame_checksum
-
+from sinusim.controller.paper import SERIAL_BAUD
+from sinusim.devices.base import DeviceState, DeviceStatus, ForceSensor
+from sinusim.devices.calibration import LOAD_CELL_CAPACITY_N
+from sinusim.devices.emulator import BITS_PER_BYTE_8N1
+from sinusim.devices.serial_sensor import SerialForceSensor, encode_framed, frame_checksum
 
 CONTROL_RATE_HZ = 200.0
 

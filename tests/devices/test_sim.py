@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from controller.params import ControllerParams, OperatorParams, RigParams
-from controller.stack import ControlStack, design_stack
-from devices.base import DeviceState, ForceSensor, HapticDevice
-from devices.sim import SimRig
+from sinusim.controller.params import ControllerParams, OperatorParams, RigParams
+from sinusim.controller.stack import ControlStack, design_stack
+from sinusim.devices.base import DeviceState, ForceSensor, HapticDevice
+from sinusim.devices.sim import SimRig
 
 
 def test_implements_the_interfaces_and_advances_one_period_per_command():

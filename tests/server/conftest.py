@@ -10,7 +10,7 @@ import pytest
 import uvicorn
 from fastapi.testclient import TestClient
 
-from server.app import Settings, create_app
+from sinusim.server.app import Settings, create_app
 from tests.helpers import free_port, wait_until
 
 TOKEN = "test-instructor-token"

@@ -186,12 +186,3 @@ def test_openapi_lists_every_route(client: TestClient) -> None:
     for p in ("/api/health", "/api/params/tissue", "/api/presets/{name}", "/api/trials/{trial_id}/export",
               "/api/sim/push", "/api/auth/check"):
         assert p in paths
-
-
-def test_dashboard_is_served_when_present(client: TestClient) -> None:
-    from server.app import STATIC_DIR
-
-    if not (STATIC_DIR / "index.html").is_file():
-        pytest.skip("web/static/index.html not written yet")
-    r = client.get("/")
-    assert r.status_code == 200 and "text/html" in r.headers["content-type"]

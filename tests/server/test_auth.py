@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from server.auth import TOKEN_ENV, bearer_token, load_or_create_token, token_matches
+from sinusim.server.auth import TOKEN_ENV, bearer_token, load_or_create_token, token_matches
 
 
 def test_token_generated_once_with_mode_0600(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

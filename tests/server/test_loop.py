@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from server.loop import ControlLoop, LoopStats
+from sinusim.server.loop import ControlLoop, LoopStats
 
 
 def test_runs_at_rate_and_restores_interpreter_settings() -> None:

@@ -1,8 +1,8 @@
 """The calibration section of report.md: rendered from the rows, replaced in place, never duplicated."""
 
-from controller.plant import ArmParams
-from controller.reproduction import BenefitRow, IdentificationRow
-from server.report import BENEFIT_FILE, benefit_markdown, put_benefit_section
+from sinusim.controller.models.plant import ArmParams
+from sinusim.controller.simulation.reproduction import BenefitRow, IdentificationRow
+from sinusim.server.report import BENEFIT_FILE, benefit_markdown, put_benefit_section
 
 
 def _rows(rmsd_identified: float) -> tuple[list[BenefitRow], list[IdentificationRow]]:

@@ -8,13 +8,13 @@ from pathlib import Path
 
 import pytest
 
-from controller.params import ControllerParams, ObserverParams, RigParams
-from controller.tissue import TissueParams
-from devices.base import DeviceState, DeviceStatus, ForceSample
-from server.runtime import Runtime
-from server.runtime_types import ConflictError, RuntimeConfig
-from server.schemas import TrialCreate
-from server.storage import open_store
+from sinusim.controller.models.tissue import TissueParams
+from sinusim.controller.params import ControllerParams, ObserverParams, RigParams
+from sinusim.devices.base import DeviceState, DeviceStatus, ForceSample
+from sinusim.server.runtime import Runtime
+from sinusim.server.runtime_types import ConflictError, RuntimeConfig
+from sinusim.server.schemas import TrialCreate
+from sinusim.server.storage import open_store
 from tests.helpers import wait_until
 
 

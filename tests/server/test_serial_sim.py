@@ -6,8 +6,8 @@ from pathlib import Path
 
 from fastapi.testclient import TestClient
 
-from devices.emulator import FakeArduino
-from server.app import create_app
+from sinusim.devices.emulator import FakeArduino
+from sinusim.server.app import create_app
 from tests.helpers import wait_until
 from tests.server.conftest import make_settings
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 
-from controller.params import RigParams
-from server.schemas import EventCreate, TrialCreate
-from server.storage import RESTART_EVENT, NotFoundError, SampleWriter, open_store, utc_now
+from sinusim.controller.params import RigParams
+from sinusim.server.schemas import EventCreate, TrialCreate
+from sinusim.server.storage import RESTART_EVENT, NotFoundError, SampleWriter, open_store, utc_now
 
 
 def _row(t: float) -> tuple:

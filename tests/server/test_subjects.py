@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from controller.identification import CalibrationData, identify_arm, simulate_calibration
-from controller.plant import ArmParams
-from server.calibration import calibration_record
-from server.schemas import CalibrationCreate
+from sinusim.controller.estimation.identification import CalibrationData, identify_arm, simulate_calibration
+from sinusim.controller.models.plant import ArmParams
+from sinusim.server.calibration_workflow import calibration_record
+from sinusim.server.schemas import CalibrationCreate
 from tests.helpers import wait_until
 from tests.server.conftest import AUTH
 

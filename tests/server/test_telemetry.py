@@ -17,8 +17,8 @@ from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
 from websockets.sync.client import connect
 
-from server.routes.telemetry import ClientQueue, TelemetryHub, frame_of
-from server.runtime_types import RuntimeSnapshot
+from sinusim.server.routes.telemetry import ClientQueue, TelemetryHub, frame_of
+from sinusim.server.runtime_types import RuntimeSnapshot
 
 SNAP = RuntimeSnapshot(
     tick=1, t_s=10.0, position_m=0.001, reference_m=0.002, reference_velocity_m_s=0.0, force_n=math.nan,

@@ -17,9 +17,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tests.helpers import free_port
-
 import pytest
+
+from tests.helpers import free_port
 
 REPO = Path(__file__).resolve().parents[2]
 SCREENSHOTS = REPO / "artifacts" / "screenshots"
@@ -80,7 +80,7 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     log = data_dir / "serve.log"
     env = {**os.environ, "SINUSIM_INSTRUCTOR_TOKEN": TOKEN}
     cmd = [
-        sys.executable, "-m", "server.cli", "serve", "--port", str(port), "--viser-port", str(viser_port),
+        sys.executable, "-m", "sinusim.cli", "serve", "--port", str(port), "--viser-port", str(viser_port),
         "--controller", "pd", "--data-dir", str(data_dir),
     ]
     with log.open("wb") as out:

@@ -11,9 +11,9 @@ from typing import Any
 import numpy as np
 import pytest
 
+from sinusim.web.scene import SCENE_UNITS_PER_M, SceneHandle, field, start_scene
 from tests import helpers
 from tests.helpers import free_port
-from web.scene import SCENE_UNITS_PER_M, SceneHandle, field, start_scene
 
 #: Generous bound for the 30 Hz thread to pick a change up on a loaded box [s].
 SOON_S = 3.0

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from devices.falcon.device import FalconDevice
-from devices.falcon.fake import FakeFalcon
+from sinusim.devices.falcon.device import FalconDevice
+from sinusim.devices.falcon.fake import FakeFalcon
 
 FIRMWARE_IMAGE = bytes((7 * i + 3) % 256 for i in range(1000))  # not a multiple of 62 on purpose
 

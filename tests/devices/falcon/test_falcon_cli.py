@@ -6,10 +6,10 @@ import json
 
 import pytest
 
-from devices.falcon.errors import FalconUsbBackendError
-from devices.falcon.transport import NO_BACKEND_MESSAGE
-from server import cli
-from server.commands import devices as devices_cmd
+from sinusim.cli.commands import devices as devices_cmd
+from sinusim.devices.falcon.errors import FalconUsbBackendError
+from sinusim.devices.falcon.transport import NO_BACKEND_MESSAGE
+from sinusim.cli import main as cli
 
 
 def test_devices_without_hardware(monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:

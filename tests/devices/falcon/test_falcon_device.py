@@ -8,14 +8,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from devices.base import DeviceState, HapticDevice
-from devices.falcon import FalconDevice, kinematics as kin, open_falcon
-from devices.falcon.errors import FalconError, FalconFirmwareMissingError, FalconHomingError, FalconNotHomedError
-from devices.falcon.fake import FakeFalcon
-from devices.falcon.firmware import FIRMWARE_ENV_VAR
-
 from falcon_helpers import wait_for  # type: ignore[import-not-found]
+
+from sinusim.devices.base import DeviceState, HapticDevice
+from sinusim.devices.falcon import FalconDevice, open_falcon
+from sinusim.devices.falcon import kinematics as kin
+from sinusim.devices.falcon.errors import (
+    FalconError,
+    FalconFirmwareMissingError,
+    FalconHomingError,
+    FalconNotHomedError,
+)
+from sinusim.devices.falcon.fake import FakeFalcon
+from sinusim.devices.falcon.firmware import FIRMWARE_ENV_VAR
 
 Make = Callable[..., tuple[FalconDevice, FakeFalcon]]
 

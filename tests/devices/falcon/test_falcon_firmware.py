@@ -6,16 +6,16 @@ from pathlib import Path
 
 import pytest
 
-from devices.falcon.errors import FalconFirmwareMissingError, FalconFirmwareUploadError
-from devices.falcon.fake import FakeFalcon
-from devices.falcon.firmware import (
+from sinusim.devices.falcon.errors import FalconFirmwareMissingError, FalconFirmwareUploadError
+from sinusim.devices.falcon.fake import FakeFalcon
+from sinusim.devices.falcon.firmware import (
     FIRMWARE_ENV_VAR,
     ensure_firmware,
     firmware_running,
     resolve_firmware_path,
     upload_firmware,
 )
-from devices.falcon.transport import FtdiLink
+from sinusim.devices.falcon.transport import FtdiLink
 
 
 def _link(fake: FakeFalcon) -> FtdiLink:

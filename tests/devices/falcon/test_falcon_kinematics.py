@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from devices.falcon import kinematics as kin
+from sinusim.devices.falcon import kinematics as kin
 
 
 def _grid(half_m: float = 0.04, n: int = 9) -> np.ndarray:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from devices.falcon.errors import FalconProtocolError
-from devices.falcon.protocol import (
+from sinusim.devices.falcon.errors import FalconProtocolError
+from sinusim.devices.falcon.protocol import (
     LED_GREEN,
     LED_RED,
     PacketAssembler,

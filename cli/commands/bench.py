@@ -1,0 +1,33 @@
+"""``sinusim bench [--quick | --floor SECONDS] [--json]``: controller latency, loop timing and tracking (``sinusim.bench.run``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from sinusim.bench.run import format_report, run, run_floor
+
+
+def _run(args: argparse.Namespace) -> int:
+    # Progress goes to stderr so that --json output stays one object on stdout.
+    def progress(msg: str) -> None:
+        print(f"bench: {msg}", file=sys.stderr, flush=True)
+
+    if args.floor is not None and not (math.isfinite(args.floor) and 0.5 <= args.floor <= 600):
+        print(f"sinusim bench: --floor must be 0.5-600 s, got {args.floor:g}", file=sys.stderr)
+        return 2
+    res = run_floor(args.floor, progress=progress) if args.floor is not None else run(quick=args.quick, progress=progress)
+    print(json.dumps(res) if args.json else format_report(res))
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = subparsers.add_parser("bench", help="Benchmark the controllers (latency, loop timing, tracking).")
+    p.add_argument("--quick", action="store_true", help="100 states, 10 s loops, the 'fast' profile only.")
+    p.add_argument("--floor", type=float, metavar="SECONDS", default=None,
+                   help="Only this machine's timing floor: a clock-reading probe thread, then an empty-tick 1 kHz "
+                        "loop, SECONDS each (0.5-600), and whether the 1 kHz loop targets are reachable here.")
+    p.add_argument("--json", action="store_true", help="Print one JSON object.")
+    p.set_defaults(func=_run)

@@ -1,0 +1,228 @@
+"""Phenomenological sinus-tissue fracture model, eq (1)-(2) and Tables 1-2.
+
+The law is written in the paper's units: indentation ``x`` in mm, indentation
+rate ``v`` in mm/min and force in gram-force (see docs/REPRODUCTION.md for
+this reading). ``TissueModel.force_n`` converts at the boundary, once, from
+the tool position [m] and velocity [m/s] to newtons.
+
+Phases: ``no_contact`` (tool above the surface), ``loading`` (F_1 of eq 2)
+and ``fractured`` (latched; F_2 of eq 2 while the tool is past x_f). The
+fracture displacement x_f(v) is evaluated at the indentation rate at the
+moment of fracture and then frozen, together with F_f(v) and a(v).
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from sinusim.controller import paper
+
+MM_PER_M = 1000.0
+S_PER_MIN = 60.0
+
+
+class TissuePhase(str, enum.Enum):
+    """Contact phase of the tool against the orbital floor."""
+
+    NO_CONTACT = "no_contact"
+    LOADING = "loading"
+    FRACTURED = "fractured"
+
+
+class TissueParams(BaseModel):
+    """Every tunable number of the tissue law (defaults: Tables 1-2 and eq 2)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
+
+    static_force_coeffs_gf: tuple[float, float, float, float] = Field(
+        paper.STATIC_FORCE_COEFFS_GF,
+        description="F_s(x) polynomial coefficients, highest power first [gf/mm^k] (Table 1).",
+    )
+    fracture_displacement_coeffs_mm: tuple[float, float, float] = Field(
+        paper.FRACTURE_DISPLACEMENT_COEFFS_MM,
+        description="x_f(v) polynomial coefficients, highest power first [mm/(mm/min)^k] (eq 2).",
+    )
+    fracture_force_coeffs_gf: tuple[float, float, float] = Field(
+        paper.FRACTURE_FORCE_COEFFS_GF,
+        description="F_f(v) polynomial coefficients, highest power first [gf/(mm/min)^k] (Table 1).",
+    )
+    cutting_slope_coeffs_gf_per_mm: tuple[float, float, float, float, float] = Field(
+        paper.CUTTING_SLOPE_COEFFS_GF_PER_MM,
+        description="a(v) polynomial coefficients, highest power first [gf/mm/(mm/min)^k] (Table 1).",
+    )
+    relaxation_k: float = Field(paper.RELAXATION_K, gt=0, le=1e4, description="K of tau_s = B/K (Table 2).")
+    relaxation_b: float = Field(paper.RELAXATION_B, gt=0, le=1e3, description="B of tau_s = B/K (Table 2) [min].")
+    stiffness_mode: Literal["constant", "local"] = Field(
+        "constant",
+        description="K(x) in eq (2): 'constant' uses K; 'local' uses dF_s/dx [gf/mm].",
+    )
+    surface_position_mm: float = Field(
+        -5.0, ge=-50, le=50, description="Tissue surface along the tool axis, device coordinates [mm]."
+    )
+    rate_min_mm_min: float = Field(
+        10.0, gt=0, le=1e4, description="Indentation rates below this are raised to it [mm/min]."
+    )
+    rate_max_mm_min: float = Field(
+        600.0, gt=0, le=1e4, description="Indentation rates above this are lowered to it [mm/min]."
+    )
+    rate_filter_s: float = Field(
+        0.2, ge=0, le=5, description="Time constant of the low-pass filter on the indentation rate [s]."
+    )
+
+    @model_validator(mode="after")
+    def _rate_range(self) -> "TissueParams":
+        if self.rate_min_mm_min >= self.rate_max_mm_min:
+            raise ValueError("rate_min_mm_min must be below rate_max_mm_min")
+        return self
+
+    @property
+    def tau_s(self) -> float:
+        """Relaxation time constant tau_s = B/K [min] (Table 1)."""
+        return self.relaxation_b / self.relaxation_k
+
+
+# --- The law: pure, vectorised functions (x in mm, v in mm/min, force in gf) ---
+
+
+def static_force_gf(x_mm: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+    """F_s(x) of Table 1 [gf] at indentation ``x_mm`` [mm]."""
+    return np.polyval(params.static_force_coeffs_gf, np.asarray(x_mm, dtype=float))
+
+
+def static_stiffness_gf_per_mm(x_mm: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+    """dF_s/dx [gf/mm], the 'local' reading of K(x) in eq (2)."""
+    return np.polyval(np.polyder(params.static_force_coeffs_gf), np.asarray(x_mm, dtype=float))
+
+
+def fracture_displacement_mm(v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+    """x_f(v) of eq (2) [mm] at indentation rate ``v_mm_min`` [mm/min]."""
+    return np.polyval(params.fracture_displacement_coeffs_mm, np.asarray(v_mm_min, dtype=float))
+
+
+def fracture_force_gf(v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+    """F_f(v) of Table 1 [gf]."""
+    return np.polyval(params.fracture_force_coeffs_gf, np.asarray(v_mm_min, dtype=float))
+
+
+def cutting_slope_gf_per_mm(v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+    """a(v) of Table 1 [gf/mm]."""
+    return np.polyval(params.cutting_slope_coeffs_gf_per_mm, np.asarray(v_mm_min, dtype=float))
+
+
+def clamp_rate(v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+    """The rate the polynomials are evaluated at: |v| clipped to the valid range [mm/min]."""
+    return np.clip(np.abs(np.asarray(v_mm_min, dtype=float)), params.rate_min_mm_min, params.rate_max_mm_min)
+
+
+def loading_force_gf(x_mm: ArrayLike, v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+    """F_1 of eq (2) [gf] for indentation ``x_mm`` > 0 [mm] at rate ``v_mm_min`` [mm/min].
+
+    F_1 = F_s(x) + K(x) v tau_s (1 - exp(-x / (v tau_s))); zero for x <= 0.
+    """
+    x = np.asarray(x_mm, dtype=float)
+    v = clamp_rate(v_mm_min, params)
+    vt = v * params.tau_s
+    if params.stiffness_mode == "constant":
+        k = params.relaxation_k
+    else:
+        k = static_stiffness_gf_per_mm(np.maximum(x, 0.0), params)
+    xp = np.maximum(x, 0.0)
+    f = static_force_gf(xp, params) + k * vt * (1.0 - np.exp(-xp / vt))
+    return np.where(x > 0.0, f, 0.0)
+
+
+def cutting_force_gf(
+    x_mm: ArrayLike, fracture_rate_mm_min: float, fracture_x_mm: float, params: TissueParams
+) -> NDArray[np.float64]:
+    """F_2 of eq (2) [gf]: F_f(v_f) + a(v_f) (x - x_f), floored at 0, for x > x_f."""
+    x = np.asarray(x_mm, dtype=float)
+    f = fracture_force_gf(fracture_rate_mm_min, params) + cutting_slope_gf_per_mm(
+        fracture_rate_mm_min, params
+    ) * (x - fracture_x_mm)
+    return np.where(x > fracture_x_mm, np.maximum(f, 0.0), 0.0)
+
+
+@dataclass(frozen=True)
+class TissueState:
+    """Result of one ``TissueModel.step``."""
+
+    force_n: float
+    phase: TissuePhase
+    indentation_mm: float
+    fracture_just_happened: bool
+
+
+class TissueModel:
+    """Stateful tissue: tracks the phase and latches the fracture.
+
+    Parameters
+    ----------
+    params : TissueParams
+        The law's parameters.
+
+    Notes
+    -----
+    After fracture the tool meets only the cutting force F_2 past the
+    latched x_f; pulled back inside the crack it meets none. ``reset()``
+    gives an intact tissue again.
+    """
+
+    def __init__(self, params: TissueParams | None = None) -> None:
+        self.params = params if params is not None else TissueParams()
+        self.reset()
+
+    def reset(self) -> None:
+        """Intact tissue, no contact."""
+        self.rate_mm_min = 0.0
+        self.fractured = False
+        self.fracture_rate_mm_min = float("nan")
+        self.fracture_x_mm = float("nan")
+        self.phase = TissuePhase.NO_CONTACT
+
+    def set_params(self, params: TissueParams) -> None:
+        """Swap parameters; a latched fracture stays latched."""
+        self.params = params
+
+    def indentation_mm(self, position_m: float) -> float:
+        """Indentation below the surface [mm] of a tool at ``position_m`` [m]."""
+        return position_m * MM_PER_M - self.params.surface_position_mm
+
+    def step(self, position_m: float, velocity_m_s: float, dt_s: float) -> TissueState:
+        """Advance by ``dt_s`` [s] for a tool at ``position_m`` [m] moving at ``velocity_m_s``.
+
+        The indentation rate the law sees is ``velocity_m_s`` low-pass filtered
+        with ``rate_filter_s``: sensor noise on the tool velocity must not
+        move x_f(v). Returns the tissue reaction force [N] (>= 0).
+        """
+        p = self.params
+        x = self.indentation_mm(position_m)
+        v_now = velocity_m_s * MM_PER_M * S_PER_MIN
+        alpha = 1.0 if p.rate_filter_s == 0 else dt_s / (p.rate_filter_s + dt_s)
+        self.rate_mm_min += alpha * (v_now - self.rate_mm_min)
+        v = self.rate_mm_min
+        just = False
+        if not self.fractured:
+            if x <= 0.0:
+                self.phase = TissuePhase.NO_CONTACT
+                return TissueState(0.0, self.phase, x, False)
+            rate = float(clamp_rate(v, p))
+            if x >= float(fracture_displacement_mm(rate, p)):
+                self.fractured = True
+                self.fracture_rate_mm_min = rate
+                self.fracture_x_mm = float(fracture_displacement_mm(rate, p))
+                just = True
+            else:
+                self.phase = TissuePhase.LOADING
+                return TissueState(float(loading_force_gf(x, v, p)) * paper.GRAM_FORCE_N, self.phase, x, False)
+        self.phase = TissuePhase.FRACTURED
+        f_gf = float(cutting_force_gf(x, self.fracture_rate_mm_min, self.fracture_x_mm, p))
+        if just:
+            # At the latch instant x >= x_f by at most one step: continue from F_f.
+            f_gf = max(f_gf, float(fracture_force_gf(self.fracture_rate_mm_min, p)))
+        return TissueState(f_gf * paper.GRAM_FORCE_N, self.phase, x, just)

@@ -1,0 +1,578 @@
+"""The qmm-du step by a small dedicated primal-dual interior-point method (``qmm-du-ipm``).
+
+Same problem and optimum as ``QmmController("qmm-du", ...)`` (the cvxpy
+reference in ``sinusim.controller.mpc.qmm``): the same LMIs, written once in the
+standard LMI form
+
+    minimise c'x  subject to  S(x) = F0(theta) + sum_i x_i F_i >= 0,
+
+with x = (upper triangle of Phi, Y, gamma, du) (m = n(n+1)/2 + n + 2 = 22
+for n = 5) and S block-diagonal: the three (3n+1)-square vertex LMIs, the
+(n+3)-square LMI (11), the tail bound (15) with its slack X fixed to
+u_tail^2 (exact, see ``sinusim.controller.mpc.fast_qmm``), eq (13) and the two bounds on
+du (1x1 blocks). The blocks are packed into ``nb`` bins of one size
+N = 3n+1 (unused diagonal set to the constant 1), so that every block
+operation of an iteration is one batched numpy call. Only F0 depends on the
+tick (theta = next free state, sqrt(stage), du bounds, u_tail^2); its affine
+map and the F_i are built offline, per current region.
+
+eq (13) (gamma I >= eps Phi) alone would need a fifth bin, and it is implied
+by the other LMIs for eps <= 1 (MpcParams allows no more): with P = gamma
+Phi^-1 and K = Y Phi^-1, the middle-region vertex LMI is P >= (A+BK)'P(A+BK)
++ Q + r K'K, so P >= P_K >= P_lqr (the cost of a stabilising K is at least
+the LQR cost), and P_lqr = I in the balanced coordinates (T is its Cholesky
+factor), so Phi <= gamma I. The problem is therefore solved without it; the
+solution is checked against it (optimal for a relaxation and feasible means
+optimal), and should the check fail, numerically or with eps > 1, the full
+problem is solved. Exact either way.
+
+The solver (``_ipm``) is an infeasible-start path-following method with the
+HKM direction and Mehrotra's predictor-corrector:
+
+* Schur complement M_ij = tr(F_i S^-1 F_j Z) = <H_i, H_j>, H_i = L^-1 F_i R
+  (S = L L', Z = R R'): M = H H' is symmetric positive definite by
+  construction, built with two batched matmuls and one gemm;
+* exact step lengths from the smallest eigenvalues of L^-1 dS L^-T and
+  R^-1 dZ R^-T (one batched eigvalsh for both); the predictor, which only
+  sets the centring parameter, reuses the last iteration's;
+* per tick, a diagonal congruence brings the state-dependent bounds to 1;
+* a fixed iteration cap and a wall-time limit; ``step`` never raises and
+  falls back (``QmmController._fallback``) if the solve is not accepted;
+* warm start (``warm_start``, on by default): each solve starts from the last
+  accepted solve's iterate (x, S, Z) with S and Z shifted by ``WARM_SHIFT`` I
+  into the cone's interior; the infeasible-start method accepts any such
+  point, and the problem and stopping test are unchanged, so the optimum is
+  the same to the tolerance. A warm solve that is not accepted is retried
+  from the cold start; ``reset`` forgets the iterate.
+
+The iterations run compiled (``sinusim.controller.mpc.ipm_kernel``, numba, without the
+GIL) when numba imports, else, with a logged warning, in numpy
+(``_iterate_numpy``, the reference implementation of the same loop; also
+used while ``profile`` is set, for its phase timers). Both start from the
+same data (``_scaled``) and end in the same acceptance test (``_ipm``).
+
+As in the reference, the data are divided by |T xi|^2 (all LMIs are
+homogeneous of degree 2 in the state) so that gamma is of order one.
+"""
+
+from __future__ import annotations
+
+import functools
+import importlib
+import logging
+import math
+import time
+import warnings
+from dataclasses import dataclass, field
+from types import ModuleType
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.linalg import blas, lapack
+
+from sinusim.controller.models.tracking import TrackingModel
+from sinusim.controller.mpc.fast_qmm import DirectQmmController
+from sinusim.controller.mpc.qmm import MpcParams
+
+try:  # the raw gufuncs: NaN per failed matrix instead of an exception, and no wrapper overhead
+    from numpy.linalg import _umath_linalg as _ul
+
+    _chol, _eigvalsh = _ul.cholesky_lo, _ul.eigvalsh_lo
+except (ImportError, AttributeError):  # pragma: no cover - other numpy builds
+    _chol, _eigvalsh = np.linalg.cholesky, np.linalg.eigvalsh
+
+Array = NDArray[np.float64]
+UArray = NDArray[np.uint64]
+_log = logging.getLogger(__name__)
+_trtri, _trsv = lapack.dtrtri, blas.dtrsv
+#: Starting point S = Z = START I (infeasible start; the scaled data are of order one). On the
+#: recorded states 1, 2, 5, 10 took a median of 11, 11, 12, 11 and at most 15, 13, 13, 13 iterations.
+START = 10.0
+#: Warm start: the last iterate's S and Z plus this times I. On 400 consecutive 200 Hz ticks of the
+#: ``fast`` profile the iterations fell from a median of 12 (p99 13) to 7 (p99 11) for 0.01 and 0.1,
+#: 8 (12) for 1e-3 and 10 (12) for 1; the first move differed from the cold start's by <= 1.4e-4 N.
+WARM_SHIFT = 0.1
+
+
+@dataclass
+class IpmStats:
+    """Counters of the last solve.
+
+    Attributes
+    ----------
+    iterations : int
+        Newton steps taken (both passes when eq (13) had to be added).
+    status : str
+        ``solved``, ``inaccurate`` (a looser tolerance met at the cap), ``max_iter``, ``time_limit`` or ``numerical``.
+    pinf, dinf, gap : float
+        Final relative primal and dual infeasibility and relative duality gap.
+    full : bool
+        Whether eq (13) had to be added (second pass).
+    phase_s : dict
+        Wall time per phase [s], filled only when ``IpmQmmController.profile`` is set.
+    """
+
+    iterations: int = 0
+    status: str = "none"
+    pinf: float = math.nan
+    dinf: float = math.nan
+    gap: float = math.nan
+    full: bool = False
+    phase_s: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class _PackedLmi:
+    """S(x, theta) = f0c + f0t theta + x @ fmat for each region, packed in nb bins of N x N.
+
+    Also, for the compiled kernel, the diagonal blocks of the bins (the padding as 1 x 1 blocks)
+    and F_i sparse per block (see ``sinusim.controller.mpc.ipm_kernel.solve``).
+    """
+
+    nb: int
+    N: int
+    f0c: tuple[Array, ...]  # (nb N N,)
+    f0t: tuple[Array, ...]  # (nb N N, n_theta)
+    fmat: tuple[Array, ...]  # (m, nb N N)
+    fcat: tuple[Array, ...]  # (nb, N, m N): [F_1 ... F_m] side by side, for L^-1 [F_1 ... F_m]
+    rows: tuple[int, int, int]  # flat packed row of the tail bound's u_tail^2 entry, of u_hi - du, of du - u_lo
+    with_eq13: bool
+    blk: UArray  # (n_blocks, 3): bin, offset, size
+    fptr: tuple[UArray, ...]  # (n_blocks m + 1,): block j's entries of F_i are fptr[j m + i] : fptr[j m + i + 1]
+    fp: tuple[UArray, ...]  # (nnz,): row in the block
+    fq: tuple[UArray, ...]  # (nnz,): column in the block
+    fv: tuple[Array, ...]  # (nnz,): value
+
+
+class IpmQmmController(DirectQmmController):
+    """The qmm-du step solved by a dedicated SDP interior-point method (numba kernel, or numpy).
+
+    Build with ``design_ipm_qmm``. Reuses the reference's vertices, balancing
+    transform T, weights, ``reset`` and fallback.
+
+    Attributes
+    ----------
+    m : int
+        Number of scalar decision variables.
+    iterations : int
+        Interior-point iterations of the last solve.
+    stats : IpmStats
+        Details of the last solve.
+    profile : bool
+        Time the phases of each iteration (into ``stats.phase_s``); off by default. Runs the numpy path.
+    compiled : bool
+        Whether the iterations run in the numba kernel (asked for and numba available).
+    compile_s : float
+        Wall time of ``warm_up`` [s]: compiling the kernel, or loading it from numba's cache.
+    warm_start : bool
+        Start each solve from the last accepted one (see the module docstring).
+    """
+
+    def __init__(
+        self, tm: TrackingModel, params: MpcParams, *, max_iter: int = 40, tol: float | None = None, time_limit_s: float | None = None,
+        compiled: bool = True, warm_start: bool = True,
+    ) -> None:
+        self.warm_start = warm_start
+        self._warm: dict[bool, tuple[bool, Array]] = {}  # per packing: (compiled, x) of the last accepted solve
+        self._sz_warm: dict[bool, Array] = {}  # per packing: the numpy path's last [S; Z]
+        self.max_iter = int(min(max_iter, params.solver_max_iter))
+        self.tol = float(params.solver_tol if tol is None else tol)
+        self.time_limit_s = params.solver_time_limit_s if time_limit_s is None else time_limit_s
+        self.profile = False
+        self.compiled = compiled and _kernel() is not None
+        self.compile_s = 0.0
+        super().__init__("qmm-du", tm, params)
+
+    # -- offline --------------------------------------------------------------
+    def _build(self) -> None:
+        n = self.n
+        self._iu, self._ju = np.triu_indices(n)
+        self._n_phi = len(self._iu)
+        self._i_y = self._n_phi
+        self._i_gamma = self._i_y + n
+        self._i_du = self._i_gamma + 1
+        self.m = self._i_du + 1
+        self._n_theta = n + 4  # free (n), sqrt(stage), u_lo, u_hi, u_tail^2
+        self._e_t_inv = np.linalg.inv(self.T)[n - 1]  # u(k-1) - u_s = e T^-1 zeta
+        self._c = np.zeros(self.m)
+        self._c[self._i_gamma] = 1.0  # minimise gamma
+        self._relaxed = self._pack(with_eq13=False)
+        self._full = self._pack(with_eq13=True)
+        self._work: dict[bool, Any] = {}  # ipm_kernel.Workspace per packing (by with_eq13)
+        if self.compiled:
+            ws = _kernel().Workspace  # type: ignore[union-attr]
+            for lmi in (self._relaxed, self._full):
+                self._work[lmi.with_eq13] = ws.empty(lmi.nb, lmi.N, self.m, max(len(v) for v in lmi.fv))
+        self._theta = np.zeros(self._n_theta)
+        self._inn = np.zeros(n)
+        self.iterations = 0
+        self.stats = IpmStats()
+
+    def _blocks(self, region: int, x: Array, theta: Array) -> list[Array]:
+        """The reference's LMI blocks at (x, theta), each affine in both; eq (13) last."""
+        n, rs = self.n, math.sqrt(self.r)
+        phi, y, gamma, du = self._unpack(x)
+        free, s_sqrt, u_lo, u_hi, u2 = theta[:n], theta[n], theta[n + 1], theta[n + 2], theta[n + 3]
+        z, zc = np.zeros((n, n)), np.zeros((n, 1))
+        out = []
+        for a, b in zip(self.A_v, self.B_v):  # vertex LMIs, the reference's 4x4 block form
+            s = a @ phi + b @ y
+            out.append(
+                np.block(
+                    [
+                        [phi, s.T, phi @ self.q_sqrt, rs * y.T],
+                        [s, phi, z, zc],
+                        [self.q_sqrt @ phi, z, gamma * np.eye(n), zc],
+                        [rs * y, zc.T, zc.T, np.array([[gamma]])],
+                    ]
+                )
+            )
+        nxt = (free + self.B_v[region][:, 0] * du)[None, :]  # eq (11)
+        v = np.array([[s_sqrt, rs * du]])
+        out.append(np.block([[np.ones((1, 1)), nxt, v], [nxt.T, phi, np.zeros((n, 2))], [v.T, np.zeros((2, n)), gamma * np.eye(2)]]))
+        g = (self._e_t_inv @ phi)[None, :] + y  # tail input bound, eq (15), X = u_tail^2
+        out.append(np.block([[np.array([[u2]]), g], [g.T, phi]]))
+        out.append(np.array([[u_hi - du]]))
+        out.append(np.array([[du - u_lo]]))
+        out.append(gamma * np.eye(n) - self.params.epsilon * phi)  # eq (13)
+        return out
+
+    def _pack(self, *, with_eq13: bool) -> _PackedLmi:
+        """Bins (first fit, largest first) and the affine data, by exact evaluation at unit vectors."""
+        m, nt = self.m, self._n_theta
+        x0, t0 = np.zeros(m), np.zeros(nt)
+        sizes = [b.shape[0] for b in self._blocks(0, x0, t0)][: None if with_eq13 else -1]
+        nn = max(sizes)
+        used: list[int] = []
+        place = [(0, 0)] * len(sizes)
+        for k in sorted(range(len(sizes)), key=lambda k: -sizes[k]):
+            j = next((j for j, u in enumerate(used) if u + sizes[k] <= nn), len(used))
+            if j == len(used):
+                used.append(0)
+            place[k] = (j, used[j])
+            used[j] += sizes[k]
+        nb = len(used)
+
+        def packed(region: int, x: Array, theta: Array) -> Array:
+            out = np.zeros((nb, nn, nn))
+            for j, u in enumerate(used):
+                out[j, np.arange(u, nn), np.arange(u, nn)] = 1.0  # constant padding
+            for blk, (j, off) in zip(self._blocks(region, x, theta), place):  # without eq (13): zip drops it
+                k = blk.shape[0]
+                out[j, off : off + k, off : off + k] = blk
+            return out
+
+        # Diagonal blocks, bin by bin: the LMIs and the padding (1 x 1 each).
+        blk = sorted([(j, off, sizes[k]) for k, (j, off) in enumerate(place)] + [(j, u, 1) for j in range(nb) for u in range(used[j], nn)])
+        f0c, f0t, fmat, fcat = [], [], [], []
+        fptr, fp, fq, fv = [], [], [], []
+        for region in range(len(self.A_v)):
+            f0 = packed(region, x0, t0)
+            fi = np.stack([packed(region, e, t0) - f0 for e in np.eye(m)])
+            ft = np.stack([(packed(region, x0, e) - f0).ravel() for e in np.eye(nt)], axis=1)
+            f0c.append(f0.ravel())
+            f0t.append(ft)
+            fmat.append(np.ascontiguousarray(fi.reshape(m, -1)))
+            fcat.append(np.ascontiguousarray(fi.transpose(1, 2, 0, 3).reshape(nb, nn, m * nn)))
+            ptr, ps, qs, vs = [0], [], [], []
+            for j, off, k in blk:
+                for i in range(m):
+                    sub = fi[i, j, off : off + k, off : off + k]
+                    p, q = np.nonzero(sub)
+                    ps.append(p)
+                    qs.append(q)
+                    vs.append(sub[p, q])
+                    ptr.append(ptr[-1] + len(p))
+            if ptr[-1] != np.count_nonzero(fi):  # every F_i is block-diagonal by construction
+                raise AssertionError("F_i has entries outside the packed blocks")
+            fptr.append(np.array(ptr, dtype=np.uint64))  # unsigned: see controller.ipm_kernel
+            fp.append(np.concatenate(ps).astype(np.uint64))
+            fq.append(np.concatenate(qs).astype(np.uint64))
+            fv.append(np.concatenate(vs).astype(np.float64))
+        rows = tuple(place[k][0] * nn + place[k][1] for k in (4, 5, 6))  # see _blocks
+        return _PackedLmi(nb, nn, tuple(f0c), tuple(f0t), tuple(fmat), tuple(fcat), rows, with_eq13,  # type: ignore[arg-type]
+                          np.array(blk, dtype=np.uint64), tuple(fptr), tuple(fp), tuple(fq), tuple(fv))
+
+    def _unpack(self, x: Array) -> tuple[Array, Array, float, float]:
+        n = self.n
+        phi = np.zeros((n, n))
+        phi[self._iu, self._ju] = x[: self._n_phi]
+        phi = phi + np.triu(phi, 1).T
+        return phi, x[self._i_y : self._i_gamma].reshape(1, n), float(x[self._i_gamma]), float(x[self._i_du])
+
+    def reset(self) -> None:
+        """Forget the last feasible law, the counters and the warm-start iterate."""
+        super().reset()
+        self._warm.clear()
+        self._sz_warm.clear()
+
+    # -- the solver -----------------------------------------------------------
+    def _ipm(self, lmi: _PackedLmi, region: int, theta: Array, deadline: float, st: IpmStats) -> Array:
+        """Solve one packed problem for ``theta``; return x (raise ValueError unless accepted)."""
+        f0, d = self._scaled(lmi, region, theta)
+        compiled = self.compiled and not self.profile
+        last = self._warm.pop(lmi.with_eq13, None)
+        x0 = last[1] if self.warm_start and last is not None and last[0] == compiled else None
+        while True:
+            if compiled:
+                x, status = self._iterate_compiled(lmi, region, f0, d, deadline, st, x0)
+            else:
+                x, status = self._iterate_numpy(lmi, region, f0, d, deadline, st, x0)
+            if status in ("max_iter", "time_limit") and max(st.pinf, st.dinf, st.gap) <= 100.0 * self.tol:
+                status = "inaccurate"  # a looser tolerance met at the cap
+            if status in ("solved", "inaccurate") or x0 is None or status == "time_limit":
+                break
+            x0 = None  # a warm start that failed: once more from the cold start
+        st.status = status
+        if status not in ("solved", "inaccurate"):
+            raise ValueError(f"ipm {status} after {st.iterations} it")
+        self._warm[lmi.with_eq13] = (compiled, x.copy())
+        return x
+
+    def _scaled(self, lmi: _PackedLmi, region: int, theta: Array) -> tuple[Array, Array]:
+        """F0(theta) (flat, before the congruence) and the congruence's diagonal d (flat)."""
+        # Diagonal congruence D S D (same feasible set): the tail bound's u_tail^2 and the du
+        # bounds become 1 (they grow as 1/|T xi| for small states), so that the start
+        # S = Z = START I fits every block. Measured on the recorded states: the p99 of the
+        # iteration count fell from 20 to 14 (max 26 to 14), and the state at rest now solves.
+        n = self.n
+        f0 = lmi.f0c[region] + lmi.f0t[region] @ theta
+        d = np.ones(lmi.nb * lmi.N)
+        d[lmi.rows[0]] = 1.0 / math.sqrt(max(theta[n + 3], 1e-12))
+        d[lmi.rows[1]] = 1.0 / math.sqrt(max(abs(theta[n + 2]), 1.0))
+        d[lmi.rows[2]] = 1.0 / math.sqrt(max(abs(theta[n + 1]), 1.0))
+        return f0, d
+
+    def _iterate_compiled(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats,
+                          x0: Array | None) -> tuple[Array, str]:
+        """The loop of ``_iterate_numpy`` in ``sinusim.controller.mpc.ipm_kernel`` (compiled, GIL released); (x, status).
+
+        Warm (``x0`` given): S and Z are the workspace's, where the last solve left them.
+        """
+        k = _kernel()
+        assert k is not None
+        ws = self._work[lmi.with_eq13]
+        nb, nn = lmi.nb, lmi.N
+        x = np.zeros(self.m) if x0 is None else x0.copy()
+        code = k.solve(f0.reshape(nb, nn, nn), d.reshape(nb, nn), self._c, lmi.blk, lmi.fptr[region], lmi.fp[region], lmi.fq[region],
+                       lmi.fv[region], ws.mats, ws.xh, ws.mc, ws.mm, ws.vecs, ws.e32, ws.first, ws.cand, ws.fvs, ws.fidx, ws.act, x, ws.out, self.max_iter, self.tol,
+                       START if x0 is None else WARM_SHIFT, x0 is not None, k.now() + (deadline - time.perf_counter()))
+        st.iterations += int(ws.out[0])
+        st.pinf, st.dinf, st.gap = float(ws.out[1]), float(ws.out[2]), float(ws.out[3])
+        return x, str(k.STATUS[code])
+
+    def _iterate_numpy(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats,
+                       x0: Array | None) -> tuple[Array, str]:
+        """The interior-point loop in batched numpy (the reference implementation); (x, status).
+
+        Warm (``x0`` given): from x0 and the last [S; Z] of this packing plus ``WARM_SHIFT`` I.
+        """
+        prof = self.profile
+        ph = st.phase_s
+        m, nb, nn = self.m, lmi.nb, lmi.N
+        n_tot = nb * nn
+        c = self._c
+        fmat, fcat = lmi.fmat[region], lmi.fcat[region]
+        d2 = d.reshape(nb, nn)
+        w = d2[:, :, None] * d2[:, None, :]
+        f0 = f0 * w.ravel()
+        fmat = fmat * w.ravel()
+        fcat = (fcat.reshape(nb, nn, m, nn) * w[:, :, None, :]).reshape(nb, nn, m * nn)
+        norm_f0 = 1.0 + float(np.sqrt(f0 @ f0))
+        if x0 is None:
+            x = np.zeros(m)
+            sz = np.tile(np.eye(nn) * START, (2 * nb, 1, 1))  # [S; Z] in one stack, for batched calls
+        else:
+            x = x0.copy()
+            sz = self._sz_warm[lmi.with_eq13] + WARM_SHIFT * np.eye(nn)
+        self._sz_warm[lmi.with_eq13] = sz  # updated in place: the last iterate, for the next warm start
+        s, z = sz[:nb], sz[nb:]
+        dsz = np.empty_like(sz)  # [dS; dZ]
+        tol = self.tol
+        lri = np.empty((2 * nb, nn, nn))
+        it0 = st.iterations
+        status = "max_iter"
+        ap_prev = ad_prev = 1.0
+        for it in range(self.max_iter + 1):
+            t0 = time.perf_counter() if prof else 0.0
+            zf = z.ravel()
+            rp = f0 + x @ fmat - s.ravel()
+            rd = c - fmat @ zf
+            pobj, dobj = float(c @ x), -float(f0 @ zf)
+            st.pinf = float(np.sqrt(rp @ rp)) / norm_f0
+            st.dinf = float(np.sqrt(rd @ rd)) / 2.0  # / (1 + |c|)
+            st.gap = abs(pobj - dobj) / (1.0 + abs(pobj) + abs(dobj))
+            st.iterations = it0 + it
+            if st.pinf <= tol and st.dinf <= tol and st.gap <= tol:
+                status = "solved"
+                break
+            if it == self.max_iter or time.perf_counter() > deadline:
+                status = "max_iter" if it == self.max_iter else "time_limit"
+                break
+            mu = float(s.ravel() @ zf) / n_tot
+            # S = L L', Z = R R' in one batched call; the triangular inverses by LAPACK trtri.
+            lr = _chol(sz)
+            for k in range(2 * nb):
+                lri[k], info = _trtri(lr[k], lower=1)
+                if info != 0:
+                    break
+            if info != 0 or not np.isfinite(lri).all():
+                status = "numerical"
+                break
+            li, r = lri[:nb], lr[nb:]
+            sinv = li.transpose(0, 2, 1) @ li
+            if prof:
+                t0 = _tick(ph, "factor", t0)
+            # Schur complement M = H H', H_i = L^-1 F_i R.
+            h = (li @ fcat).reshape(nb, nn * m, nn) @ r
+            hm = h.reshape(nb, nn, m, nn).transpose(2, 0, 1, 3).reshape(m, -1)
+            lm = _chol(hm @ hm.T)
+            if not np.isfinite(lm).all():
+                status = "numerical"
+                break
+            if prof:
+                t0 = _tick(ph, "schur", t0)
+            rp3 = rp.reshape(nb, nn, nn)
+            srz = sinv @ rp3 @ z  # S^-1 Rp Z
+            # Predictor (sigma = 0).
+            self._direction(lm, fmat, rp3, sinv, z, -srz, dsz)
+            ds, dz = dsz[:nb], dsz[nb:]
+            # sigma from the affine direction at the last corrector's step lengths: exact
+            # predictor steps cost one more batched eigvalsh per iteration (~35 % of one) and
+            # saved one iteration in 12 on the recorded states (median 11 vs 12, max 13 vs 14).
+            if it > 0:
+                ap, ad = ap_prev, ad_prev
+            else:
+                ap, ad = _max_steps(lri, dsz, nb)
+            mu_aff = float(np.vdot(s + min(ap, 1.0) * ds, z + min(ad, 1.0) * dz)) / n_tot
+            sigma = min(1.0, max(0.0, mu_aff / mu)) ** 3
+            if prof:
+                t0 = _tick(ph, "predictor", t0)
+            # Corrector: centring plus Mehrotra's second-order term; exact step lengths.
+            rc = sigma * mu * sinv - sinv @ ds @ dz
+            dx = self._direction(lm, fmat, rp3, sinv, z, rc - srz, dsz)
+            # Exact step lengths (batched Cholesky tests on a grid of 12 steps measured slower).
+            ap, ad = _max_steps(lri, dsz, nb)
+            frac = 0.9 + 0.09 * min(ap, ad, 1.0)  # fraction to the boundary, as in SDPT3 (0.95 + 0.04, 0.98 took more)
+            ap, ad = min(1.0, frac * ap), min(1.0, frac * ad)
+            ap_prev, ad_prev = ap, ad
+            x += ap * dx
+            s += ap * ds
+            z += ad * dz
+            if prof:
+                t0 = _tick(ph, "corrector", t0)
+        return x, status
+
+    def _direction(self, lm: Array, fmat: Array, rp3: Array, sinv: Array, z: Array, w: Array, out: Array) -> Array:
+        """HKM direction into ``out`` = [dS; dZ]; returns dx.
+
+        M dx = F'w - c, dS = F(dx) + Rp, dZ = sym(w - Z - S^-1 F(dx) Z), where w is the
+        complementarity target (sigma mu S^-1, less the corrector term) minus S^-1 Rp Z.
+        """
+        nb, nn = rp3.shape[0], rp3.shape[1]
+        dx = _trsv(lm, _trsv(lm, fmat @ w.ravel() - self._c, lower=1), lower=1, trans=1)
+        fdx = (dx @ fmat).reshape(nb, nn, nn)
+        np.add(fdx, rp3, out=out[:nb])
+        dz = w - z - sinv @ fdx @ z
+        np.add(dz, dz.transpose(0, 2, 1), out=out[nb:])
+        out[nb:] *= 0.5
+        return dx
+
+    def warm_up(self) -> None:
+        """Compile the kernel, or load it from numba's on-disk cache, by one solve outside the loop.
+
+        Should that fail (not a rejected solve: an error of numba's), warn and iterate in numpy.
+        Sets ``compile_s``.
+        """
+        if not self.compiled:
+            return
+        t0 = time.perf_counter()
+        free = np.zeros(self.n)
+        free[0] = 1.0
+        kw = {"stage_sqrt": 1.0, "du_lo": -1.0, "du_hi": 1.0, "tail_bound_n": 1.0}
+        saved = self.time_limit_s
+        self.time_limit_s = math.inf  # the first call compiles: the solve itself must not time out
+        try:
+            self.solve_lmi(free, 1, **kw)  # type: ignore[arg-type]
+        except ValueError:
+            pass  # compiled all the same
+        except Exception as exc:  # noqa: BLE001 - numba's typing or lowering errors
+            _log.warning("qmm-du-ipm: numba kernel failed to compile (%s: %s); iterating in numpy", type(exc).__name__, exc)
+            self.compiled = False
+        finally:
+            self.time_limit_s = saved
+        self.compile_s = time.perf_counter() - t0
+
+    # -- online ---------------------------------------------------------------
+    def solve_lmi(
+        self, free: Array, region: int, *, stage_sqrt: float, du_lo: float, du_hi: float, tail_bound_n: float
+    ) -> tuple[Array, Array, float, float]:
+        """Solve for given (scaled) data; arguments and result as ``FastQmmController.solve_lmi``.
+
+        Raises ValueError unless the solve is accepted.
+        """
+        n, th = self.n, self._theta
+        th[:n] = free
+        th[n], th[n + 1], th[n + 2], th[n + 3] = stage_sqrt, du_lo, du_hi, tail_bound_n**2
+        st = IpmStats()
+        self.stats = st
+        deadline = time.perf_counter() + self.time_limit_s
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # NaN from a failed Cholesky is handled
+                x = self._ipm(self._relaxed, region, th, deadline, st)
+                phi, y, gamma, du = self._unpack(x)
+                # eq (13) holds at the relaxed optimum (to the tolerance): it is the full optimum.
+                if np.linalg.eigvalsh(gamma * np.eye(n) - self.params.epsilon * phi)[0] < -self.tol * (1.0 + abs(gamma)):
+                    st.full = True
+                    x = self._ipm(self._full, region, th, deadline, st)
+                    phi, y, gamma, du = self._unpack(x)
+        finally:
+            self.iterations = st.iterations
+        return phi, y, gamma, du
+
+
+def _max_steps(lri: Array, dsz: Array, nb: int) -> tuple[float, float]:
+    """Largest steps keeping S + a dS and Z + a dZ PSD: 1 / -lambda_min(L^-1 dS L^-T) etc. (inf if none)."""
+    b = lri @ dsz @ lri.transpose(0, 2, 1)
+    # Single precision when it is ample: a step length needs a few digits, and the 1 % kept
+    # from the boundary covers the error (~1e-7 |B|); float32 eigvalsh measured ~40 % faster.
+    lam = _eigvalsh(b.astype(np.float32) if np.abs(b).max() <= 1e3 else b)[:, 0]
+    lp, ld = float(lam[:nb].min()), float(lam[nb:].min())
+    return (math.inf if lp >= 0.0 else -1.0 / lp), (math.inf if ld >= 0.0 else -1.0 / ld)
+
+
+@functools.cache
+def _kernel() -> ModuleType | None:
+    """``sinusim.controller.mpc.ipm_kernel``, or None (warned once) where numba cannot be imported."""
+    try:
+        ipm_kernel = importlib.import_module("sinusim.controller.mpc.ipm_kernel")
+    except Exception as exc:  # noqa: BLE001 - ImportError, or numba/llvmlite failing to load here
+        _log.warning("qmm-du-ipm: numba kernel unavailable (%s: %s); iterating in numpy (slower)", type(exc).__name__, exc)
+        return None
+    return ipm_kernel
+
+
+def _tick(ph: dict[str, float], name: str, t0: float) -> float:
+    t1 = time.perf_counter()
+    ph[name] = ph.get(name, 0.0) + t1 - t0
+    return t1
+
+
+def design_ipm_qmm(
+    tm: TrackingModel, params: MpcParams | None = None, *, max_iter: int = 40, tol: float | None = None, time_limit_s: float | None = None,
+    compiled: bool = True, warm_start: bool = True,
+) -> IpmQmmController:
+    """Build the packed LMI data offline and compile (or load) the kernel; ``tol`` and ``time_limit_s`` default to
+    ``params.solver_tol`` and ``params.solver_time_limit_s`` (gap and feasibility tolerance, as the reference's Clarabel).
+
+    ``compiled=False``: iterate in numpy (the reference implementation); ``warm_start=False``: every solve
+    from the fixed starting point.
+    """
+    ctl = IpmQmmController(tm, params if params is not None else MpcParams(), max_iter=max_iter, tol=tol, time_limit_s=time_limit_s,
+                           compiled=compiled, warm_start=warm_start)
+    ctl.warm_up()
+    ctl.step(np.zeros(ctl.n), 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=1.0)
+    ctl.reset()
+    return ctl

@@ -1,0 +1,227 @@
+"""Closed-loop simulation: the true plant, the load cell and the control stack.
+
+The true plant is the continuous-time piecewise-linear cascade of eq (3)
+and eq (33) with the *true* arm of the simulated operator, in SI states
+[v_d, v_h, w, p]. It is integrated exactly (ZOH per substep) at >= 1 kHz,
+and its region switches on the true position p at every substep. The
+device feels the motor force plus the operator force; the load cell
+measures the operator force with noise and quantisation at its own rate,
+held between samples. The control stack runs at Ts on what it measures.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sinusim.controller.assessment.metrics import TrialMetrics, compute_metrics
+from sinusim.controller.models.plant import (
+    ArmParams,
+    DeviceParams,
+    continuous_from_discrete,
+    continuous_region_model,
+    paper_model_set,
+    zoh,
+)
+from sinusim.controller.models.tracking import with_position_state
+from sinusim.controller.params import OperatorParams, RigParams
+from sinusim.controller.stack import ControlStack, StackDesign, design_stack
+
+MIN_PLANT_RATE_HZ = 1000.0
+
+
+class TruePlant:
+    """Exact piecewise-linear integration of the device and the operator's arm.
+
+    Parameters
+    ----------
+    arm : ArmParams
+        The operator's true arm (the ``derived`` plant only).
+    substep_s : float
+        Integration step [s] (<= 1 ms); inputs are held over it.
+    model : {"derived", "paper"}
+        ``derived``: eq (3) with eq (33) and ``arm``. ``paper``: the continuous
+        equivalent of eqs (35)-(37) (matrix logarithm), its arm baked in; it
+        lets the controller be checked on the paper's own model.
+    """
+
+    def __init__(self, arm: ArmParams, *, substep_s: float, device: DeviceParams | None = None,
+                 model: str = "derived") -> None:
+        self.device = device if device is not None else DeviceParams()
+        self.h = substep_s
+        if model == "derived":
+            cont = [continuous_region_model(a, b, arm) for a, b in zip(self.device.damping_per_s, self.device.gain_per_kg)]
+        elif model == "paper":
+            cont = [continuous_from_discrete(r) for r in paper_model_set().regions]
+        else:
+            raise ValueError(f"unknown plant {model!r}: expected 'derived' or 'paper'")
+        self._ad, self._bd = [], []
+        for c in cont:
+            d = zoh(with_position_state(c), substep_s)
+            self._ad.append(d.A.copy())
+            self._bd.append(d.B[:, 0].copy())
+        # The velocity output of eq (34) (hand velocity), padded for the position state.
+        self._c_vel = np.append(cont[0].C[0], 0.0)
+        self.x = np.zeros(4)
+
+    def reset(self, position_m: float) -> None:
+        """At rest at ``position_m`` [m]."""
+        self.x = np.zeros(4)
+        self.x[3] = position_m
+
+    @property
+    def position_m(self) -> float:
+        return float(self.x[3])
+
+    @property
+    def velocity_m_s(self) -> float:
+        return float(self._c_vel @ self.x)
+
+    def region(self) -> int:
+        lo, hi = self.device.region_bounds_m
+        p = self.x[3]
+        return 0 if p < lo else (2 if p > hi else 1)
+
+    def substep(self, force_n: float) -> None:
+        """Advance one substep under the total device force ``force_n`` [N]."""
+        j = self.region()
+        self.x = self._ad[j] @ self.x + self._bd[j] * force_n
+
+
+class LoadCell:
+    """Sample-and-hold force sensor with noise and quantisation."""
+
+    def __init__(self, params: OperatorParams, *, seed: int = 0) -> None:
+        self.p = params
+        self.rng = np.random.default_rng(seed)
+        self.period = 1.0 / params.sensor_rate_hz
+        self.next_t = 0.0
+        self.value = 0.0
+        self.sample_t = -math.inf
+
+    def read(self, t: float, true_force_n: float) -> float:
+        """The held reading at time ``t`` [s]."""
+        if t + 1e-12 >= self.next_t:
+            v = true_force_n + self.p.sensor_noise_n * self.rng.standard_normal()
+            q = self.p.sensor_quantum_n
+            self.value = round(v / q) * q if q > 0 else v
+            self.sample_t = t
+            self.next_t += self.period
+        return self.value
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """Per-control-step traces of one run (SI units)."""
+
+    controller: str
+    model: str
+    plant: str
+    rate_hz: float
+    t: NDArray[np.float64]
+    position_m: NDArray[np.float64]
+    reference_m: NDArray[np.float64]
+    force_measured_n: NDArray[np.float64]
+    force_true_n: NDArray[np.float64]
+    u_n: NDArray[np.float64]
+    u_requested_n: NDArray[np.float64]
+    u_max_n: float
+    region: NDArray[np.int64]
+    phase: tuple[str, ...]
+    tissue_force_n: NDArray[np.float64]
+    solve_ms: NDArray[np.float64]
+    status: tuple[str, ...]
+    cost_bound: NDArray[np.float64]
+
+
+ForceFn = Callable[[float], float]
+
+
+def simulate(
+    operator_force: ForceFn,
+    duration_s: float,
+    *,
+    params: RigParams | None = None,
+    rate_hz: float = 200.0,
+    design: StackDesign | None = None,
+    seed: int = 0,
+    plant: str = "derived",
+    progress: Callable[[float], None] | None = None,
+) -> SimResult:
+    """Run the closed loop for ``duration_s`` [s] under ``operator_force(t)`` [N].
+
+    ``design`` (from ``design_stack``) may be passed to reuse an offline design;
+    ``plant`` chooses the true plant (see ``TruePlant``).
+    """
+    params = params if params is not None else RigParams()
+    design = design if design is not None else design_stack(params, rate_hz=rate_hz)
+    ts = design.ts
+    n_sub = max(1, math.ceil(ts * MIN_PLANT_RATE_HZ * 2 - 1e-9))  # >= 2 kHz
+    true_plant = TruePlant(params.operator.arm, substep_s=ts / n_sub, model=plant)
+    start = params.operator.start_position_m
+    true_plant.reset(start)
+    cell = LoadCell(params.operator, seed=seed)
+    stack = ControlStack(design, start_m=start)
+    steps = int(math.floor(duration_s / ts + 1e-9))
+    out = {k: np.zeros(steps) for k in ("t", "y", "r", "fm", "ft", "u", "ureq", "tf", "solve", "cost")}
+    region = np.zeros(steps, dtype=np.int64)
+    phase: list[str] = []
+    status: list[str] = []
+    for k in range(steps):
+        t = k * ts
+        f_true = operator_force(t)
+        f_meas = cell.read(t, f_true)
+        s = stack.step(true_plant.position_m, f_meas)
+        for i in range(n_sub):
+            true_plant.substep(s.u_n + operator_force(t + i * true_plant.h))
+        out["t"][k], out["y"][k], out["r"][k] = t, s.position_m, s.reference_m
+        out["fm"][k], out["ft"][k], out["u"][k], out["ureq"][k] = f_meas, f_true, s.u_n, s.u_requested_n
+        out["tf"][k], out["solve"][k], out["cost"][k] = s.tissue_force_n, s.solve_ms, s.cost_bound
+        region[k] = s.region
+        phase.append(s.phase.value)
+        status.append(s.status)
+        if progress is not None and k % 50 == 0:
+            progress((k + 1) / steps)
+    return SimResult(
+        controller=params.controller.name,
+        model=params.controller.model,
+        plant=plant,
+        rate_hz=design.rate_hz,
+        t=out["t"],
+        position_m=out["y"],
+        reference_m=out["r"],
+        force_measured_n=out["fm"],
+        force_true_n=out["ft"],
+        u_n=out["u"],
+        u_requested_n=out["ureq"],
+        u_max_n=params.controller.u_max_n,
+        region=region,
+        phase=tuple(phase),
+        tissue_force_n=out["tf"],
+        solve_ms=out["solve"],
+        status=tuple(status),
+        cost_bound=out["cost"],
+    )
+
+
+def metrics_of(result: SimResult) -> TrialMetrics:
+    """Metrics of a simulated run."""
+    return compute_metrics(
+        t=result.t,
+        position_m=result.position_m,
+        reference_m=result.reference_m,
+        force_n=result.force_measured_n,
+        u_n=result.u_n,
+        u_requested_n=result.u_requested_n,
+        phase=result.phase,
+        solve_ms=result.solve_ms,
+        status=result.status,
+        u_max=result.u_max_n,
+        controller=result.controller,
+        model=result.model,
+        rate_hz=result.rate_hz,
+    )

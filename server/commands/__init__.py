@@ -1,9 +1,0 @@
-"""Sub-commands of ``sinusim``: one module each, discovered by ``server.cli``.
-
-A module here exposes ``register(subparsers)``, which adds its parser and sets
-``func`` to a callable taking the parsed namespace and returning an exit code.
-"""
-
-
-class CliError(Exception):
-    """A user error: ``sinusim`` prints it as one line and exits with code 2."""
