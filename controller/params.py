@@ -2,7 +2,8 @@
 
 Groups: ``tissue`` (eq 1-2), ``controller`` (Section 4.2 and the variant),
 ``observer`` (eq 6), ``operator`` (the simulated rig's arm, load cell and
-operator) and ``virtual_tool`` (the admittance tool). ``RigParams`` holds
+operator), ``virtual_tool`` (the admittance tool) and ``task`` (the trainee's
+task and when a trial ends by itself, docs/ASSESSMENT.md). ``RigParams`` holds
 them all; ``REDESIGN_FIELDS`` names the changes that need an offline
 re-design rather than a swap at a step boundary.
 """
@@ -13,6 +14,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from sinusim.controller.assessment.protocol import TaskParams
 from sinusim.controller.models.plant import ArmParams
 from sinusim.controller.models.tissue import TissueParams
 from sinusim.controller.models.virtual_env import VirtualToolParams
@@ -76,6 +78,7 @@ class RigParams(BaseModel):
     observer: ObserverParams = Field(default_factory=ObserverParams)
     operator: OperatorParams = Field(default_factory=OperatorParams)
     virtual_tool: VirtualToolParams = Field(default_factory=VirtualToolParams)
+    task: TaskParams = Field(default_factory=TaskParams)
 
 
 GROUPS: dict[str, type[BaseModel]] = {
@@ -84,6 +87,7 @@ GROUPS: dict[str, type[BaseModel]] = {
     "observer": ObserverParams,
     "operator": OperatorParams,
     "virtual_tool": VirtualToolParams,
+    "task": TaskParams,
 }
 
 #: Groups whose change needs design_stack() (slow, off the loop); the rest swap in at a step boundary.

@@ -29,7 +29,9 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sinusim.controller.params import ControllerName, ControllerParams, RigParams
 from sinusim.server.auth import load_or_create_token
-from sinusim.server.routes import auth, health, params, presets, sim, subjects, telemetry, trials
+from sinusim.server.assessment import Assessor, MemoryAssessmentSettings
+from sinusim.server.replay import Replay, scene_source
+from sinusim.server.routes import assessment, auth, health, params, presets, replay, sim, subjects, telemetry, trials
 from sinusim.server.routes.telemetry import TelemetryHub
 from sinusim.server.runtime import Runtime
 from sinusim.server.runtime_types import RuntimeConfig
@@ -99,12 +101,13 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": _finite_json(jsonable_encoder(errors))}, status_code=422)
 
 
-def _start_scene(start_scene: SceneStarter | None, runtime: Runtime, port: int | None) -> tuple[Any, str | None]:
+def _start_scene(start_scene: SceneStarter | None, runtime: Runtime, replayer: Replay,
+                 port: int | None) -> tuple[Any, str | None]:
     """Start the scene if one was given and a port is set; (handle, url) or (None, None)."""
     if start_scene is None or port is None:
         return None, None
     try:
-        handle = start_scene(runtime.snapshot, port=port)
+        handle = start_scene(scene_source(runtime.snapshot, lambda: runtime.active_trial_id, replayer), port=port)
     except Exception:  # noqa: BLE001 - the scene is optional; the rig runs without it
         log.exception("viser scene failed to start; continuing without it")
         return None, None
@@ -140,8 +143,10 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
             os._exit(2)  # uvicorn would print a traceback for any exception raised here
         hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz)
         hub.start()
-        scene, viser_url = _start_scene(start_scene, runtime, settings.viser_port)
+        replayer = Replay(store)
+        scene, viser_url = _start_scene(start_scene, runtime, replayer, settings.viser_port)
         app.state.settings, app.state.store, app.state.runtime = settings, store, runtime
+        app.state.assessor, app.state.replay = Assessor(store, MemoryAssessmentSettings()), replayer
         app.state.instructor_token, app.state.telemetry, app.state.viser_url = token, hub, viser_url
         try:
             yield
@@ -155,7 +160,7 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
     app = FastAPI(title="SinuSim", version="0.1.0", lifespan=lifespan,
                   description="Haptic training simulator for endoscopic sinus surgery: rig, trials, telemetry.")
     app.add_exception_handler(RequestValidationError, _validation_error)
-    for module in (health, params, presets, trials, subjects, sim, telemetry, auth):
+    for module in (health, params, presets, trials, subjects, sim, telemetry, auth, assessment, replay):
         app.include_router(module.router)
     if static_dir is not None and (static_dir / "index.html").is_file():
         app.mount("/static", StaticFiles(directory=static_dir), name="static")

@@ -6,7 +6,9 @@ from typing import Annotated
 
 from fastapi import Depends, Header, HTTPException, Request, status
 
+from sinusim.server.assessment import Assessor
 from sinusim.server.auth import bearer_token, token_matches
+from sinusim.server.replay import Replay
 from sinusim.server.runtime import Runtime
 from sinusim.server.storage import Store
 
@@ -17,6 +19,14 @@ def get_runtime(request: Request) -> Runtime:
 
 def get_store(request: Request) -> Store:
     return request.app.state.store
+
+
+def get_assessor(request: Request) -> Assessor:
+    return request.app.state.assessor
+
+
+def get_replay(request: Request) -> Replay:
+    return request.app.state.replay
 
 
 def require_instructor(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
@@ -32,3 +42,5 @@ def require_instructor(request: Request, authorization: Annotated[str | None, He
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 StoreDep = Annotated[Store, Depends(get_store)]
 InstructorDep = Annotated[None, Depends(require_instructor)]
+AssessorDep = Annotated[Assessor, Depends(get_assessor)]
+ReplayDep = Annotated[Replay, Depends(get_replay)]

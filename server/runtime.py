@@ -42,7 +42,7 @@ from typing import Any, TypeVar
 import numpy as np
 from pydantic import BaseModel
 
-from sinusim.controller.assessment.metrics import compute_metrics
+from sinusim.controller.assessment.protocol import TaskProtocol, expected_orbit_m
 from sinusim.controller.estimation.identification import CalibrationData
 from sinusim.controller.models.plant import ArmParams
 from sinusim.controller.params import REDESIGN_GROUPS, RigParams
@@ -70,13 +70,8 @@ from sinusim.server.runtime_types import (
     RuntimeConfig,
     RuntimeSnapshot,
 )
-from sinusim.server.schemas import (
-    SAMPLE_FIELDS,
-    EventCreate,
-    SampleRow,
-    TrialMetrics,
-    TrialPublic,
-)
+from sinusim.server.schemas import EventCreate, TrialPublic
+from sinusim.server.scoring import trial_metrics
 from sinusim.server.storage import NotFoundError, SampleWriter, Store, utc_now
 
 log = logging.getLogger(__name__)
@@ -88,20 +83,7 @@ class _ActiveTrial:
     id: int
     t0_s: float  # perf_counter time of its first tick [s]
     started_at: datetime
-
-
-def trial_metrics(rows: list[SampleRow], params: RigParams, *, rate_hz: float) -> TrialMetrics | None:
-    """``sinusim.controller.assessment.metrics.compute_metrics`` of stored samples; ``None`` without samples."""
-    if not rows:
-        return None
-    col = dict(zip(SAMPLE_FIELDS, zip(*rows)))
-    metrics = compute_metrics(
-        t=col["t"], position_m=col["position_m"], reference_m=col["reference_m"], force_n=col["force_n"],
-        u_n=col["u_n"], u_requested_n=col["u_requested_n"], phase=col["phase"], solve_ms=col["solve_ms"],
-        status=col["status"], u_max=params.controller.u_max_n, controller=params.controller.name,
-        model=params.controller.model, rate_hz=rate_hz,
-    )
-    return TrialMetrics.model_validate(metrics.to_dict())
+    task: TaskProtocol | None = None  # followed in the loop thread only
 
 
 def _status_text(status: DeviceStatus) -> str:
@@ -155,6 +137,7 @@ class Runtime:
         self._safety_kind = "starting"
         self._solve_ms = np.zeros(2048)
         self._snapshot: RuntimeSnapshot | None = None
+        self._orbit_m = expected_orbit_m(config.params.tissue)
 
     # -- life cycle -------------------------------------------------------------------
     def start(self) -> None:
@@ -329,6 +312,10 @@ class Runtime:
         trial = self._trial
         t_rel = t_s - trial.t0_s if trial is not None else None
         self._solve_ms[index % self._solve_ms.shape[0]] = out.solve_ms
+        task = trial.task if trial is not None else None
+        step = (task.step(t_rel, float(out.position_m), float(out.force_n), out.phase.value)
+                if task is not None and t_rel is not None else None)
+        fracture_m = task.fracture_m if task is not None else None
         self._snapshot = RuntimeSnapshot(
             tick=index, t_s=t_s, position_m=float(out.position_m), reference_m=float(out.reference_m),
             reference_velocity_m_s=float(out.reference_velocity_m_s), force_n=float(out.force_n), u_n=cmd,
@@ -337,6 +324,9 @@ class Runtime:
             tissue_force_n=float(out.tissue_force_n), solve_ms=float(out.solve_ms), status=out.status,
             trial_id=trial.id if trial is not None else None, trial_t_s=t_rel, safety=reason,
             device_state=dev_status.state.value, sensor_state=sen_status.state.value, sensor_age_s=sample.age_s,
+            task_phase=step.phase.value if step is not None else "", plunge_mm=step.plunge_mm if step else 0.0,
+            orbit_m=fracture_m if fracture_m is not None else self._orbit_m,
+            fracture_t_s=task.fracture_t_s if task is not None else None,
         )
         if trial is not None and t_rel is not None:
             self.writer.append_sample(trial.id, (
@@ -346,10 +336,21 @@ class Runtime:
             ))
             if out.fracture_just_happened:
                 self._event("fracture", f"tissue fractured at {out.position_m * 1e3:.2f} mm", t_s=t_s)
+            if step is not None and step.changed:
+                self._event("task", step.phase.value + (f": {step.end_reason}" if step.end_reason else ""), t_s=t_s)
+                if step.end_reason:  # the protocol ended the task: the trial is complete, as if stopped
+                    self._end_in_loop(trial, f"task done: {step.end_reason}", t_s)
+                    return
             if self.rig is not None and self._params.operator.mode == "profile" and self.rig.profile_finished:
                 # A replayed profile has ended: the trial is complete, as if stopped.
-                self._trial = None
-                self._finalize_pool.submit(self._finalize, trial, "completed", "stopped", "operator profile ended", t_s)
+                self._end_in_loop(trial, "operator profile ended", t_s)
+
+    def _end_in_loop(self, trial: _ActiveTrial, detail: str, t_s: float) -> None:
+        """Loop thread: stop recording ``trial`` now and close it as completed off the loop."""
+        self._trial = None
+        if self.rig is not None:
+            self.rig.stop_operator()
+        self._finalize_pool.submit(self._finalize, trial, "completed", "stopped", detail, t_s)
 
     def _on_safety_change(self, kind: str, reason: str, t_s: float) -> None:
         previous = self._safety_kind
@@ -407,7 +408,9 @@ class Runtime:
 
     def _begin(self, trial_id: int) -> _ActiveTrial:
         self._restart_from_rest()
-        self._trial = _ActiveTrial(trial_id, self._tick_t_s, utc_now())
+        params = self._params
+        task = TaskProtocol(params.task, surface_position_m=params.tissue.surface_position_mm / 1e3)
+        self._trial = _ActiveTrial(trial_id, self._tick_t_s, utc_now(), task)
         return self._trial
 
     def _end(self, trial_id: int) -> _ActiveTrial | None:
@@ -451,7 +454,9 @@ class Runtime:
         self._event(kind, detail, trial=trial, t_s=t_s)
         self.writer.flush()
         rows = self.store.samples(trial.id)
-        metrics = trial_metrics(rows, self._params, rate_hz=self.config.rate_hz)
+        # The parameters applied last, with the task the trial was followed by.
+        params = self._params if trial.task is None else self._params.model_copy(update={"task": trial.task.params})
+        metrics = trial_metrics(rows, params, rate_hz=self.config.rate_hz)
         self.store.set_trial_state(trial.id, state, ended_at=utc_now(), metrics=metrics)
         log.info("trial %d %s: %d samples", trial.id, state, len(rows))
 
@@ -541,11 +546,12 @@ class Runtime:
         stack = self._require_stack()
         if group == "tissue":
             stack.venv.tissue.set_params(value)
+            self._orbit_m = expected_orbit_m(value)
         elif group == "virtual_tool":
             stack.venv.tool = value
         elif group == "operator" and self.rig is not None:
             self.rig.set_params(value)
-        elif group != "operator":
+        elif group not in ("operator", "task"):  # the task applies from the next trial start
             raise ValueError(f"unknown live parameter group {group!r}")
         self._params = self._params.model_copy(update={group: value})
         # Keep the design's copy current, so that a later swap_design does not revert this change.

@@ -62,6 +62,13 @@ class RuntimeSnapshot:
     device_state: str
     sensor_state: str
     sensor_age_s: float
+    # The task (docs/ASSESSMENT.md): its phase ('' outside a trial), the depth past the fracture
+    # point [mm], where the orbit begins [m] and the trial time of the fracture [s] (None before it).
+    task_phase: str = ""
+    plunge_mm: float = 0.0
+    orbit_m: float = float("nan")
+    fracture_t_s: float | None = None
+    replay: str = ""  # set on snapshots of a replayed trial ("trial 12 at 1x"); '' when live
 
 
 @dataclass(frozen=True)

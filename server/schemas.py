@@ -13,6 +13,8 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from sinusim.controller.assessment.proficiency import ProficiencyRules
+from sinusim.controller.assessment.protocol import TaskParams
 from sinusim.controller.estimation.identification import MAX_EXCITATION_N, MULTISINE_PERIOD_S
 from sinusim.controller.models.plant import ArmParams
 from sinusim.controller.params import RigParams
@@ -53,6 +55,37 @@ class EventPublic(EventBase):
 
 
 # -- metrics ----------------------------------------------------------------------
+class PhaseMarkPublic(BaseModel):
+    """A task phase and the trial time it began."""
+
+    phase: Literal["ready", "approach", "contact", "loading", "fracture", "stop", "done"]
+    t_s: float = Field(description="Trial time the phase began [s].")
+
+
+class TraineeMetricsPublic(BaseModel):
+    """The trainee's metrics of one trial (docs/ASSESSMENT.md); null where undefined."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    status: Literal["complete", "no_contact", "no_fracture"] = Field(
+        description="complete (contact and fracture), no_contact, or no_fracture; incomplete trials are not scored.")
+    released: bool = Field(description="The trainee released or retracted after the fracture.")
+    end_reason: str = Field(description="Why the task protocol ended the trial: released, retracted, timeout or ''.")
+    peak_force_n: float | None = Field(description="Largest operator force [N].")
+    fracture_force_n: float | None = Field(description="Operator force at the fracture [N].")
+    overshoot_n: float | None = Field(description="Largest force after the fracture less the force at it, >= 0 [N].")
+    plunge_depth_mm: float | None = Field(description="Deepest tool position after the fracture past the fracture point [mm].")
+    reaction_time_s: float | None = Field(description="Time from the fracture to the release [s].")
+    indentation_rate_mm_s: float | None = Field(description="Mean indentation rate while loading [mm/s].")
+    indentation_rate_cv: float | None = Field(description="Coefficient of variation of the 100 ms rates while loading [-].")
+    time_in_contact_s: float | None = Field(description="Time below the tissue surface [s].")
+    time_to_fracture_s: float | None = Field(description="Time from the first contact to the fracture [s].")
+    contact_t_s: float | None = Field(description="Trial time of the first contact [s].")
+    fracture_t_s: float | None = Field(description="Trial time of the fracture [s].")
+    release_t_s: float | None = Field(description="Trial time of the first release after the fracture [s].")
+    phases: list[PhaseMarkPublic] = Field(description="The task phases and when each began.")
+
+
 class TrialMetrics(BaseModel):
     """Metrics of one trial (``sinusim.controller.assessment.metrics.compute_metrics`` of its stored samples; null where undefined)."""
 
@@ -73,6 +106,8 @@ class TrialMetrics(BaseModel):
     controller: str
     model: str
     rate_hz: float = Field(description="Control rate [Hz].")
+    trainee: TraineeMetricsPublic | None = Field(
+        None, description="The trainee's metrics (docs/ASSESSMENT.md); the fields above are the rig's figures.")
 
 
 # -- trials -----------------------------------------------------------------------
@@ -266,6 +301,7 @@ class HealthPublic(BaseModel):
 FRAME_FIELDS: tuple[str, ...] = (
     "seq", "t", "force_n", "reference_m", "position_m", "u_n", "region", "phase",
     "fracture", "solve_ms", "trial_id", "trial_t", "tissue_force_n", "safety",
+    "task_phase", "plunge_mm", "orbit_m", "fracture_t",
 )
 
 
@@ -275,3 +311,136 @@ class TelemetryHello(BaseModel):
     rate_hz: float
     frame_rate_hz: float
     fields: list[str]
+
+
+# -- assessment (docs/ASSESSMENT.md) ---------------------------------------------------
+class TaskPublic(BaseModel):
+    """The trainee's task: its settings (the ``task`` parameter group), title, instructions and phases."""
+
+    params: TaskParams
+    title: str
+    instructions: str
+    phases: list[str] = Field(description="The protocol's phases, in order.")
+
+
+class ExpertUpdate(_Strict):
+    """Body of ``PUT /api/assessment/experts/{subject_id}``."""
+
+    expert: bool = Field(description="Whether the subject's trials set the thresholds.")
+
+
+class ExpertPublic(BaseModel):
+    subject_id: int
+    name: str
+
+
+class ExpertsPublic(BaseModel):
+    items: list[ExpertPublic]
+
+
+class ThresholdPublic(BaseModel):
+    """One metric's definition and its threshold in force, with where it came from."""
+
+    key: str
+    label: str
+    unit: str
+    category: Literal["safety", "quality", "efficiency"]
+    direction: Literal["lower", "band"] = Field(description="lower: pass at or below upper; band: within lower-upper.")
+    why: str
+    lower: float | None = Field(description="Lowest passing value [unit]; null: no lower bound.")
+    upper: float | None = Field(description="Highest passing value [unit]; null: no upper bound.")
+    source: Literal["expert", "manual", "none"] = Field(description="From the experts' trials, set by hand, or none yet.")
+    rule: str = Field(description="The rule that set it, in words.")
+    n: int = Field(description="Expert trials with a value for this metric.")
+    median: float | None = Field(description="Median of the experts' values [unit].")
+    mad: float | None = Field(description="Median absolute deviation of the experts' values [unit].")
+
+
+class ThresholdsPublic(BaseModel):
+    rules: ProficiencyRules
+    experts: list[ExpertPublic]
+    items: list[ThresholdPublic]
+
+
+class MetricVerdictPublic(BaseModel):
+    key: str
+    value: float | None = Field(description="The trial's value [unit of the metric].")
+    passed: bool | None = Field(description="Within the threshold; null: no threshold.")
+
+
+class TrialAssessmentPublic(BaseModel):
+    """One trial judged against the thresholds in force."""
+
+    trial_id: int
+    subject: str
+    created_at: datetime
+    status: Literal["complete", "no_contact", "no_fracture"]
+    verdict: Literal["pass", "fail", "incomplete", "not_assessed", "skipped"] = Field(
+        description="pass: every safety metric passes; incomplete: no fracture; skipped: no contact; "
+                    "not_assessed: a safety metric has no threshold yet.")
+    failed_safety: list[str]
+    metrics: list[MetricVerdictPublic]
+    rmsd_percent: float | None = Field(description="Tracking RMSD: the rig's quality, not the trainee's [%].")
+
+
+class ProficiencyPublic(BaseModel):
+    k_consecutive: int
+    attempts: int = Field(description="Trials that count: with contact and with every safety threshold set.")
+    passes: int
+    current_streak: int
+    best_streak: int
+    proficient: bool
+    proficient_at_trial: int | None = Field(description="The trial that completed the K-th consecutive pass.")
+
+
+class CurvePublic(BaseModel):
+    """A trainee's learning curve: every completed trial in order, judged, and the thresholds."""
+
+    subject_id: int
+    name: str
+    expert: bool
+    proficiency: ProficiencyPublic
+    thresholds: list[ThresholdPublic]
+    trials: list[TrialAssessmentPublic]
+
+
+class MetricSummaryPublic(BaseModel):
+    n: int
+    last: float | None
+    best: float | None = Field(description="Lowest; for a band metric, nearest the band's middle.")
+    trend_per_trial: float | None = Field(description="Least-squares slope over the last 5 trials [unit per trial].")
+    improving: bool | None = Field(description="Whether the trend points the better way; null: cannot tell.")
+
+
+class CohortRowPublic(BaseModel):
+    subject_id: int
+    name: str
+    expert: bool
+    trials: int = Field(description="Completed trials.")
+    last_trial_at: datetime | None
+    proficiency: ProficiencyPublic
+    metrics: dict[str, MetricSummaryPublic]
+
+
+class CohortPublic(BaseModel):
+    """The instructor's table: trainees x metrics."""
+
+    metrics: list[ThresholdPublic]
+    items: list[CohortRowPublic]
+
+
+class ReplayUpdate(_Strict):
+    """Body of ``PUT /api/replay``: start or steer the replay of a stored trial in the 3-D scene."""
+
+    trial_id: int = Field(ge=1, le=2**62, description="The trial to replay.")
+    t_s: float | None = Field(None, ge=0, le=86400, description="Seek to this trial time [s]; null: keep the cursor.")
+    speed: float = Field(1.0, ge=0.25, le=2.0, description="Playback speed [x real time], 0.25-2.")
+    playing: bool = Field(True, description="Advance the cursor at `speed`, or hold it.")
+
+
+class ReplayPublic(BaseModel):
+    trial_id: int
+    t_s: float = Field(description="The cursor now [s].")
+    duration_s: float = Field(description="The trial's length [s].")
+    speed: float
+    playing: bool

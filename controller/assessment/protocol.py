@@ -30,7 +30,17 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from sinusim.controller.models.tissue import TissueParams, fracture_displacement_mm
+
 MM_PER_M = 1000.0
+#: Before a fracture, the orbit is drawn behind the floor where it breaks at this rate [mm/min]
+#: (the middle of the 40-100 mm/min range the law was fitted on).
+NOMINAL_RATE_MM_MIN = 60.0
+
+
+def expected_orbit_m(tissue: TissueParams) -> float:
+    """Where the floor gives way at the nominal rate, i.e. where the orbit begins [m] (device coordinates)."""
+    return float(tissue.surface_position_mm + fracture_displacement_mm(NOMINAL_RATE_MM_MIN, tissue)) / MM_PER_M
 
 
 class TaskPhase(str, enum.Enum):

@@ -28,5 +28,7 @@ def as_http(fn: Callable[[], T]) -> T:
         raise HTTPException(status.HTTP_409_CONFLICT, f"calibration stopped: {exc}") from exc
     except ExcitationError as exc:
         raise HTTPException(422, f"calibration rejected: {exc}") from exc
+    except ValueError as exc:  # a record that cannot answer the question (e.g. a trial without trainee metrics)
+        raise HTTPException(status.HTTP_409_CONFLICT, str(exc)) from exc
     except TimeoutError as exc:
         raise HTTPException(status.HTTP_503_SERVICE_UNAVAILABLE, str(exc)) from exc

@@ -41,7 +41,8 @@ def frame_of(snap: RuntimeSnapshot, *, seq: int, t0_s: float) -> dict[str, Any]:
         "reference_m": snap.reference_m, "position_m": snap.position_m, "u_n": snap.u_n,
         "region": snap.region, "phase": snap.phase, "fracture": snap.fracture, "solve_ms": snap.solve_ms,
         "trial_id": snap.trial_id, "trial_t": snap.trial_t_s, "tissue_force_n": snap.tissue_force_n,
-        "safety": snap.safety,
+        "safety": snap.safety, "task_phase": snap.task_phase, "plunge_mm": snap.plunge_mm,
+        "orbit_m": snap.orbit_m, "fracture_t": snap.fracture_t_s,
     }
     return {k: _finite(v) for k, v in frame.items()}
 

@@ -8,6 +8,7 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 
+from sinusim.server.assessment import ensure_subject
 from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
 from sinusim.server.export import MEDIA_TYPES, build_export, clean_row, export_name
 from sinusim.server.routes.errors import as_http
@@ -32,7 +33,8 @@ def _utc(value: datetime | None) -> datetime | None:
 
 @router.post("", response_model=TrialPublic, status_code=status.HTTP_201_CREATED)
 def create_trial(body: TrialCreate, runtime: RuntimeDep, store: StoreDep) -> TrialPublic:
-    """A pending trial with the parameters applied now."""
+    """A pending trial with the parameters applied now; its subject joins the subjects list if new."""
+    ensure_subject(store, body.subject)
     return store.create_trial(body, runtime.params)
 
 

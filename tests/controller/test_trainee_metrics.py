@@ -9,36 +9,9 @@ import pytest
 
 from sinusim.controller.assessment.protocol import TaskParams, TaskPhase, TaskProtocol
 from sinusim.controller.assessment.trainee import compute_trainee_metrics, windowed_rates_mm_s
+from tests.trial_traces import RATE_HZ, SURFACE_M, textbook_trial
 
-RATE = 200.0
-SURFACE_M = -0.005
-
-
-def _phase_of(x_mm: np.ndarray, fracture_t: float | None, t: np.ndarray) -> list[str]:
-    out = []
-    for xi, ti in zip(x_mm, t):
-        if fracture_t is not None and ti >= fracture_t - 1e-12:
-            out.append("fractured")
-        else:
-            out.append("loading" if xi > SURFACE_M * 1000 + 1e-12 else "no_contact")
-    return out
-
-
-def textbook_trial(duration_s: float = 6.0) -> dict:
-    """Approach 1 s at 10 mm/s, load 3 s at 2 mm/s (1 -> 6 N), fracture at 4 s at 1 mm,
-    plunge 4 mm in 0.2 s with 0.5 N of overshoot, release at 4.25 s."""
-    t = np.round(np.arange(int(duration_s * RATE) + 1) / RATE, 9)
-    x_mm = np.select(
-        [t < 1.0, t < 4.0, t < 4.2],
-        [-15.0 + 10.0 * t, -5.0 + 2.0 * (t - 1.0), 1.0 + 20.0 * (t - 4.0)],
-        default=5.0,
-    )
-    f = np.select(
-        [t < 1.0, t < 4.0, t < 4.25],
-        [np.full_like(t, 0.4), 1.0 + (5.0 / 3.0) * (t - 1.0), 6.0 + 0.5 * np.minimum(1.0, (t - 4.0) / 0.1)],
-        default=0.0,
-    )
-    return dict(t=t, position_m=x_mm / 1000.0, force_n=f, phase=_phase_of(x_mm, 4.0, t))
+RATE = RATE_HZ
 
 
 def metrics(trace: dict, task: TaskParams | None = None):

@@ -36,7 +36,7 @@ def test_auth_check(client: TestClient) -> None:
 
 def test_params_read_schema_defaults(client: TestClient) -> None:
     params = client.get("/api/params").json()
-    assert set(params) == {"tissue", "controller", "observer", "operator", "virtual_tool"}
+    assert set(params) == {"tissue", "controller", "observer", "operator", "virtual_tool", "task"}
     schema = client.get("/api/params/schema").json()
     assert {"TissueParams", "ObserverParams"} <= set(schema["$defs"])
     assert client.get("/api/params/defaults").json()["controller"]["name"] == "qmm-du-rt"

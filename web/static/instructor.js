@@ -4,7 +4,7 @@ import { api, errorText, query, token } from "./api.js";
 import { clearErrors, fillForm, groupForm, readForm, showErrors } from "./params.js";
 import { xyPlot } from "./plots.js";
 
-const GROUPS = ["tissue", "controller", "observer", "operator", "virtual_tool"];
+const GROUPS = ["tissue", "controller", "observer", "operator", "virtual_tool", "task"];
 const EXPORT_FORMATS = ["csv", "json", "mcap", "zip"];
 const OVERLAY_POINTS = 2000;
 

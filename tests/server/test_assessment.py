@@ -1,0 +1,145 @@
+"""The task protocol in the loop, and the assessment and replay routes over stored synthetic trials."""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from sinusim.controller.params import RigParams
+from sinusim.server.schemas import TrialCreate
+from sinusim.server.scoring import trial_metrics
+from tests.helpers import wait_until
+from tests.server.conftest import AUTH
+from tests.trial_traces import sample_rows, textbook_trial
+
+
+def add_trial(client: TestClient, subject: str, **shape: float) -> int:
+    """A completed trial of ``subject`` with the samples and metrics of a textbook trial of that shape."""
+    store = client.app.state.store  # type: ignore[attr-defined]
+    trial = store.create_trial(TrialCreate(subject=subject), RigParams())
+    rows = sample_rows(textbook_trial(**shape))
+    store.add_samples(trial.id, 0, rows)
+    store.set_trial_state(trial.id, "completed", metrics=trial_metrics(rows, RigParams(), rate_hz=200.0))
+    return trial.id
+
+
+def subject_id(client: TestClient, name: str) -> int:
+    r = client.post("/api/subjects", json={"name": name}, headers=AUTH)
+    if r.status_code == 409:
+        return next(s["id"] for s in client.get("/api/subjects").json()["items"] if s["name"] == name)
+    return r.json()["id"]
+
+
+def test_a_trial_ends_by_itself_after_the_fracture_and_the_release(fresh_client: TestClient):
+    c = fresh_client
+    op = c.get("/api/params").json()["operator"]
+    c.put("/api/params/operator", json={**op, "mode": "interactive", "push_rate_n_per_s": 40.0}, headers=AUTH)
+    trial = c.post("/api/trials", json={"subject": "new-trainee", "condition": "A"}).json()
+    assert any(s["name"] == "new-trainee" for s in c.get("/api/subjects").json()["items"])  # created in place
+    c.post(f"/api/trials/{trial['id']}/start")
+    runtime = c.app.state.runtime  # type: ignore[attr-defined]
+    assert wait_until(lambda: runtime.snapshot().task_phase == "ready", 5.0)
+    c.post("/api/sim/push", json={"push_n": 7.0})
+    assert wait_until(lambda: runtime.snapshot().task_phase == "fracture", 30.0)
+    snap = runtime.snapshot()
+    assert snap.fracture_t_s is not None and snap.orbit_m == pytest.approx(snap.position_m, abs=0.01)
+    c.post("/api/sim/push", json={"push_n": 0.0})
+    assert wait_until(lambda: c.get(f"/api/trials/{trial['id']}").json()["state"] == "completed", 20.0)
+    done = c.get(f"/api/trials/{trial['id']}").json()
+    trainee = done["metrics"]["trainee"]
+    assert trainee["status"] == "complete" and trainee["released"] and trainee["end_reason"] == "released"
+    assert trainee["plunge_depth_mm"] > 0 and trainee["reaction_time_s"] > 0
+    assert [p["phase"] for p in trainee["phases"]][:2] == ["ready", "approach"]
+    assert trainee["phases"][-1]["phase"] == "done"
+    task_events = [e["detail"] for e in done["events"] if e["kind"] == "task"]
+    assert "fracture" in task_events and task_events[-1] == "done: released"
+    assert any(e["kind"] == "stopped" and e["detail"] == "task done: released" for e in done["events"])
+    assert runtime.snapshot().task_phase == ""  # no trial: no task phase
+
+
+def test_the_timeout_ends_a_trial_without_contact(fresh_client: TestClient):
+    c = fresh_client
+    task = {**c.get("/api/params").json()["task"], "timeout_s": 1.5}
+    assert c.put("/api/params/task", json=task, headers=AUTH).json()["applied"] == "now"
+    assert c.get("/api/assessment/task").json()["params"]["timeout_s"] == 1.5
+    trial = c.post("/api/trials", json={}).json()
+    c.post(f"/api/trials/{trial['id']}/start")
+    assert wait_until(lambda: c.get(f"/api/trials/{trial['id']}").json()["state"] == "completed", 15.0)
+    done = c.get(f"/api/trials/{trial['id']}").json()
+    assert done["metrics"]["trainee"]["status"] == "no_contact"
+    assert any(e["detail"] == "task done: timeout" for e in done["events"])
+    assert c.get(f"/api/assessment/trials/{trial['id']}").json()["verdict"] == "skipped"
+
+
+def test_thresholds_from_experts_verdicts_curve_and_cohort(fresh_client: TestClient):
+    c = fresh_client
+    expert = subject_id(c, "expert-1")
+    trainee = subject_id(c, "trainee-1")
+    for plunge, reaction in ((4.0, 0.25), (4.5, 0.3), (5.0, 0.2)):
+        add_trial(c, "expert-1", plunge_mm=plunge, reaction_s=reaction)
+    before = c.get("/api/assessment/thresholds").json()
+    assert {t["source"] for t in before["items"]} == {"none"}
+    assert c.put(f"/api/assessment/experts/{expert}", json={"expert": True}).status_code == 401
+    assert c.put("/api/assessment/experts/999999", json={"expert": True}, headers=AUTH).status_code == 404
+    r = c.put(f"/api/assessment/experts/{expert}", json={"expert": True}, headers=AUTH)
+    assert r.json()["items"] == [{"subject_id": expert, "name": "expert-1"}]
+    th = {t["key"]: t for t in c.get("/api/assessment/thresholds").json()["items"]}
+    # plunge 4, 4.5, 5 mm: median 4.5, MAD 0.5 -> 4.5 + 2 * 0.5 = 5.5 mm
+    assert th["plunge_depth_mm"]["source"] == "expert" and th["plunge_depth_mm"]["upper"] == pytest.approx(5.5)
+    assert th["plunge_depth_mm"]["median"] == pytest.approx(4.5) and th["plunge_depth_mm"]["n"] == 3
+    assert th["reaction_time_s"]["upper"] == pytest.approx(0.25 + 2 * 0.05)
+
+    ids = [add_trial(c, "trainee-1", plunge_mm=p, reaction_s=rt)
+           for p, rt in ((12.0, 0.6), (5.0, 0.3), (5.0, 0.3), (3.0, 0.2))]
+    verdicts = [c.get(f"/api/assessment/trials/{i}").json() for i in ids]
+    assert [v["verdict"] for v in verdicts] == ["fail", "pass", "pass", "pass"]
+    assert set(verdicts[0]["failed_safety"]) == {"plunge_depth_mm", "reaction_time_s"}
+    curve = c.get(f"/api/assessment/subjects/{trainee}/curve").json()
+    assert [t["trial_id"] for t in curve["trials"]] == ids
+    assert curve["proficiency"] == {"k_consecutive": 3, "attempts": 4, "passes": 3, "current_streak": 3,
+                                    "best_streak": 3, "proficient": True, "proficient_at_trial": ids[-1]}
+    rules = {**c.get("/api/assessment/rules").json(), "k_consecutive": 4}
+    assert c.put("/api/assessment/rules", json=rules, headers=AUTH).status_code == 200
+    assert not c.get(f"/api/assessment/subjects/{trainee}/curve").json()["proficiency"]["proficient"]
+    manual = {**rules, "manual": {"plunge_depth_mm": {"upper": 20.0}, "reaction_time_s": {"upper": 1.0}}}
+    assert c.put("/api/assessment/rules", json=manual, headers=AUTH).status_code == 200
+    assert c.get(f"/api/assessment/trials/{ids[0]}").json()["verdict"] == "pass"
+    bad = {**rules, "manual": {"nope": {"upper": 1.0}}}
+    assert c.put("/api/assessment/rules", json=bad, headers=AUTH).status_code == 422
+
+    cohort = c.get("/api/assessment/cohort").json()
+    row = next(r for r in cohort["items"] if r["name"] == "trainee-1")
+    assert row["trials"] == 4 and row["proficiency"]["proficient"]
+    assert row["metrics"]["plunge_depth_mm"]["last"] == pytest.approx(3.0)
+    assert row["metrics"]["plunge_depth_mm"]["best"] == pytest.approx(3.0)
+    assert row["metrics"]["plunge_depth_mm"]["improving"] is True
+    assert next(r for r in cohort["items"] if r["name"] == "expert-1")["expert"]
+    resp = c.get("/api/assessment/cohort?format=csv")
+    assert resp.headers["content-disposition"].endswith('"sinusim_cohort.csv"')
+    table = list(csv.DictReader(io.StringIO(resp.text)))
+    assert {r["subject"] for r in table} >= {"expert-1", "trainee-1"}
+    assert next(r for r in table if r["subject"] == "trainee-1")["plunge_depth_mm last [mm]"] == "3"
+
+
+def test_replay_cursor_and_its_snapshot(fresh_client: TestClient):
+    c = fresh_client
+    trial_id = add_trial(c, "replayed", plunge_mm=4.0)
+    assert c.get("/api/replay").json() is None
+    assert c.put("/api/replay", json={"trial_id": 424242}).status_code == 404
+    assert c.put("/api/replay", json={"trial_id": trial_id, "speed": 3.0}).status_code == 422
+    r = c.put("/api/replay", json={"trial_id": trial_id, "t_s": 4.1, "playing": False}).json()
+    assert r == {"trial_id": trial_id, "t_s": 4.1, "duration_s": 6.0, "speed": 1.0, "playing": False}
+    replay = c.app.state.replay  # type: ignore[attr-defined]
+    snap = replay.snapshot()
+    assert snap.task_phase == "fracture" and snap.phase == "fractured" and snap.replay.startswith("replay of trial")
+    assert snap.plunge_mm == pytest.approx(2.0) and snap.orbit_m == pytest.approx(0.001)
+    assert snap.fracture_t_s == pytest.approx(4.0)
+    c.put("/api/replay", json={"trial_id": trial_id, "t_s": 5.9, "speed": 2.0, "playing": True})
+    time.sleep(0.2)
+    end = c.get("/api/replay").json()
+    assert end["t_s"] == 6.0 and not end["playing"]  # 2x for 0.2 s runs past the end and stops there
+    assert c.delete("/api/replay").status_code == 204 and replay.snapshot() is None
