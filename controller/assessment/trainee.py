@@ -6,7 +6,9 @@ position, the operator's (measured) force and the tissue phase. The task
 protocol (:class:`TaskProtocol`) is run over the same traces, so the release
 that ends a trial online is the release the reaction time is measured to.
 
-A trial without contact, or with contact but no fracture, is marked
+The metrics cover the trial up to the protocol's ``done`` (the online
+trial ends there; an offline trace may run on). A trial without contact,
+or with contact but no fracture, is marked
 (``status``) and its fracture metrics are NaN: it is not scored as if it
 were complete. Tracking RMSD is a rig-quality figure and lives in
 :mod:`sinusim.controller.assessment.metrics`.
@@ -95,8 +97,12 @@ def compute_trainee_metrics(
     if ta.size == 0:
         raise ValueError("no samples")
     proto = TaskProtocol(task, surface_position_m=surface_position_m)
+    end = ta.size
     for k in range(ta.size):
-        proto.step(float(ta[k]), float(x[k]), float(f[k]), phase[k])
+        if proto.step(float(ta[k]), float(x[k]), float(f[k]), phase[k]).end_reason:
+            end = k + 1  # the trial ends at done: on the rig nothing is recorded after it
+            break
+    ta, x, f, phase = ta[:end], x[:end], f[:end], phase[:end]
     nan = math.nan
     in_tissue = np.array([p != "no_contact" for p in phase])
     fractured = np.array([p == "fractured" for p in phase])

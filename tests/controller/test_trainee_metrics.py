@@ -28,8 +28,8 @@ def test_every_metric_of_a_textbook_trial():
     assert m.reaction_time_s == pytest.approx(0.25)
     assert m.indentation_rate_mm_s == pytest.approx(2.0)
     assert m.indentation_rate_cv == pytest.approx(0.0, abs=1e-9)
-    # Below the surface from the first sample after t = 1 s (1.005 s) to the last (6 s), which holds for 0 s.
-    assert m.time_in_contact_s == pytest.approx(6.0 - 1.005)
+    # Below the surface from the first sample after t = 1 s (1.005 s) to done (4.75 s), which holds for 0 s.
+    assert m.time_in_contact_s == pytest.approx(4.75 - 1.005)
     assert m.time_to_fracture_s == pytest.approx(4.0 - 1.005)
     d = m.to_dict()
     assert d["status"] == "complete" and d["phases"][0] == {"phase": "ready", "t_s": 0.0}
