@@ -1,22 +1,24 @@
 // SinuSim dashboard: trainee view, status bar and wiring (uses only docs/API.md).
 
-import { api, errorText, query } from "./api.js";
+import { api, errorText } from "./api.js";
+import { initAssessment, showTrialScore } from "./assessment.js";
 import { initInstructor } from "./instructor.js";
+import { fractureMark, markersPlugin } from "./markers.js";
 import { linePlot, xyPlot } from "./plots.js";
+import { initReview, openReview } from "./review.js";
+import * as session from "./session.js";
 import { startTelemetry } from "./telemetry.js";
 
 const HEALTH_PERIOD_MS = 1000;
 const PARAMS_EVERY_POLLS = 5;
 const PUSH_STEP_KEYS_N = 0.25;
 const PUSH_SEND_MS = 50;
-const TREND_TRIALS = 10;
 const SOLVER_OK = new Set(["", "ok", "optimal", "solved"]);
 const PHASE_TEXT = { no_contact: "no contact", loading: "loading", fractured: "fractured" };
 
 const $ = (sel) => document.querySelector(sel);
 
 const state = {
-  trial: null, // the trial this page created or the server reports as current
   operator: null, // current operator params, when known
   deviceKind: null,
   signedIn: false,
@@ -82,102 +84,12 @@ async function pollHealth() {
     renderHealth(h);
     renderScene(h.viser_url);
     state.deviceKind = h.device.kind;
-    await followServerTrial(h.trial);
+    await session.onHealth(h);
     renderPush();
   } catch (error) {
     setStatus("status", `unreachable (${errorText(error)})`, "bad");
   }
   setTimeout(pollHealth, HEALTH_PERIOD_MS);
-}
-
-// -- trial ------------------------------------------------------------------------
-
-/** Adopt the server's running trial; refresh ours when it stopped running elsewhere. */
-async function followServerTrial(ref) {
-  const ours = state.trial;
-  if (ref && (ref.id !== ours?.id || ref.state !== ours?.state)) setTrial(await api(`/api/trials/${ref.id}`));
-  else if (!ref && ours?.state === "running") setTrial(await api(`/api/trials/${ours.id}`));
-}
-
-function setTrial(trial) {
-  const previous = state.trial;
-  state.trial = trial;
-  renderTrial();
-  if (trial.metrics && (previous?.id !== trial.id || previous?.state !== trial.state)) {
-    renderScore(trial);
-    refreshTrend(trial.subject);
-  }
-  if (previous?.state !== trial.state) state.refreshTrials();
-}
-
-function renderTrial() {
-  const t = state.trial;
-  const st = t?.state;
-  $("#trial-info").textContent = t ? `Trial ${t.id} · ${t.subject || "no subject"} · ${st}${t.sample_count ? ` · ${t.sample_count} samples` : ""}` : "No trial yet.";
-  $("#trial-info").dataset.state = st ?? "";
-  $("#btn-create").disabled = st === "pending" || st === "running";
-  $("#btn-start").disabled = st !== "pending";
-  $("#btn-stop").disabled = st !== "running";
-  $("#btn-abort").disabled = st !== "running" && st !== "pending";
-}
-
-async function trialAction(action) {
-  $("#trial-error").textContent = "";
-  try {
-    if (action === "create") {
-      const form = $("#trial-form");
-      const body = { subject: form.subject.value.trim(), condition: form.condition.value.trim(), notes: form.notes.value.trim() };
-      localStorage.setItem("sinusim.subject", body.subject);
-      setTrial(await api("/api/trials", { method: "POST", body }));
-      refreshTrend(body.subject);
-    } else {
-      setTrial(await api(`/api/trials/${state.trial.id}/${action}`, { method: "POST" }));
-    }
-    if (action === "start" || action === "stop") resetPush();
-  } catch (error) {
-    $("#trial-error").textContent = errorText(error);
-  }
-}
-
-function wireTrial() {
-  $("#trial-form").addEventListener("submit", (event) => {
-    event.preventDefault();
-    trialAction("create");
-  });
-  for (const action of ["start", "stop", "abort"]) $(`#btn-${action}`).addEventListener("click", () => trialAction(action));
-  $("#trial-subject").value = localStorage.getItem("sinusim.subject") ?? "";
-}
-
-// -- score card and trend ----------------------------------------------------------
-
-function renderScore(trial) {
-  $("#score-trial").textContent = `trial ${trial.id}`;
-  for (const dd of document.querySelectorAll("#score [data-metric]")) {
-    const value = trial.metrics?.[dd.dataset.metric];
-    dd.textContent = typeof value === "number" ? `${value.toFixed(2)} ${dd.dataset.unit}` : "–";
-  }
-}
-
-let trendPlot = null;
-
-async function refreshTrend(subject) {
-  $("#trend-subject").textContent = subject ? `of ${subject}` : "(all subjects)";
-  const page = await api(`/api/trials${query({ subject, state: "completed", limit: TREND_TRIALS })}`);
-  const trials = page.items.filter((t) => t.metrics).sort((a, b) => new Date(a.created_at) - new Date(b.created_at));
-  trendPlot ??= linePlot($("#plot-trend"), {
-    xLabel: "trial id",
-    yLabel: "N · % · mm",
-    integerX: true,
-    series: [
-      { label: "peak force [N]", points: true },
-      { label: "fracture force [N]", points: true },
-      { label: "RMSD [%]", points: true },
-      { label: "plunge [mm]", points: true },
-    ],
-  });
-  $("#trend-empty").hidden = trials.length > 0;
-  const m = (key) => trials.map((t) => t.metrics[key] ?? null);
-  trendPlot.setData([trials.map((t) => t.id), m("peak_force_n"), m("fracture_force_n"), m("rmsd_percent"), m("plunge_depth_mm")]);
 }
 
 // -- push -------------------------------------------------------------------------
@@ -208,9 +120,10 @@ function typingInField(target) {
 function wirePush() {
   $("#push").addEventListener("input", (event) => setPush(Number(event.target.value)));
   document.addEventListener("keydown", (event) => {
-    if (!["ArrowUp", "ArrowDown"].includes(event.key) || typingInField(event.target) || $("#view-trainee").hidden) return;
+    if (!["ArrowUp", "ArrowDown", "0"].includes(event.key) || typingInField(event.target) || $("#view-trainee").hidden) return;
     event.preventDefault();
-    setPush(Number($("#push").value) + (event.key === "ArrowUp" ? PUSH_STEP_KEYS_N : -PUSH_STEP_KEYS_N));
+    if (event.key === "0") setPush(0); // let go of the tool at once
+    else setPush(Number($("#push").value) + (event.key === "ArrowUp" ? PUSH_STEP_KEYS_N : -PUSH_STEP_KEYS_N));
   });
   $("#btn-interactive").addEventListener("click", switchInteractive);
 }
@@ -242,19 +155,24 @@ async function switchInteractive() {
 
 // -- live plots -------------------------------------------------------------------
 
-function livePlots() {
+function livePlots(win) {
+  // The fracture instant is marked on every plot (issue #17): at its time, and at its position on force-displacement.
+  const atFracture = () => ({ x: fractureMark(win.fractureT) });
+  const atFracturePos = () => ({ x: win.fracturePos == null ? [] : [{ value: win.fracturePos, label: "fracture", color: "#c53030" }] });
   return {
     force: linePlot($("#plot-force"), {
       xLabel: "t [s]",
       yLabel: "force [N]",
-      series: [{ label: "operator force", width: 2 }, { label: "motor u" }],
+      plugins: [markersPlugin(atFracture)],
+      series: [{ label: "operator force", width: 2 }, { label: "felt (tissue) force", color: "#c2410c", width: 2.5 }, { label: "motor u", color: "#3b7dd8" }],
     }),
     disp: linePlot($("#plot-disp"), {
       xLabel: "t [s]",
       yLabel: "position [mm]",
+      plugins: [markersPlugin(atFracture)],
       series: [{ label: "reference", color: "#8a8f98", dash: [5, 4] }, { label: "actual", color: "#2a9d5b", width: 2 }],
     }),
-    fd: xyPlot($("#plot-fd"), { xLabel: "position [mm]", yLabel: "force [N]", series: [{ label: "force vs position", color: "#b25ec9" }] }),
+    fd: xyPlot($("#plot-fd"), { xLabel: "position [mm]", yLabel: "force [N]", plugins: [markersPlugin(atFracturePos)], series: [{ label: "force vs position", color: "#b25ec9" }] }),
   };
 }
 
@@ -267,11 +185,15 @@ function renderPhase(frame) {
 }
 
 function startLive() {
-  const plots = livePlots();
+  let plots = null;
   startTelemetry({
-    onFrame: renderPhase,
+    onFrame: (frame) => {
+      renderPhase(frame);
+      session.onFrame(frame);
+    },
     draw: (w) => {
-      plots.force.setData([w.t, w.force, w.u]);
+      plots ??= livePlots(w);
+      plots.force.setData([w.t, w.force, w.felt, w.u]);
       plots.disp.setData([w.t, w.ref, w.pos]);
       plots.fd.setData([null, [w.pos, w.force]]);
     },
@@ -283,7 +205,20 @@ function startLive() {
 
 async function main() {
   document.querySelectorAll("[data-view]").forEach((tab) => tab.addEventListener("click", () => selectView(tab.dataset.view)));
-  wireTrial();
+  session.initSession({
+    onStarted: (trial) => {
+      resetPush();
+      showTrialScore(null, trial);
+    },
+    onFinished: (trial) => {
+      resetPush();
+      showTrialScore(trial);
+      openReview(trial);
+      state.refreshTrials();
+    },
+  });
+  initAssessment({ currentSubject: session.currentSubject });
+  initReview({ currentSubject: session.currentSubject });
   wirePush();
   startLive();
   state.refreshTrials = await initInstructor({
@@ -300,8 +235,6 @@ async function main() {
       renderPush();
     },
   });
-  renderTrial();
-  refreshTrend($("#trial-subject").value.trim());
   pollHealth();
 }
 

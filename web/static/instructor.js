@@ -219,7 +219,11 @@ function deleteCell(trial) {
   const button = Object.assign(document.createElement("button"), { type: "button", textContent: "Delete", className: "small danger" });
   button.disabled = trial.state === "running";
   button.addEventListener("click", () => deleteTrial(trial.id));
-  td.append(button);
+  // review.js opens the trial's review for any [data-review-trial] button (issue #17).
+  const review = Object.assign(document.createElement("button"), { type: "button", textContent: "Review", className: "small secondary" });
+  review.dataset.reviewTrial = trial.id;
+  review.disabled = trial.state === "running" || trial.state === "pending";
+  td.append(review, " ", button);
   return td;
 }
 

@@ -23,11 +23,12 @@ function seriesOpts(s, i) {
 const INTEGER_INCRS = [1, 2, 5, 10, 20, 50, 100, 200, 500, 1000];
 
 /** A plot of series against a shared x (seconds, or integers with `integerX`): data = [x, y1, y2, ...]. */
-export function linePlot(el, { xLabel, yLabel, series, height = PLOT_HEIGHT, integerX = false }) {
+export function linePlot(el, { xLabel, yLabel, series, height = PLOT_HEIGHT, integerX = false, plugins = [], yRange }) {
   const opts = {
+    plugins,
     width: el.clientWidth || 400,
     height,
-    scales: { x: { time: false } },
+    scales: { x: { time: false }, ...(yRange ? { y: { range: yRange } } : {}) },
     axes: [{ label: xLabel, ...(integerX ? { incrs: INTEGER_INCRS } : {}) }, { label: yLabel }],
     series: [{ label: xLabel }, ...series.map(seriesOpts)],
     legend: { live: false },
@@ -45,9 +46,10 @@ function padRange(u, min, max) {
 }
 
 /** A plot where each series has its own x (uPlot mode 2): data = [null, [xs, ys], ...]. */
-export function xyPlot(el, { xLabel, yLabel, series, height = PLOT_HEIGHT }) {
+export function xyPlot(el, { xLabel, yLabel, series, height = PLOT_HEIGHT, plugins = [] }) {
   const opts = {
     mode: 2,
+    plugins,
     width: el.clientWidth || 400,
     height,
     scales: { x: { time: false, auto: true, range: padRange }, y: { auto: true, range: padRange } },

@@ -16,7 +16,10 @@ class RollingWindow {
     this.u = [];
     this.ref = [];
     this.pos = [];
+    this.felt = [];
     this.trialId = undefined;
+    this.fractureT = null; // trial time of the fracture [s], from the frames' fracture_t
+    this.fracturePos = null; // tool position at the fracture [mm]
   }
 
   /** Append a frame (x: trial time when in a trial); a new trial or a clock that went back starts a new window. */
@@ -32,6 +35,11 @@ class RollingWindow {
     this.u.push(frame.u_n);
     this.ref.push(frame.reference_m == null ? null : frame.reference_m * 1000);
     this.pos.push(frame.position_m == null ? null : frame.position_m * 1000);
+    this.felt.push(frame.tissue_force_n);
+    if (frame.fracture_t != null && this.fractureT == null) {
+      this.fractureT = frame.fracture_t;
+      this.fracturePos = frame.orbit_m == null ? null : frame.orbit_m * 1000;
+    }
   }
 
   /** Drop the frames older than WINDOW_S before the newest. */
@@ -39,7 +47,7 @@ class RollingWindow {
     const cutoff = this.t[this.t.length - 1] - WINDOW_S;
     let n = 0;
     while (n < this.t.length && this.t[n] < cutoff) n += 1;
-    if (n) for (const key of ["t", "force", "u", "ref", "pos"]) this[key].splice(0, n);
+    if (n) for (const key of ["t", "force", "u", "ref", "pos", "felt"]) this[key].splice(0, n);
   }
 }
 
