@@ -25,6 +25,7 @@ import numpy.typing as npt
 import viser
 
 from sinusim.controller.models.tissue import TissueParams
+from sinusim.web.orbit import OrbitZone
 
 #: Scene update rate [Hz].
 SCENE_RATE_HZ: float = 30.0
@@ -174,6 +175,7 @@ class SceneNodes:
         )
         self.phase_label = scene.add_label("/labels/phase", "no contact", position=(-PLATE_HALF, PLATE_HALF, 2.0))
         self.force_label = scene.add_label("/labels/force", "F = 0.00 N", position=(0.4, 0.0, 1.0))
+        self.orbit = OrbitZone(server, plate_half=PLATE_HALF)
         self.status = gui.add_markdown("**Waiting for the control loop…**")
         self.window: deque[tuple[float, float, float, float, float]] = deque()
         empty = (np.zeros(1), np.zeros(1), np.zeros(1))
@@ -225,6 +227,7 @@ class SceneNodes:
         self.force_label.text = f"F = {force:.2f} N"
         self.phase_label.text = f"{PHASE_LABELS.get(phase, phase)}  ·  depth {max(depth, 0.0) * 10:.1f} mm"
         self.tip.color = PHASE_COLORS.get(phase, PHASE_COLORS["no_contact"])
+        self.orbit.update(snap, self.surface_m)
 
     def _update_plate(self, depth: float, fractured: bool) -> None:
         """Indent the plate (only when the depth changed noticeably); cut the hole at fracture."""

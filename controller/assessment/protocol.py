@@ -14,7 +14,8 @@ operator's force and the tissue phase of :class:`TissuePhase`):
               (tool left the surface)          (pushed again before done)
 
 ``done`` follows ``release_hold_s`` of a released (force <= ``release_force_n``)
-or retracted (``retract_mm`` back from the deepest point) tool after the
+or retracted (``retract_mm`` back from the deepest point, the force below
+half the force at the fracture) tool after the
 fracture, or ``timeout_s`` after the start, whichever comes first. The same
 class runs online in the server's loop (to end a trial by itself) and
 offline over stored samples (for the metrics), so both agree by construction.
@@ -36,6 +37,8 @@ MM_PER_M = 1000.0
 #: Before a fracture, the orbit is drawn behind the floor where it breaks at this rate [mm/min]
 #: (the middle of the 40-100 mm/min range the law was fitted on).
 NOMINAL_RATE_MM_MIN = 60.0
+#: A pull-back counts as a retraction only with the force below this fraction of the force at the fracture.
+RETRACT_FORCE_FRACTION = 0.5
 
 
 def expected_orbit_m(tissue: TissueParams) -> float:
@@ -149,6 +152,7 @@ class TaskProtocol:
         self.start_m: float | None = None
         self.fracture_t_s: float | None = None
         self.fracture_m: float | None = None
+        self.fracture_force_n = 0.0
         self.deepest_m = -math.inf
         self.release_t_s: float | None = None  # the first release after the fracture (reaction time)
         self._released_since: float | None = None
@@ -190,7 +194,7 @@ class TaskProtocol:
         p = self.params
         ph = self.phase
         if tissue_phase == "fractured" and self.fracture_t_s is None:
-            self.fracture_t_s, self.fracture_m, self.deepest_m = t, x, x
+            self.fracture_t_s, self.fracture_m, self.deepest_m, self.fracture_force_n = t, x, x, f
             return self._enter(TaskPhase.FRACTURE, t)
         if self.fracture_t_s is None:
             depth_mm = (x - self.surface_position_m) * MM_PER_M
@@ -204,7 +208,10 @@ class TaskProtocol:
         # After the fracture: released (light force) or retracted (pulled back from the deepest point).
         self.deepest_m = max(self.deepest_m, x)
         released = f <= p.release_force_n
-        retracted = (self.deepest_m - x) * MM_PER_M >= p.retract_mm
+        # Pulled back while still leaning hard on the tool is the rig (e.g. its travel stop) pushing back,
+        # not the trainee retracting: a retraction also needs the force below half the fracture force.
+        retracted = ((self.deepest_m - x) * MM_PER_M >= p.retract_mm
+                     and f <= RETRACT_FORCE_FRACTION * self.fracture_force_n)
         if released or retracted:
             if self._released_since is None:
                 self._released_since = t

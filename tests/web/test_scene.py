@@ -111,3 +111,22 @@ def test_stop_ends_the_thread_and_the_server() -> None:
     time.sleep(0.2)
     assert feed.calls == calls
     assert not any(t.name == "sinusim-scene" and t.is_alive() for t in threading.enumerate())
+
+
+def test_the_orbit_zone_turns_red_in_the_orbit_and_labels_replays(scene: tuple[SceneHandle, Feed, list[str]]) -> None:
+    from sinusim.web.orbit import ENTERED_COLOR, SAFE_COLOR
+
+    handle, feed, added = scene
+    orbit = handle.nodes.orbit
+    feed.set(**{**REST, "orbit_m": 0.011, "plunge_mm": 0.0})
+    # Surface at -5 mm (the default), orbit at +11 mm: its top 1.6 cm below the plate.
+    assert wait_until(lambda: abs(float(orbit.box.position[2]) - (-1.6 - 2.0)) < 1e-6)
+    assert tuple(orbit.box.color) == SAFE_COLOR and orbit.label.text == "orbit (no-go)"
+    feed.set(position_m=0.02, phase="fractured", fracture=True, plunge_mm=9.0, replay="replay of trial 3 at 0.5x",
+             trial_t_s=4.25)
+    assert wait_until(lambda: orbit.entered)
+    assert tuple(orbit.box.color) == ENTERED_COLOR and "9.0 mm" in orbit.label.text
+    assert wait_until(lambda: bool(orbit.replay.visible) and "t = 4.25 s" in orbit.replay.text)
+    feed.set(plunge_mm=0.0, replay="")
+    assert wait_until(lambda: not orbit.entered and not orbit.replay.visible)
+    assert added == []

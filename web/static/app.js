@@ -164,7 +164,7 @@ function livePlots(win) {
       xLabel: "t [s]",
       yLabel: "force [N]",
       plugins: [markersPlugin(atFracture)],
-      series: [{ label: "operator force", width: 2 }, { label: "felt (tissue) force", color: "#c2410c", width: 2.5 }, { label: "motor u", color: "#3b7dd8" }],
+      series: [{ label: "operator force", width: 2 }, { label: "felt (tissue) force", color: "#7c3aed", width: 2.5 }, { label: "motor u", color: "#3b7dd8" }],
     }),
     disp: linePlot($("#plot-disp"), {
       xLabel: "t [s]",

@@ -60,6 +60,7 @@ export async function showTrialScore(trial, running = null) {
       row.querySelector("dt").title = `${spec.category}: ${spec.why}`;
       row.querySelector(".value").textContent = num(m.value, spec.unit);
       row.querySelector(".chip").textContent = chip;
+      row.querySelector(".chip").hidden = !chip;
       row.querySelector(".limit").textContent = rangeText(spec);
       return row;
     });
@@ -93,7 +94,7 @@ function curvePlot(spec) {
       if (t.lower != null) y.push({ value: t.lower, color: "#b7791f", dash: [5, 3], width: 1.5 });
       return { y };
     })],
-    series: [{ label: "value", color: "#8a8f98" }, { label: "pass", color: "#1f8a4c", points: true, width: 0 }, { label: "fail", color: "#c53030", points: true, width: 0 }],
+    series: [{ label: "value", color: "#8a8f98", points: true }, { label: "pass", color: "#1f8a4c", points: true, width: 0 }, { label: "fail", color: "#c53030", points: true, width: 0 }],
   });
   ctx.curvePlots.set(spec.key, entry);
   return entry;

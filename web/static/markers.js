@@ -44,7 +44,7 @@ export function markersPlugin(get) {
       ctx.stroke();
       ctx.setLineDash([]);
       if (m.label) {
-        if (vertical) ctx.fillText(m.label, pos + 3 * dpr, top + 24 * dpr);
+        if (vertical) ctx.fillText(m.label, pos + 3 * dpr, top + 26 * dpr);
         else ctx.fillText(m.label, left + 3 * dpr, pos - 3 * dpr);
       }
     };

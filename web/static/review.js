@@ -35,7 +35,7 @@ function plots() {
   view.plots ??= {
     force: linePlot($("#review-force"), {
       xLabel: "t [s]", yLabel: "force [N]", height: 180, plugins: [markersPlugin(marks)],
-      series: [{ label: "operator force", width: 2 }, { label: "felt (tissue) force", color: "#c2410c", width: 2.5 }],
+      series: [{ label: "operator force", width: 2 }, { label: "felt (tissue) force", color: "#7c3aed", width: 2.5 }],
     }),
     disp: linePlot($("#review-disp"), {
       xLabel: "t [s]", yLabel: "position [mm]", height: 180,
