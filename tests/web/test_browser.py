@@ -104,8 +104,11 @@ def test_trial_to_fracture_with_keys_then_export(
     wide: tuple[Any, Console], interactive: Server, screenshots: Path, tmp_path: Path
 ) -> None:
     page, console = wide
-    page.fill("#trial-subject", SUBJECT)
-    page.click("#btn-create")
+    page.select_option("#session-subject", "__new__")
+    page.fill("#new-subject-name", SUBJECT)
+    page.click("#btn-add-subject")
+    page.wait_for_function(f"() => document.querySelector('#session-subject').value === '{SUBJECT}'")
+    page.click("#btn-next")
     page.wait_for_selector('#trial-info[data-state="pending"]')
     page.click("#btn-start")
     page.wait_for_selector('#trial-info[data-state="running"]')
@@ -129,14 +132,15 @@ def test_trial_to_fracture_with_keys_then_export(
 
     page.click("#btn-stop")
     page.wait_for_selector('#trial-info[data-state="completed"]')
-    page.wait_for_function("() => document.querySelector('[data-metric=peak_force_n]').textContent.endsWith(' N')")
-    trial_id = int(page.text_content("#score-trial").split()[-1])
+    page.wait_for_function("() => document.querySelector('#score [data-metric=peak_force_n] .value')?.textContent.endsWith(' N')")
+    trial_id = int(page.text_content("#score-trial").split()[1])
     trial = interactive.request("GET", f"/api/trials/{trial_id}")
     assert trial["state"] == "completed" and trial["metrics"]["fracture_detected"] is True
-    peak = page.text_content("[data-metric=peak_force_n]")
-    assert peak == f"{trial['metrics']['peak_force_n']:.2f} N"
-    assert page.text_content("[data-metric=fracture_time_s]").endswith(" s")
-    page.wait_for_function("() => document.querySelector('#trend-subject').textContent.includes('trainee-1')")
+    peak = page.text_content("#score [data-metric=peak_force_n] .value")
+    assert peak == f"{trial['metrics']['trainee']['peak_force_n']:.2f} N"
+    assert page.text_content("#score [data-metric=time_to_fracture_s] .value").endswith(" s")
+    assert "tracking RMSD" in page.text_content("#rig-quality")  # the rig's figure, apart from the score
+    page.wait_for_function("() => document.querySelector('#curve-subject').textContent.includes('trainee-1')")
     assert no_horizontal_overflow(page)
 
     sign_in(page, interactive.token)

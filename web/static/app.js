@@ -1,7 +1,7 @@
 // SinuSim dashboard: trainee view, status bar and wiring (uses only docs/API.md).
 
 import { api, errorText } from "./api.js";
-import { initAssessment, showTrialScore } from "./assessment.js";
+import { initAssessment, onSignedIn, showTrialScore } from "./assessment.js";
 import { initInstructor } from "./instructor.js";
 import { fractureMark, markersPlugin } from "./markers.js";
 import { linePlot, xyPlot } from "./plots.js";
@@ -224,6 +224,7 @@ async function main() {
   state.refreshTrials = await initInstructor({
     onAuthChange: (signedIn) => {
       state.signedIn = signedIn;
+      onSignedIn(signedIn);
       renderPush();
     },
     onParams: (group, params) => {

@@ -288,6 +288,11 @@ async function refreshCohort() {
   }
 }
 
+/** The instructor signed in or out (from app.js). */
+export function onSignedIn(signedIn) {
+  if (signedIn) refreshProficiency().catch((error) => ($("#prof-msg").textContent = errorText(error)));
+}
+
 export function initAssessment({ currentSubject }) {
   ctx.currentSubject = currentSubject;
   $("#rules-form").addEventListener("submit", saveRules);
@@ -295,7 +300,6 @@ export function initAssessment({ currentSubject }) {
     refreshProficiency().catch(() => undefined);
     refreshCohort();
   });
-  $("#login-form").addEventListener("submit", () => setTimeout(() => refreshProficiency().catch(() => undefined), 300));
   document.addEventListener("sinusim:subject", () => refreshCurve());
   document.addEventListener("sinusim:trial-finished", () => refreshCohort());
   specs().catch(() => undefined);

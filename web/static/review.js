@@ -153,7 +153,8 @@ export function initReview({ currentSubject }) {
   });
   $("#review-scrub").addEventListener("change", () => sendReplay(false));
   $("#review-live").addEventListener("click", async () => {
-    pause();
+    view.playing = false; // no PUT: it could land after the DELETE and bring the replay back
+    renderCursor();
     await api("/api/replay", { method: "DELETE" }).catch(() => undefined);
     $("#review-msg").textContent = "The 3-D scene shows the live rig again.";
   });
