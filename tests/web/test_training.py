@@ -90,6 +90,12 @@ def keyboard_trial(page: Any, server: Server, *, quick_release: bool) -> dict:
     else:
         for _ in range(PUSH_PRESSES):
             page.keyboard.press("ArrowUp")
+    if quick_release:  # the simulated hand lets go as soon as the floor breaks (the page's cue lags on a busy box)
+        deadline = time.monotonic() + TRIAL_END_MS / 1000
+        while not any(e["kind"] == "fracture" for e in server.request("GET", f"/api/trials/{trial_id}")["events"]):
+            assert time.monotonic() < deadline, "no fracture"
+            time.sleep(0.03)
+        server.request("POST", "/api/sim/push", {"push_n": 0.0})
     page.wait_for_selector("#fracture-cue:not([hidden])", timeout=TRIAL_END_MS)
     if not quick_release:
         page.wait_for_timeout(300)
@@ -189,6 +195,9 @@ def test_review_a_past_trial_with_the_replay(wide: tuple[Any, Console], rig: Ser
     page.eval_on_selector("#review-scrub", """e => { e.value = "3"; e.dispatchEvent(new Event("input"));
                                                   e.dispatchEvent(new Event("change")); }""")
     page.wait_for_function("() => document.querySelector('#review-time').textContent.startsWith('3.00')")
+    deadline = time.monotonic() + 10
+    while rig.request("GET", "/api/replay")["t_s"] != 3.0 and time.monotonic() < deadline:
+        time.sleep(0.1)
     assert rig.request("GET", "/api/replay") == {**state, "t_s": 3.0, "playing": False, "speed": 2.0}
     page.locator("#review-card").scroll_into_view_if_needed()
     page.locator("#review-card").screenshot(path=str(DOCS_IMG / "review.png"))

@@ -61,14 +61,21 @@ function renderCursor() {
   for (const p of Object.values(view.plots ?? {})) p.redraw(false, false);
 }
 
-async function sendReplay(playing) {
-  if (!view.trial) return;
-  try {
-    await api("/api/replay", { method: "PUT", body: { trial_id: view.trial.id, t_s: view.cursor, speed: view.speed, playing } });
-    $("#review-msg").textContent = "";
-  } catch (error) {
-    $("#review-msg").textContent = `3-D replay: ${errorText(error)}`;
-  }
+let sending = Promise.resolve();
+
+/** Steer the server's replay; the requests go one after another, so the last one set wins. */
+function sendReplay(playing) {
+  if (!view.trial) return sending;
+  const body = { trial_id: view.trial.id, t_s: view.cursor, speed: view.speed, playing };
+  sending = sending.then(async () => {
+    try {
+      await api("/api/replay", { method: "PUT", body });
+      $("#review-msg").textContent = "";
+    } catch (error) {
+      $("#review-msg").textContent = `3-D replay: ${errorText(error)}`;
+    }
+  });
+  return sending;
 }
 
 function tick(now) {
@@ -153,8 +160,9 @@ export function initReview({ currentSubject }) {
   });
   $("#review-scrub").addEventListener("change", () => sendReplay(false));
   $("#review-live").addEventListener("click", async () => {
-    view.playing = false; // no PUT: it could land after the DELETE and bring the replay back
+    view.playing = false;
     renderCursor();
+    await sending; // after any PUT still on its way, which would otherwise bring the replay back
     await api("/api/replay", { method: "DELETE" }).catch(() => undefined);
     $("#review-msg").textContent = "The 3-D scene shows the live rig again.";
   });
