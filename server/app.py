@@ -15,6 +15,7 @@ import asyncio
 import logging
 import math
 import os
+import socket
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -31,9 +32,16 @@ from sinusim.controller.params import ControllerName, ControllerParams, RigParam
 from sinusim.server.auth import load_or_create_token
 from sinusim.server.routes import auth, health, params, presets, sim, subjects, telemetry, trials
 from sinusim.server.routes.telemetry import TelemetryHub
-from sinusim.server.runtime import Runtime
+from sinusim.server.runtime import Runtime, recover_trials
 from sinusim.server.runtime_types import RuntimeConfig
-from sinusim.server.storage import open_store
+from sinusim.server.storage import (
+    RecordError,
+    StationHeartbeat,
+    StorageError,
+    Store,
+    default_station_name,
+    open_store,
+)
 
 log = logging.getLogger(__name__)
 
@@ -64,7 +72,12 @@ class Settings(BaseModel):
     rate: Literal[200, 1000] = 200
     controller: ControllerName | None = Field(None, description="Controller at start; None = the params default.")
     data_dir: Path = Path("data")
-    database_url: str | None = Field(None, description="Repository URL; default sqlite:///<data_dir>/sinusim.db.")
+    store: str | None = Field(None, description=(
+        "Store URL: sqlite:///PATH or postgresql://USER:PASSWORD@HOST:PORT/DB; default sqlite:///<data_dir>/sinusim.db."))
+    station: str | None = Field(None, min_length=1, max_length=100,
+                                description="This station's name in the store; default the host name.")
+    public_url: str | None = Field(None, max_length=500, description=(
+        "The dashboard URL other stations link to; default http://HOST:PORT/ (the host name if bound to all)."))
     instructor_token: str | None = Field(None, description="Token; default env SINUSIM_INSTRUCTOR_TOKEN or the file.")
     stale_sensor_s: float = Field(0.1, gt=0, le=5, description="Largest force-sample age that allows force [s].")
     frame_rate_hz: float = Field(60.0, ge=50, le=100, description="Telemetry frame rate [Hz].")
@@ -80,7 +93,16 @@ class Settings(BaseModel):
         return params
 
     def store_url(self) -> str:
-        return self.database_url or f"sqlite:///{(self.data_dir / 'sinusim.db').resolve()}"
+        return self.store or f"sqlite:///{(self.data_dir / 'sinusim.db').resolve()}"
+
+    def station_name(self) -> str:
+        return self.station or default_station_name()
+
+    def dashboard_url(self) -> str:
+        if self.public_url:
+            return self.public_url
+        host = socket.getfqdn() if self.host in ("0.0.0.0", "::", "") else self.host
+        return f"http://{f'[{host}]' if ':' in host else host}:{self.port}/"
 
 
 def _finite_json(value: Any) -> Any:
@@ -92,6 +114,43 @@ def _finite_json(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_finite_json(v) for v in value]
     return value
+
+
+async def _storage_error(request: Request, exc: Exception) -> JSONResponse:
+    """503: the database cannot be used now (the store logged the incident once)."""
+    reason = exc.reason if isinstance(exc, StorageError) else str(exc)
+    return JSONResponse({"detail": f"storage: {reason}"}, status_code=503)
+
+
+async def _record_error(request: Request, exc: Exception) -> JSONResponse:
+    """409: a record that does not validate was refused, or a stored one no longer does."""
+    return JSONResponse({"detail": str(exc)}, status_code=409)
+
+
+def _exit_on(settings: Settings, message: str) -> None:
+    """With ``exit_on_startup_error`` (the CLI): one line and exit code 2; else the caller raises."""
+    if settings.exit_on_startup_error:
+        log.error("%s", message)
+        logging.shutdown()
+        os._exit(2)  # uvicorn would print a traceback for any exception raised here
+
+
+def _open_store(settings: Settings) -> Store:
+    """The store, migrated, this station registered, its trials left running by a kill recovered."""
+    try:
+        store = open_store(settings.store_url(), station=settings.station_name())
+    except (StorageError, ValueError) as exc:
+        _exit_on(settings, f"cannot open the store: {exc}")
+        raise
+    if store.revision_before != store.revision:
+        log.info("store %s at schema %s (was %s)", store.url.display, store.revision, store.revision_before or "new")
+    if adopted := store.adopt_unassigned():
+        log.info("%d trials from before stations now belong to station %s", adopted, store.station)
+    for trial_id in recover_trials(store, rate_hz=float(settings.rate)):
+        log.warning("trial %d was running when the server stopped: marked aborted, metrics from its samples",
+                    trial_id)
+    store.register_station(url=settings.dashboard_url(), host=socket.gethostname(), pid=os.getpid())
+    return store
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
@@ -119,9 +178,9 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
-        store = open_store(settings.store_url())
-        for trial_id in store.recover_running():
-            log.warning("trial %d was running when the server stopped: marked aborted", trial_id)
+        store = await asyncio.to_thread(_open_store, settings)
+        heartbeat = StationHeartbeat(store)
+        heartbeat.start()
         token, created = load_or_create_token(settings.data_dir, explicit=settings.instructor_token)
         if created:
             log.warning("instructor token (stored in %s/instructor_token, shown once): %s", settings.data_dir, token)
@@ -132,12 +191,10 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
         try:
             await asyncio.to_thread(runtime.start)  # design_stack is slow; keep the event loop free
         except Exception as exc:  # noqa: BLE001 - one line that names the fix, not a traceback
+            heartbeat.stop()
             store.close()
-            if not settings.exit_on_startup_error:
-                raise
-            log.error("cannot start the rig: %s", exc)
-            logging.shutdown()
-            os._exit(2)  # uvicorn would print a traceback for any exception raised here
+            _exit_on(settings, f"cannot start the rig: {exc}")
+            raise
         hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz)
         hub.start()
         scene, viser_url = _start_scene(start_scene, runtime, settings.viser_port)
@@ -150,11 +207,18 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
                 scene.stop()
             await hub.stop()
             await asyncio.to_thread(runtime.stop)
+            heartbeat.stop()
+            try:
+                store.station_stopped()
+            except StorageError:
+                pass  # the heartbeat will age instead; the store logged the incident
             store.close()
 
     app = FastAPI(title="SinuSim", version="0.1.0", lifespan=lifespan,
                   description="Haptic training simulator for endoscopic sinus surgery: rig, trials, telemetry.")
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StorageError, _storage_error)
+    app.add_exception_handler(RecordError, _record_error)
     for module in (health, params, presets, trials, subjects, sim, telemetry, auth):
         app.include_router(module.router)
     if static_dir is not None and (static_dir / "index.html").is_file():

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 from typing import Annotated
 
-from fastapi import Depends, Header, HTTPException, Request, status
+from fastapi import Depends, Header, HTTPException, Path, Request, status
 
 from sinusim.server.auth import bearer_token, token_matches
 from sinusim.server.runtime import Runtime
-from sinusim.server.storage import Store
+from sinusim.server.storage import MAX_ROW_ID, Store
 
 
 def get_runtime(request: Request) -> Runtime:
@@ -32,3 +32,5 @@ def require_instructor(request: Request, authorization: Annotated[str | None, He
 RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 StoreDep = Annotated[Store, Depends(get_store)]
 InstructorDep = Annotated[None, Depends(require_instructor)]
+#: A row id in a path: 1 .. 2^63-1 (the databases' 64-bit integers); anything else is a 422, never a 500.
+RowId = Annotated[int, Path(ge=1, le=MAX_ROW_ID, description="Row id, 1 .. 2^63-1.")]

@@ -77,7 +77,15 @@ from sinusim.server.schemas import (
     TrialMetrics,
     TrialPublic,
 )
-from sinusim.server.storage import NotFoundError, SampleWriter, Store, utc_now
+from sinusim.server.storage import (
+    NotFoundError,
+    RecordError,
+    RunConflictError,
+    SampleWriter,
+    StorageError,
+    Store,
+    utc_now,
+)
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -104,6 +112,21 @@ def trial_metrics(rows: list[SampleRow], params: RigParams, *, rate_hz: float) -
     return TrialMetrics.model_validate(metrics.to_dict())
 
 
+def recover_trials(store: Store, *, rate_hz: float) -> list[int]:
+    """This station's trials left ``running`` by a dead server: aborted, with metrics from their samples."""
+    ids = store.recover_running()
+    for trial_id in ids:
+        try:
+            trial = store.get_trial(trial_id)
+        except RecordError as exc:
+            log.error("recovered trial %d has no metrics: %s", trial_id, exc)
+            continue
+        metrics = trial_metrics(store.samples(trial_id), trial.params, rate_hz=trial.rate_hz or rate_hz)
+        if metrics is not None:
+            store.set_trial_state(trial_id, "aborted", metrics=metrics)
+    return ids
+
+
 def _status_text(status: DeviceStatus) -> str:
     return f"{status.state.value}" + (f" ({status.reason})" if status.reason else "")
 
@@ -126,7 +149,7 @@ class Runtime:
             raise ValueError("--force-sensor sim needs --device sim (the simulated sensor measures the simulated hand)")
         self.config = config
         self.store = store
-        self.writer = SampleWriter(store)
+        self.writer = SampleWriter(store, on_fault=self._on_storage_fault)
         self.device_kind = config.device.split(":", 1)[0]
         self.sensor_kind = config.force_sensor.split(":", 1)[0]
         self._params = config.params
@@ -188,8 +211,8 @@ class Runtime:
         if active is not None and self._loop is not None and self._loop.running:
             try:
                 self.abort_trial(active.id, detail="server stopped")
-            except (ConflictError, NotFoundError, TimeoutError):
-                log.exception("could not abort trial %d on stop", active.id)
+            except (ConflictError, NotFoundError, TimeoutError, StorageError) as exc:
+                log.error("could not abort trial %d on stop: %s", active.id, exc)
         self._stopping = True
         deadline = time.monotonic() + self.config.ramp_s + 0.2
         while self._loop is not None and self._loop.running and time.monotonic() < deadline:
@@ -386,8 +409,21 @@ class Runtime:
                 self.rig.reset()
                 if profile is not None:
                     self.rig.start_operator(profile)
-            active = self._call_in_loop(lambda: self._begin(trial_id))
-            self.store.set_trial_state(trial_id, "running", started_at=active.started_at, params=params)
+            try:
+                self.store.claim_trial(trial_id)  # the database keeps one running trial per station
+            except RunConflictError as exc:
+                raise ConflictError(str(exc)) from exc
+            try:
+                active = self._call_in_loop(lambda: self._begin(trial_id))
+            except (ConflictError, TimeoutError):
+                self.store.set_trial_state(trial_id, "pending")
+                raise
+            try:
+                self.store.set_trial_state(trial_id, "running", started_at=active.started_at, params=params,
+                                           rate_hz=self.config.rate_hz)
+            except Exception:
+                self._call_in_loop(lambda: self._end(trial_id))
+                raise
             self._event("started", f"controller {params.controller.name}, {self.config.rate_hz:g} Hz, "
                                    f"arm {params.controller.arm_source}", trial=active, t_s=active.t0_s)
             mismatch = arm_mismatch(self.store, trial.subject, params)
@@ -431,29 +467,55 @@ class Runtime:
         with self._trial_lock:
             trial = self.store.get_trial(trial_id)
             if trial.state == "pending" and state == "aborted":
-                self.store.set_trial_state(trial_id, "aborted", ended_at=utc_now())
-                return self.store.get_trial(trial_id)
+                return self.store.set_trial_state(trial_id, "aborted", ended_at=utc_now())
             if trial.state != "running":
                 raise ConflictError(f"trial {trial_id} is {trial.state}, not running")
             active = self._call_in_loop(lambda: self._end(trial_id))
             if active is None:  # already detached (fault) or never ours: just settle the record
                 active = _ActiveTrial(trial_id, time.perf_counter(), utc_now())
-            self._finalize(active, state, kind, detail, time.perf_counter(), locked=True)
+            self._event(kind, detail, trial=active, t_s=time.perf_counter())
+            ended_at = utc_now()
+            try:
+                self._settle(active, state, ended_at)
+            except StorageError:
+                self._finalize_pool.submit(self._settle_retrying, active, state, ended_at)
+                raise
             return self.store.get_trial(trial_id)
 
-    def _finalize(self, trial: _ActiveTrial, state: str, kind: str, detail: str, t_s: float, *,
-                  locked: bool = False) -> None:
-        """Flush the recorder, compute the metrics and close the record (never the loop thread)."""
-        if not locked:
-            with self._trial_lock:
-                self._finalize(trial, state, kind, detail, t_s, locked=True)
-            return
+    def _finalize(self, trial: _ActiveTrial, state: str, kind: str, detail: str, t_s: float) -> None:
+        """A finalize thread: the closing event, then the record closed (retried while the storage fails)."""
         self._event(kind, detail, trial=trial, t_s=t_s)
-        self.writer.flush()
+        self._settle_retrying(trial, state, utc_now())
+
+    def _settle_retrying(self, trial: _ActiveTrial, state: str, ended_at: datetime) -> None:
+        while True:
+            try:
+                with self._trial_lock:
+                    self._settle(trial, state, ended_at)
+                return
+            except StorageError as exc:
+                if self._stopping:
+                    log.error("trial %d not closed (storage: %s): the next start marks it aborted, with its "
+                              "metrics", trial.id, exc.reason)
+                    return
+                time.sleep(1.0)  # the writer retries its batch meanwhile; the samples go first
+
+    def _settle(self, trial: _ActiveTrial, state: str, ended_at: datetime) -> None:
+        """Flush the recorder, compute the metrics and close the record (never the loop thread)."""
+        if not self.writer.flush():
+            raise StorageError(self.writer.fault or "the sample writer did not commit in time")
         rows = self.store.samples(trial.id)
         metrics = trial_metrics(rows, self._params, rate_hz=self.config.rate_hz)
-        self.store.set_trial_state(trial.id, state, ended_at=utc_now(), metrics=metrics)
+        self.store.set_trial_state(trial.id, state, ended_at=ended_at, metrics=metrics)
         log.info("trial %d %s: %d samples", trial.id, state, len(rows))
+
+    def _on_storage_fault(self, reason: str) -> None:
+        """Writer thread, first failure of an incident: abort the running trial with a ``storage:`` event."""
+        trial = self._trial
+        if trial is not None:
+            self._trial = None  # stop recording now; the samples already queued wait for the retry
+            self._finalize_pool.submit(self._finalize, trial, "aborted", "storage", f"storage: {reason}",
+                                       time.perf_counter())
 
     # -- arm calibration ----------------------------------------------------------------
     def record_calibration(self, *, duration_s: float, amplitude_n: float) -> CalibrationData:

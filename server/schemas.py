@@ -100,13 +100,18 @@ class TrialPublic(TrialBase):
     events: list[EventPublic] = Field(default_factory=list)
     metrics: TrialMetrics | None = None
     sample_count: int = 0
+    station: str = Field("", description="The station (`sinusim serve --station`) that created or ran the trial.")
+    rate_hz: float | None = Field(None, description="Control rate it ran at [Hz]; null before it starts.")
+    duration_s: float | None = Field(None, description="From start to end [s]; null until it ends.")
 
 
 class TrialsPublic(BaseModel):
     """A page of trials."""
 
     items: list[TrialPublic]
-    total: int
+    total: int = Field(description="Trials matching the filters, on every station (unreadable ones included).")
+    unreadable: list[int] = Field(default_factory=list, description=(
+        "Ids of matching trials on this page whose stored record no longer validates (logged, left out of items)."))
 
 
 class SamplesPublic(BaseModel):
@@ -163,6 +168,7 @@ class ArmCalibrationPublic(BaseModel):
     applied: bool = Field(description="Whether this estimate was swapped into the controller when it was made or "
                                       "applied; the arm in use now is `controller.arm_source`.")
     detail: str = Field(description="Why it was or was not applied.")
+    station: str = Field("", description="The station that made the calibration (set by the server).")
 
 
 class SubjectPublic(SubjectBase):
@@ -244,6 +250,15 @@ class CalibrationHealth(BaseModel):
     progress: float = Field(ge=0, le=1, description="Fraction of the excitation done.")
 
 
+class StorageHealth(BaseModel):
+    state: Literal["ok", "fault"] = Field(description="fault: the last write failed, or the database file is gone.")
+    reason: str = Field(description="Why, e.g. 'disk full (database or disk is full)'; empty when ok.")
+    engine: Literal["sqlite", "postgresql"]
+    url: str = Field(description="The store URL, without its password.")
+    station: str = Field(description="This station's name.")
+    pending_samples: int = Field(description="Samples queued or waiting for a retry.")
+
+
 class TrialRef(BaseModel):
     id: int
     state: TrialState
@@ -257,6 +272,7 @@ class HealthPublic(BaseModel):
     controller: ControllerHealth
     redesign: RedesignHealth
     calibration: CalibrationHealth
+    storage: StorageHealth
     trial: TrialRef | None
     safety: str = Field(description="Why the force is held at zero, empty when it is not.")
     viser_url: str | None

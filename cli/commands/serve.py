@@ -25,11 +25,21 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from sinusim.server.app import Settings
+    from sinusim.server.storage.engine import parse_store_url
     from sinusim.web.app import create_web_app
+
+    if args.store is not None:
+        try:
+            parse_store_url(args.store)
+        except ValueError as exc:
+            raise CliError(str(exc)) from exc
+    if args.station is not None and not 1 <= len(args.station) <= 100:
+        raise CliError(f"--station must be 1-100 characters, got {args.station!r}")
 
     settings = Settings(host=args.host, port=args.port, viser_port=None if args.viser_port == 0 else args.viser_port,
                         device=args.device, force_sensor=args.force_sensor, rate=args.rate,
-                        controller=args.controller, data_dir=args.data_dir, exit_on_startup_error=True)
+                        controller=args.controller, data_dir=args.data_dir, store=args.store, station=args.station,
+                        public_url=args.public_url, exit_on_startup_error=True)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log.info("dashboard http://%s:%d/  API docs http://%s:%d/docs  telemetry ws://%s:%d/ws/telemetry",
              args.host, args.port, args.host, args.port, args.host, args.port)
@@ -55,4 +65,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     parser.add_argument("--controller", choices=CONTROLLER_NAMES, default=None,
                         help="controller at start (default: the parameters' default, qmm-du-rt)")
     parser.add_argument("--data-dir", type=Path, default=Path("data"), help="trials database, token (default ./data)")
+    parser.add_argument("--store", default=None, metavar="URL",
+                        help="store: sqlite:///PATH or postgresql://USER:PASSWORD@HOST:PORT/DB "
+                             "(default sqlite:///DATA_DIR/sinusim.db); migrated at start")
+    parser.add_argument("--station", default=None, metavar="NAME",
+                        help="this station's name in the store (default: the host name)")
+    parser.add_argument("--public-url", default=None, metavar="URL",
+                        help="the dashboard URL other stations link to (default http://HOST:PORT/)")
     parser.set_defaults(func=run)

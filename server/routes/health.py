@@ -16,10 +16,11 @@ from sinusim.server.schemas import (
     LoopHealth,
     RedesignHealth,
     SensorHealth,
+    StorageHealth,
     TrialRef,
     WatchdogPublic,
 )
-from sinusim.server.storage import NotFoundError
+from sinusim.server.storage import NotFoundError, RecordError, StorageError
 
 router = APIRouter(prefix="/api", tags=["health"])
 
@@ -34,7 +35,12 @@ def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPubl
     tripped = bool(stats and stats.watchdog_tripped)
     faults = {dev.state, sen.state} & {DeviceState.FAULT, DeviceState.DISCONNECTED}
     safety = snap.safety if snap is not None else "starting"
-    if tripped or faults:
+    stored = store.status()
+    writer_fault = runtime.writer.fault
+    storage = StorageHealth(state="fault" if stored.state == "fault" or writer_fault else "ok",
+                            reason=stored.reason or writer_fault, engine=stored.engine,  # type: ignore[arg-type]
+                            url=stored.url, station=stored.station, pending_samples=runtime.writer.pending)
+    if tripped or faults or storage.state == "fault":
         overall = "fault"
     elif safety or runtime.redesign.state == "failed":
         overall = "degraded"
@@ -44,8 +50,8 @@ def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPubl
     if (trial_id := runtime.active_trial_id) is not None:
         try:
             trial = TrialRef(id=trial_id, state=store.get_trial(trial_id).state)
-        except NotFoundError:
-            trial = None
+        except (NotFoundError, RecordError, StorageError):
+            trial = TrialRef(id=trial_id, state="running")  # the loop records it; the store cannot say more now
     age_s = snap.sensor_age_s if snap is not None else math.inf
     progress = runtime.calibration_progress
     return HealthPublic(
@@ -67,6 +73,7 @@ def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPubl
         redesign=RedesignHealth(state=runtime.redesign.state, progress=runtime.redesign.progress,  # type: ignore[arg-type]
                                 error=runtime.redesign.error),
         calibration=CalibrationHealth(running=progress is not None, progress=progress or 0.0),
+        storage=storage,
         trial=trial,
         safety=safety,
         viser_url=request.app.state.viser_url,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Response, status
 
 from sinusim.server.calibration_workflow import apply_subject, calibrate_subject
-from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
+from sinusim.server.deps import InstructorDep, RowId, RuntimeDep, StoreDep
 from sinusim.server.routes.errors import as_http
 from sinusim.server.schemas import CalibrationCreate, SubjectCreate, SubjectPublic, SubjectsPublic
 
@@ -25,12 +25,12 @@ def list_subjects(store: StoreDep) -> SubjectsPublic:
 
 
 @router.get("/{subject_id}", response_model=SubjectPublic)
-def get_subject(subject_id: int, store: StoreDep) -> SubjectPublic:
+def get_subject(subject_id: RowId, store: StoreDep) -> SubjectPublic:
     return as_http(lambda: store.get_subject(subject_id))
 
 
 @router.post("/{subject_id}/calibrate", response_model=SubjectPublic)
-def calibrate(subject_id: int, body: CalibrationCreate, runtime: RuntimeDep, store: StoreDep,
+def calibrate(subject_id: RowId, body: CalibrationCreate, runtime: RuntimeDep, store: StoreDep,
               _: InstructorDep) -> SubjectPublic:
     """Excite the trainee's arm (multisine <= 2 N) for ``duration_s``, identify it, store it and re-design.
 
@@ -45,13 +45,13 @@ def calibrate(subject_id: int, body: CalibrationCreate, runtime: RuntimeDep, sto
 
 
 @router.post("/{subject_id}/apply", response_model=SubjectPublic)
-def apply_calibration(subject_id: int, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> SubjectPublic:
+def apply_calibration(subject_id: RowId, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> SubjectPublic:
     """Make the controller assume the subject's stored arm (409 if it has none or it did not converge)."""
     return as_http(lambda: apply_subject(runtime, store, subject_id))
 
 
 @router.delete("/{subject_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_subject(subject_id: int, store: StoreDep, _: InstructorDep) -> Response:
+def delete_subject(subject_id: RowId, store: StoreDep, _: InstructorDep) -> Response:
     """Delete a subject and its calibration; trials keep the arm they recorded."""
     as_http(lambda: store.delete_subject(subject_id))
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -8,9 +8,10 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
 
-from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
+from sinusim.server.deps import InstructorDep, RowId, RuntimeDep, StoreDep
 from sinusim.server.export import MEDIA_TYPES, build_export, clean_row, export_name
 from sinusim.server.routes.errors import as_http
+from sinusim.server.storage import MAX_ROW_ID, TRIAL_SORT_KEYS
 from sinusim.server.schemas import (
     SAMPLE_FIELDS,
     SAMPLE_UNITS,
@@ -32,8 +33,12 @@ def _utc(value: datetime | None) -> datetime | None:
 
 @router.post("", response_model=TrialPublic, status_code=status.HTTP_201_CREATED)
 def create_trial(body: TrialCreate, runtime: RuntimeDep, store: StoreDep) -> TrialPublic:
-    """A pending trial with the parameters applied now."""
-    return store.create_trial(body, runtime.params)
+    """A pending trial of this station with the parameters applied now."""
+    return as_http(lambda: store.create_trial(body, runtime.params))
+
+
+#: ``sort=`` values: the trial columns and every metric key.
+TrialSort = Literal[TRIAL_SORT_KEYS]  # type: ignore[valid-type]
 
 
 @router.get("", response_model=TrialsPublic)
@@ -41,41 +46,47 @@ def list_trials(
     store: StoreDep,
     subject: str | None = None,
     state: TrialState | None = None,
+    station: Annotated[str | None, Query(max_length=100, description="Only this station's trials.")] = None,
     since: Annotated[datetime | None, Query(description="Created at or after (ISO 8601; UTC if naive).")] = None,
     until: Annotated[datetime | None, Query(description="Created before (ISO 8601; UTC if naive).")] = None,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    sort: Annotated[TrialSort, Query(description=(  # type: ignore[valid-type]
+        "Sort key: created_at, id, subject, state, station, condition, duration, sample_count or a metric key; "
+        "trials without a value last."))] = "created_at",
+    order: Literal["asc", "desc"] = "desc",
+    offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID)] = 0,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
 ) -> TrialsPublic:
-    items, total = store.list_trials(subject=subject, state=state, since=_utc(since), until=_utc(until),
-                                     offset=offset, limit=limit)
-    return TrialsPublic(items=items, total=total)
+    """A page of the trials of every station of the store, with the total matching the filters."""
+    page = store.list_trials(subject=subject, state=state, station=station, since=_utc(since), until=_utc(until),
+                             sort=sort, order=order, offset=offset, limit=limit)
+    return TrialsPublic(items=page.items, total=page.total, unreadable=page.unreadable)
 
 
 @router.get("/{trial_id}", response_model=TrialPublic)
-def get_trial(trial_id: int, store: StoreDep) -> TrialPublic:
+def get_trial(trial_id: RowId, store: StoreDep) -> TrialPublic:
     return as_http(lambda: store.get_trial(trial_id))
 
 
 @router.post("/{trial_id}/start", response_model=TrialPublic)
-def start_trial(trial_id: int, runtime: RuntimeDep) -> TrialPublic:
+def start_trial(trial_id: RowId, runtime: RuntimeDep) -> TrialPublic:
     """Start recording (409 if another trial runs or this one is not pending)."""
     return as_http(lambda: runtime.start_trial(trial_id))
 
 
 @router.post("/{trial_id}/stop", response_model=TrialPublic)
-def stop_trial(trial_id: int, runtime: RuntimeDep) -> TrialPublic:
+def stop_trial(trial_id: RowId, runtime: RuntimeDep) -> TrialPublic:
     """Stop the running trial: completed, with metrics."""
     return as_http(lambda: runtime.stop_trial(trial_id))
 
 
 @router.post("/{trial_id}/abort", response_model=TrialPublic)
-def abort_trial(trial_id: int, runtime: RuntimeDep) -> TrialPublic:
+def abort_trial(trial_id: RowId, runtime: RuntimeDep) -> TrialPublic:
     """Abort a running or pending trial (samples kept)."""
     return as_http(lambda: runtime.abort_trial(trial_id))
 
 
 @router.get("/{trial_id}/samples", response_model=SamplesPublic)
-def get_samples(trial_id: int, store: StoreDep, every: Annotated[int, Query(ge=1, le=100000)] = 1) -> SamplesPublic:
+def get_samples(trial_id: RowId, store: StoreDep, every: Annotated[int, Query(ge=1, le=100000)] = 1) -> SamplesPublic:
     """One sample in ``every`` (for plots and overlays); NaN as null."""
     as_http(lambda: store.get_trial(trial_id))
     rows = store.samples(trial_id, every=every)
@@ -83,7 +94,7 @@ def get_samples(trial_id: int, store: StoreDep, every: Annotated[int, Query(ge=1
 
 
 @router.delete("/{trial_id}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_trial(trial_id: int, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> Response:
+def delete_trial(trial_id: RowId, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> Response:
     """Delete a trial with its events and samples (409 while it runs)."""
     if runtime.active_trial_id == trial_id:
         raise HTTPException(status.HTTP_409_CONFLICT, f"trial {trial_id} is running; stop it first")
@@ -92,7 +103,7 @@ def delete_trial(trial_id: int, runtime: RuntimeDep, store: StoreDep, _: Instruc
 
 
 @router.get("/{trial_id}/export")
-async def export_trial(trial_id: int, store: StoreDep,
+async def export_trial(trial_id: RowId, store: StoreDep,
                        format: Literal["csv", "json", "mcap", "zip"] = "csv") -> Response:  # noqa: A002 - API name
     """The trial as an attachment; built in a worker thread, off the event loop."""
 

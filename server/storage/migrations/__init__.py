@@ -1,0 +1,1 @@
+"""Alembic environment and revisions of the store (``sinusim.server.storage.migrate`` runs them)."""

@@ -1,0 +1,100 @@
+"""The tables at the newest migration (SQLAlchemy Core), for the queries of the repository.
+
+The schema itself is made by the Alembic revisions in ``migrations/versions``;
+this module describes what they produce, and ``tests/server/test_storage_migrations.py``
+checks that the two agree. Adding a table: declare it here, write a revision
+on top of the head (docs/ARCHITECTURE.md, "Adding a table").
+"""
+
+from __future__ import annotations
+
+from sqlalchemy import Column, Float, ForeignKey, Index, Integer, MetaData, Table, Text, text
+
+from sinusim.server.schemas import SAMPLE_FIELDS
+from sinusim.server.storage.types import JsonDoc, RowIdType, UtcDateTime
+
+metadata = MetaData()
+
+trials = Table(
+    "trials", metadata,
+    Column("id", RowIdType, primary_key=True, autoincrement=True),
+    Column("subject", Text, nullable=False),
+    Column("condition", Text, nullable=False),
+    Column("notes", Text, nullable=False),
+    Column("state", Text, nullable=False),
+    Column("created_at", UtcDateTime, nullable=False),
+    Column("started_at", UtcDateTime),
+    Column("ended_at", UtcDateTime),
+    Column("params", JsonDoc, nullable=False),
+    Column("metrics", JsonDoc),
+    Column("station", Text, nullable=False, server_default=""),
+    Column("rate_hz", Float),
+    Column("duration_s", Float),
+    Column("sample_count", Integer, nullable=False, server_default="0"),
+    Index("trials_subject", "subject"),
+    Index("trials_state", "state"),
+    Index("trials_created_at", "created_at"),
+    Index("trials_station_created_at", "station", "created_at"),
+    # The database, not the process, keeps a station to one running trial.
+    Index("trials_one_running_per_station", "station", unique=True,
+          sqlite_where=text("state = 'running'"), postgresql_where=text("state = 'running'")),
+    sqlite_autoincrement=True,
+)
+
+events = Table(
+    "events", metadata,
+    Column("id", RowIdType, primary_key=True, autoincrement=True),
+    Column("trial_id", RowIdType, ForeignKey("trials.id", ondelete="CASCADE"), nullable=False),
+    Column("t", Float, nullable=False),
+    Column("kind", Text, nullable=False),
+    Column("detail", Text, nullable=False),
+    Column("station", Text, nullable=False, server_default=""),
+    Index("events_trial", "trial_id"),
+    sqlite_autoincrement=True,
+)
+
+_SAMPLE_TYPES = {"region": Integer, "phase": Text, "status": Text}
+
+samples = Table(
+    "samples", metadata,
+    Column("trial_id", RowIdType, ForeignKey("trials.id", ondelete="CASCADE"), primary_key=True),
+    Column("step", Integer, primary_key=True),
+    *(Column(name, _SAMPLE_TYPES.get(name, Float), nullable=name != "t") for name in SAMPLE_FIELDS),
+    sqlite_with_rowid=False,
+)
+
+presets = Table(
+    "presets", metadata,
+    Column("name", Text, primary_key=True),
+    Column("created_at", UtcDateTime, nullable=False),
+    Column("params", JsonDoc, nullable=False),
+)
+
+subjects = Table(
+    "subjects", metadata,
+    Column("id", RowIdType, primary_key=True, autoincrement=True),
+    Column("name", Text, nullable=False, unique=True),
+    sqlite_autoincrement=True,
+)
+
+calibrations = Table(
+    "calibrations", metadata,
+    Column("id", RowIdType, primary_key=True, autoincrement=True),
+    Column("subject_id", RowIdType, ForeignKey("subjects.id", ondelete="CASCADE"), nullable=False),
+    Column("station", Text, nullable=False),
+    Column("calibrated_at", UtcDateTime, nullable=False),
+    Column("record", JsonDoc, nullable=False),
+    Index("calibrations_subject", "subject_id", "id"),
+    sqlite_autoincrement=True,
+)
+
+stations = Table(
+    "stations", metadata,
+    Column("name", Text, primary_key=True),
+    Column("url", Text, nullable=False, server_default=""),
+    Column("host", Text, nullable=False, server_default=""),
+    Column("pid", Integer),
+    Column("started_at", UtcDateTime, nullable=False),
+    Column("heartbeat_at", UtcDateTime, nullable=False),
+    Column("stopped_at", UtcDateTime),
+)

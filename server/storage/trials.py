@@ -1,0 +1,342 @@
+"""Trials, their events and samples: the repository methods over :class:`StoreBase`.
+
+Every write reads back what it wrote, inside its transaction, and
+validates it as the API would read it; a record that does not validate is
+refused (:class:`RecordError`) and the transaction rolled back, leaving
+nothing. A stored row that no longer validates (a schema change, a row
+written by an older version) is skipped in listings, its id reported, and
+is a RecordError when read alone, never a failure of the whole list.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Any, Literal, get_args
+
+from pydantic import TypeAdapter, ValidationError
+from sqlalchemy import ColumnElement, Connection, Row, and_, func, insert, select, true, update
+from sqlalchemy import exc as sa_exc
+
+from sinusim.controller.params import RigParams
+from sinusim.server.schemas import (
+    SAMPLE_FIELDS,
+    EventCreate,
+    EventPublic,
+    SampleRow,
+    TrialCreate,
+    TrialMetrics,
+    TrialPublic,
+)
+from sinusim.server.storage.base import StoreBase, utc_now, valid_id, validated
+from sinusim.server.storage.errors import NotFoundError, RecordError, RunConflictError
+from sinusim.server.storage.tables import calibrations, events, samples, trials
+
+log = logging.getLogger("sinusim.server.storage")
+
+RESTART_EVENT = "server restarted while running"
+_SAMPLE_ROWS: TypeAdapter[list[SampleRow]] = TypeAdapter(list[SampleRow])
+_SAMPLE_COLS = [samples.c[name] for name in SAMPLE_FIELDS]
+
+# -- sorting -----------------------------------------------------------------------------
+_COLUMN_SORTS: dict[str, ColumnElement[Any]] = {
+    "created_at": trials.c.created_at, "id": trials.c.id, "subject": trials.c.subject, "state": trials.c.state,
+    "station": trials.c.station, "condition": trials.c.condition, "duration": trials.c.duration_s,
+    "sample_count": trials.c.sample_count,
+}
+
+
+def _metric_sort(name: str, annotation: Any) -> ColumnElement[Any] | None:
+    kinds = {a for a in (get_args(annotation) or (annotation,)) if a is not type(None)}
+    path = trials.c.metrics[name]
+    if kinds == {bool}:
+        return path.as_boolean()
+    if kinds <= {int, float}:
+        return path.as_float()
+    return path.as_string() if kinds == {str} else None
+
+
+_METRIC_SORTS = {name: expr for name, info in TrialMetrics.model_fields.items()
+                 if name not in _COLUMN_SORTS and (expr := _metric_sort(name, info.annotation)) is not None}
+#: What ``GET /api/trials?sort=`` accepts: trial columns and every metric key.
+TRIAL_SORT_KEYS: tuple[str, ...] = (*_COLUMN_SORTS, *_METRIC_SORTS)
+
+
+@dataclass(frozen=True)
+class TrialPage:
+    """One page of a trial listing: the trials, how many match, and the matching ids that no longer validate."""
+
+    items: list[TrialPublic]
+    total: int
+    unreadable: list[int] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class TrialSummary:
+    """A trial without its params and events: what learning curves and the cohort view aggregate."""
+
+    id: int
+    subject: str
+    station: str
+    state: str
+    created_at: datetime
+    duration_s: float | None
+    sample_count: int
+    metrics: TrialMetrics | None
+
+
+def _trial_public(row: Row[Any], trial_events: list[EventPublic]) -> TrialPublic:
+    return validated(TrialPublic, {
+        "id": row.id, "subject": row.subject, "condition": row.condition, "notes": row.notes, "state": row.state,
+        "created_at": row.created_at, "started_at": row.started_at, "ended_at": row.ended_at,
+        "params": row.params, "metrics": row.metrics, "events": trial_events, "sample_count": row.sample_count,
+        "station": row.station, "rate_hz": row.rate_hz, "duration_s": row.duration_s,
+    }, f"trial {row.id}")
+
+
+def _event_public(row: Row[Any]) -> EventPublic:
+    return validated(EventPublic, {"t": row._mapping["t"], "kind": row.kind, "detail": row.detail}, f"event {row.id}")
+
+
+class TrialsRepo(StoreBase):
+    """Trials, events and samples."""
+
+    # -- reading ---------------------------------------------------------------------------
+    def _events_of(self, conn: Connection, trial_ids: Sequence[int]) -> dict[int, list[EventPublic]]:
+        out: dict[int, list[EventPublic]] = {i: [] for i in trial_ids}
+        if trial_ids:
+            rows = conn.execute(select(events).where(events.c.trial_id.in_(trial_ids))
+                                .order_by(events.c.trial_id, events.c.t, events.c.id))
+            for row in rows:
+                out[row.trial_id].append(_event_public(row))
+        return out
+
+    def _get_trial(self, conn: Connection, trial_id: int) -> TrialPublic:
+        row = conn.execute(select(trials).where(trials.c.id == trial_id)).first() if valid_id(trial_id) else None
+        if row is None:
+            raise NotFoundError(f"trial {trial_id} not found")
+        return _trial_public(row, self._events_of(conn, [trial_id])[trial_id])
+
+    def get_trial(self, trial_id: int) -> TrialPublic:
+        """The trial with its events; NotFoundError, or RecordError if it no longer validates."""
+        with self._read() as conn:
+            return self._get_trial(conn, trial_id)
+
+    @staticmethod
+    def _filters(*, subject: str | None, state: str | None, station: str | None,
+                 since: datetime | None, until: datetime | None) -> list[ColumnElement[bool]]:
+        where: list[ColumnElement[bool]] = []
+        for column, value in ((trials.c.subject, subject), (trials.c.state, state), (trials.c.station, station)):
+            if value is not None:
+                where.append(column == value)
+        if since is not None:
+            where.append(trials.c.created_at >= since)
+        if until is not None:
+            where.append(trials.c.created_at < until)
+        return where
+
+    def list_trials(
+        self, *, subject: str | None = None, state: str | None = None, station: str | None = None,
+        since: datetime | None = None, until: datetime | None = None, sort: str = "created_at",
+        order: Literal["asc", "desc"] = "desc", offset: int = 0, limit: int = 50,
+    ) -> TrialPage:
+        """A page of the trials of every station matching the filters, sorted (nulls last, then by id)."""
+        key = _COLUMN_SORTS.get(sort)
+        if key is None:
+            key = _METRIC_SORTS.get(sort)
+        if key is None:
+            raise ValueError(f"sort must be one of {', '.join(TRIAL_SORT_KEYS)}, got {sort!r}")
+        if order not in ("asc", "desc"):
+            raise ValueError(f"order must be asc or desc, got {order!r}")
+        where = and_(true(), *self._filters(subject=subject, state=state, station=station, since=since, until=until))
+        direction = (lambda c: c.asc()) if order == "asc" else (lambda c: c.desc())
+        ordering = [direction(key).nulls_last()] + ([direction(trials.c.id)] if sort != "id" else [])
+        with self._read() as conn:
+            total = int(conn.execute(select(func.count()).select_from(trials).where(where)).scalar_one())
+            rows = conn.execute(select(trials).where(where).order_by(*ordering).offset(offset).limit(limit)).all()
+            trial_events = self._events_of(conn, [r.id for r in rows])
+        items, unreadable = [], []
+        for row in rows:
+            try:
+                items.append(_trial_public(row, trial_events[row.id]))
+            except RecordError as exc:
+                unreadable.append(int(row.id))
+                log.warning("skipped in a listing: %s", exc)
+        return TrialPage(items, total, unreadable)
+
+    def trial_summaries(self, *, subject: str | None = None, station: str | None = None,
+                        state: str | None = None) -> tuple[list[TrialSummary], list[int]]:
+        """Every matching trial, oldest first, without params and events; and the ids whose metrics do not validate."""
+        where = and_(true(), *self._filters(subject=subject, state=state, station=station, since=None, until=None))
+        cols = [trials.c.id, trials.c.subject, trials.c.station, trials.c.state, trials.c.created_at,
+                trials.c.duration_s, trials.c.sample_count, trials.c.metrics]
+        with self._read() as conn:
+            rows = conn.execute(select(*cols).where(where).order_by(trials.c.created_at, trials.c.id)).all()
+        out, unreadable = [], []
+        for r in rows:
+            try:
+                metrics = validated(TrialMetrics, r.metrics, f"trial {r.id} metrics") if r.metrics else None
+            except RecordError as exc:
+                unreadable.append(int(r.id))
+                log.warning("skipped in a summary: %s", exc)
+                continue
+            out.append(TrialSummary(r.id, r.subject, r.station, r.state, r.created_at, r.duration_s,
+                                    r.sample_count, metrics))
+        return out, unreadable
+
+    def running_trial_id(self, station: str | None = None) -> int | None:
+        """The trial running on ``station`` (default: this one)."""
+        with self._read() as conn:
+            return conn.execute(select(trials.c.id).where(
+                trials.c.state == "running", trials.c.station == (station or self.station))).scalar()
+
+    def events(self, trial_id: int) -> list[EventPublic]:
+        with self._read() as conn:
+            return self._events_of(conn, [trial_id])[trial_id] if valid_id(trial_id) else []
+
+    def samples(self, trial_id: int, *, every: int = 1) -> list[SampleRow]:
+        """Samples in step order, one in ``every``."""
+        if not valid_id(trial_id):
+            return []
+        query = select(*_SAMPLE_COLS).where(samples.c.trial_id == trial_id)
+        if every > 1:
+            query = query.where(samples.c.step % every == 0)
+        with self._read() as conn:
+            return [tuple(r) for r in conn.execute(query.order_by(samples.c.step))]  # type: ignore[misc]
+
+    def iter_samples(self, trial_id: int, *, batch: int = 10_000) -> Iterator[list[SampleRow]]:
+        """The samples in step order, ``batch`` rows at a time, each batch its own short read (for streaming)."""
+        if batch < 1:
+            raise ValueError(f"batch must be >= 1, got {batch}")
+        last = -1
+        while valid_id(trial_id):
+            with self._read() as conn:
+                rows = conn.execute(select(samples.c.step, *_SAMPLE_COLS)
+                                    .where(samples.c.trial_id == trial_id, samples.c.step > last)
+                                    .order_by(samples.c.step).limit(batch)).all()
+            if not rows:
+                return
+            last = rows[-1][0]
+            yield [tuple(r[1:]) for r in rows]  # type: ignore[misc]
+
+    # -- writing ---------------------------------------------------------------------------
+    def create_trial(self, data: TrialCreate, params: RigParams) -> TrialPublic:
+        """A pending trial of this station with ``params``; RecordError (nothing written) if it would not validate."""
+        with self._write() as conn:
+            trial_id = conn.execute(insert(trials).values(
+                subject=data.subject, condition=data.condition, notes=data.notes, state="pending",
+                created_at=utc_now(), params=params.model_dump(mode="json"), station=self.station,
+                sample_count=0).returning(trials.c.id)).scalar_one()
+            return self._get_trial(conn, trial_id)
+
+    def claim_trial(self, trial_id: int) -> None:
+        """Mark a pending trial running on this station, atomically in the database.
+
+        RunConflictError if it is not pending (another station may have claimed it) or this
+        station already runs one (the partial unique index); NotFoundError if it does not exist.
+        """
+        try:
+            with self._write() as conn:
+                claimed = conn.execute(update(trials).where(trials.c.id == trial_id, trials.c.state == "pending")
+                                       .values(state="running", station=self.station)).rowcount if valid_id(trial_id) else 0
+                if not claimed:
+                    state = conn.execute(select(trials.c.state, trials.c.station)
+                                         .where(trials.c.id == trial_id)).first() if valid_id(trial_id) else None
+                    if state is None:
+                        raise NotFoundError(f"trial {trial_id} not found")
+                    where = f" on station {state.station}" if state.state == "running" else ""
+                    raise RunConflictError(f"trial {trial_id} is {state.state}{where}; only a pending trial can start")
+        except sa_exc.IntegrityError as exc:
+            running = self.running_trial_id()
+            raise RunConflictError(f"station {self.station} already runs trial {running}") from exc
+
+    def set_trial_state(
+        self, trial_id: int, state: str, *, started_at: datetime | None = None, ended_at: datetime | None = None,
+        metrics: TrialMetrics | None = None, params: RigParams | None = None, rate_hz: float | None = None,
+    ) -> TrialPublic:
+        """Update a trial; the duration follows from its start and end. Validated before commit."""
+        values: dict[str, Any] = {"state": state}
+        for name, value in (("started_at", started_at), ("ended_at", ended_at), ("rate_hz", rate_hz)):
+            if value is not None:
+                values[name] = value
+        if metrics is not None:
+            values["metrics"] = metrics.model_dump(mode="json")
+        if params is not None:
+            values["params"] = params.model_dump(mode="json")
+        try:
+            with self._write() as conn:
+                if not valid_id(trial_id) or conn.execute(
+                        update(trials).where(trials.c.id == trial_id).values(**values)).rowcount == 0:
+                    raise NotFoundError(f"trial {trial_id} not found")
+                times = conn.execute(select(trials.c.started_at, trials.c.ended_at)
+                                     .where(trials.c.id == trial_id)).one()
+                if times.started_at is not None and times.ended_at is not None:
+                    conn.execute(update(trials).where(trials.c.id == trial_id).values(
+                        duration_s=(times.ended_at - times.started_at).total_seconds()))
+                return self._get_trial(conn, trial_id)
+        except sa_exc.IntegrityError as exc:
+            raise RunConflictError(f"station {self.station} already runs a trial") from exc
+
+    def delete_trial(self, trial_id: int) -> None:
+        with self._write() as conn:
+            if not valid_id(trial_id) or conn.execute(trials.delete().where(trials.c.id == trial_id)).rowcount == 0:
+                raise NotFoundError(f"trial {trial_id} not found")
+
+    def recover_running(self) -> list[int]:
+        """Mark this station's trials left ``running`` by a dead server ``aborted`` (samples kept); their ids."""
+        now = utc_now()
+        with self._write() as conn:
+            rows = conn.execute(select(trials.c.id, trials.c.started_at).where(
+                trials.c.state == "running", trials.c.station == self.station)).all()
+            for trial_id, started_at in rows:
+                last = conn.execute(select(func.max(samples.c.t)).where(samples.c.trial_id == trial_id)).scalar()
+                conn.execute(update(trials).where(trials.c.id == trial_id).values(
+                    state="aborted", ended_at=now,
+                    duration_s=(now - started_at).total_seconds() if started_at is not None else None))
+                conn.execute(insert(events).values(trial_id=trial_id, t=float(last or 0.0), kind="aborted",
+                                                   detail=RESTART_EVENT, station=self.station))
+        return [int(r[0]) for r in rows]
+
+    def add_events(self, new: Sequence[EventCreate]) -> None:
+        self.add_batch({}, new)
+
+    def add_samples(self, trial_id: int, first_step: int, rows: Sequence[SampleRow]) -> None:
+        self.add_batch({trial_id: (first_step, rows)}, [])
+
+    def add_batch(self, new_samples: Mapping[int, tuple[int, Sequence[SampleRow]]],
+                  new_events: Sequence[EventCreate]) -> None:
+        """Samples (``trial_id -> (first step, rows)``) and events in one transaction, validated first.
+
+        Each trial's ``sample_count`` grows in the same transaction, so it always equals its rows.
+        """
+        sample_rows, counts = [], {}
+        for trial_id, (first, rows) in new_samples.items():
+            try:
+                checked = _SAMPLE_ROWS.validate_python(list(rows))
+            except ValidationError as exc:
+                raise RecordError(f"samples of trial {trial_id} do not validate: {exc.errors()[0]['msg']}") from None
+            sample_rows += [{"trial_id": trial_id, "step": first + i, **dict(zip(SAMPLE_FIELDS, r))}
+                            for i, r in enumerate(checked)]
+            counts[trial_id] = len(checked)
+        event_rows = [{**validated(EventCreate, e.model_dump(), "event").model_dump(), "station": self.station}
+                      for e in new_events]
+        if not sample_rows and not event_rows:
+            return
+        with self._write() as conn:
+            if sample_rows:
+                conn.execute(insert(samples), sample_rows)
+                for trial_id, n in counts.items():
+                    conn.execute(update(trials).where(trials.c.id == trial_id)
+                                 .values(sample_count=trials.c.sample_count + n))
+            if event_rows:
+                conn.execute(insert(events), event_rows)
+
+    def adopt_unassigned(self) -> int:
+        """Give this station the trials, events and calibrations of a database from before stations; how many trials."""
+        with self._write() as conn:
+            n = conn.execute(update(trials).where(trials.c.station == "").values(station=self.station)).rowcount
+            for table in (events, calibrations):
+                conn.execute(update(table).where(table.c.station == "").values(station=self.station))
+        return int(n)
