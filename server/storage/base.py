@@ -2,8 +2,9 @@
 
 Every database failure becomes a :class:`StorageError` with a one-line
 reason. The first failure of an incident is logged once (one line, no
-traceback) and makes :meth:`StoreBase.status` ``fault``; the next write
-that succeeds ends the incident (logged once). A SQLite file deleted or
+traceback) and makes :meth:`StoreBase.status` ``fault``; a write that
+succeeds ``RECOVER_AFTER_S`` after the last failure ends the incident (logged
+once): a small write that still fits on a nearly full disk does not. A SQLite file deleted or
 replaced under the server is permanent: every later call raises
 :class:`StoreGoneError` until the server restarts on a good file.
 """
@@ -13,6 +14,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
@@ -28,6 +30,7 @@ from sinusim.server.storage.migrate import upgrade_to_head
 from sinusim.server.storage.types import MAX_ROW_ID
 
 log = logging.getLogger("sinusim.server.storage")
+RECOVER_AFTER_S = 2.0
 M = TypeVar("M", bound=BaseModel)
 
 
@@ -88,6 +91,7 @@ class StoreBase:
         self._writes = self.engine.execution_options(**{WRITE_OPTION: True})
         self._incident = ""
         self._incident_since: datetime | None = None
+        self._last_failure = 0.0  # time.monotonic() of the last failed call
         self._gone = ""
         self._status_lock = threading.Lock()
         try:
@@ -122,6 +126,7 @@ class StoreBase:
         except StoreGoneError as gone:
             return gone
         reason = storage_reason(exc)
+        self._last_failure = time.monotonic()
         with self._status_lock:
             if not self._incident:
                 self._incident, self._incident_since = reason, utc_now()
@@ -129,7 +134,7 @@ class StoreBase:
         return StorageError(reason)
 
     def _succeeded(self) -> None:
-        if self._incident and not self._gone:
+        if self._incident and not self._gone and time.monotonic() - self._last_failure >= RECOVER_AFTER_S:
             with self._status_lock:
                 if self._incident and not self._gone:
                     log.warning("storage recovered (was: %s)", self._incident)

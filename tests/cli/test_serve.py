@@ -31,10 +31,10 @@ def test_bad_specs_exit_2_with_one_line(args: list[str], message: str, capsys: p
     assert message in err and len(err.splitlines()) == 1
 
 
-def _serve(data_dir: Path, port: int) -> subprocess.Popen[bytes]:
+def _serve(data_dir: Path, port: int, *extra: str) -> subprocess.Popen[bytes]:
     return subprocess.Popen(
         [sys.executable, "-m", "sinusim.cli", "serve", "--port", str(port), "--viser-port", "0",
-         "--controller", "pd", "--data-dir", str(data_dir)],
+         "--controller", "pd", "--data-dir", str(data_dir), *extra],
         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "SINUSIM_INSTRUCTOR_TOKEN": "t"},
     )
 
@@ -47,12 +47,14 @@ def _up(url: str) -> bool:
 
 
 @pytest.mark.slow
-def test_kill_9_mid_trial_keeps_samples_and_restart_aborts_it(tmp_path: Path) -> None:
+def test_kill_9_mid_trial_keeps_samples_and_restart_aborts_it(tmp_path: Path, store_url: str) -> None:
+    """On both engines (the default SQLite file, and PostgreSQL with --store)."""
     port = free_port()
     url = f"http://127.0.0.1:{port}"
-    proc = _serve(tmp_path, port)
+    store = ("--store", store_url) if store_url.startswith("postgresql") else ()
+    proc = _serve(tmp_path, port, *store)
     try:
-        assert wait_until(lambda: _up(url), 30.0, 0.1), proc.stderr.read().decode() if proc.poll() else "no start"
+        assert wait_until(lambda: _up(url), 90.0, 0.1), proc.stderr.read().decode() if proc.poll() else "no start"
         trial = httpx.post(f"{url}/api/trials", json={"subject": "kill"}).json()
         httpx.post(f"{url}/api/trials/{trial['id']}/start").raise_for_status()
         time.sleep(3.0)
@@ -62,12 +64,13 @@ def test_kill_9_mid_trial_keeps_samples_and_restart_aborts_it(tmp_path: Path) ->
     finally:
         if proc.poll() is None:
             proc.kill()
-    proc = _serve(tmp_path, port)
+    proc = _serve(tmp_path, port, *store)
     try:
-        assert wait_until(lambda: _up(url), 30.0, 0.1)
+        assert wait_until(lambda: _up(url), 90.0, 0.1)
         record = httpx.get(f"{url}/api/trials/{trial['id']}").json()
         assert record["state"] == "aborted"
         assert record["events"][-1]["detail"] == "server restarted while running"
+        assert record["metrics"] is not None and record["metrics"]["rate_hz"] == 200.0  # from its samples
         rows = httpx.get(f"{url}/api/trials/{trial['id']}/samples").json()["rows"]
         assert len(rows) == record["sample_count"] > 300
         last_sample_wall = datetime.fromisoformat(record["started_at"]).timestamp() + rows[-1][0]
