@@ -17,7 +17,7 @@ from datetime import datetime
 from typing import Any, Literal, get_args
 
 from pydantic import TypeAdapter, ValidationError
-from sqlalchemy import ColumnElement, Connection, Row, and_, func, insert, select, true, update
+from sqlalchemy import ColumnElement, Connection, Row, Select, and_, func, insert, select, true, update
 from sqlalchemy import exc as sa_exc
 
 from sinusim.controller.params import RigParams
@@ -87,6 +87,20 @@ class TrialSummary:
     metrics: TrialMetrics | None
 
 
+@dataclass(frozen=True)
+class CohortRow:
+    """One trainee of the cohort view: over their trials, each metric's last value, min, max and mean."""
+
+    subject: str
+    trials: int
+    first_at: datetime
+    last_at: datetime
+    last: dict[str, float | None]
+    minimum: dict[str, float | None]
+    maximum: dict[str, float | None]
+    mean: dict[str, float | None]
+
+
 def _trial_public(row: Row[Any], trial_events: list[EventPublic]) -> TrialPublic:
     return validated(TrialPublic, {
         "id": row.id, "subject": row.subject, "condition": row.condition, "notes": row.notes, "state": row.state,
@@ -104,13 +118,17 @@ class TrialsRepo(StoreBase):
     """Trials, events and samples."""
 
     # -- reading ---------------------------------------------------------------------------
-    def _events_of(self, conn: Connection, trial_ids: Sequence[int]) -> dict[int, list[EventPublic]]:
+    def _events_of(self, conn: Connection, trial_ids: Sequence[int],
+                   page: Select[Any] | None = None) -> dict[int, list[EventPublic]]:
+        """The events of ``trial_ids``, or of the trials ``page`` selects (a subquery: no long IN list)."""
         out: dict[int, list[EventPublic]] = {i: [] for i in trial_ids}
         if trial_ids:
-            rows = conn.execute(select(events).where(events.c.trial_id.in_(trial_ids))
-                                .order_by(events.c.trial_id, events.c.t, events.c.id))
+            which = (events.c.trial_id.in_(page.with_only_columns(trials.c.id).scalar_subquery()) if page is not None
+                     else events.c.trial_id == trial_ids[0] if len(trial_ids) == 1 else events.c.trial_id.in_(trial_ids))
+            rows = conn.execute(select(events).where(which).order_by(events.c.trial_id, events.c.t, events.c.id))
             for row in rows:
-                out[row.trial_id].append(_event_public(row))
+                if row.trial_id in out:
+                    out[row.trial_id].append(_event_public(row))
         return out
 
     def _get_trial(self, conn: Connection, trial_id: int) -> TrialPublic:
@@ -153,10 +171,11 @@ class TrialsRepo(StoreBase):
         where = and_(true(), *self._filters(subject=subject, state=state, station=station, since=since, until=until))
         direction = (lambda c: c.asc()) if order == "asc" else (lambda c: c.desc())
         ordering = [direction(key).nulls_last()] + ([direction(trials.c.id)] if sort != "id" else [])
+        page = select(trials).where(where).order_by(*ordering).offset(offset).limit(limit)
         with self._read() as conn:
             total = int(conn.execute(select(func.count()).select_from(trials).where(where)).scalar_one())
-            rows = conn.execute(select(trials).where(where).order_by(*ordering).offset(offset).limit(limit)).all()
-            trial_events = self._events_of(conn, [r.id for r in rows])
+            rows = conn.execute(page).all()
+            trial_events = self._events_of(conn, [r.id for r in rows], page)
         items, unreadable = [], []
         for row in rows:
             try:
@@ -185,6 +204,38 @@ class TrialsRepo(StoreBase):
             out.append(TrialSummary(r.id, r.subject, r.station, r.state, r.created_at, r.duration_s,
                                     r.sample_count, metrics))
         return out, unreadable
+
+    def cohort(self, *, metrics: Sequence[str], station: str | None = None,
+               state: str | None = "completed") -> list[CohortRow]:
+        """Per trainee, in SQL: trials, first and last time, and each numeric metric's last, min, max and mean.
+
+        Trials without metrics are left out. Two queries over the trials table, whatever its size.
+        """
+        exprs = {}
+        for name in metrics:
+            info = TrialMetrics.model_fields.get(name)
+            kinds = {a for a in (get_args(info.annotation) or (info.annotation,))} - {type(None)} if info else set()
+            if not kinds or not kinds <= {int, float}:
+                raise ValueError(f"cohort metrics must be numeric metric keys, got {name!r}")
+            exprs[name] = trials.c.metrics[name].as_float()
+        where = and_(trials.c.metrics.is_not(None),
+                     *self._filters(subject=None, state=state, station=station, since=None, until=None))
+        stats = [f(e).label(f"{kind}_{name}") for name, e in exprs.items()
+                 for kind, f in (("min", func.min), ("max", func.max), ("avg", func.avg))]
+        agg = select(trials.c.subject, func.count().label("n"), func.min(trials.c.created_at).label("first_at"),
+                     func.max(trials.c.created_at).label("last_at"), *stats).where(where).group_by(trials.c.subject)
+        rank = func.row_number().over(partition_by=trials.c.subject,
+                                      order_by=(trials.c.created_at.desc(), trials.c.id.desc())).label("rank")
+        ranked = select(trials.c.subject, *(e.label(name) for name, e in exprs.items()), rank).where(where).subquery()
+        with self._read() as conn:
+            rows = conn.execute(agg.order_by(trials.c.subject)).all()
+            last = {r.subject: r for r in conn.execute(select(ranked).where(ranked.c.rank == 1))}
+        return [CohortRow(
+            subject=r.subject, trials=int(r.n), first_at=r.first_at, last_at=r.last_at,
+            last={m: getattr(last[r.subject], m) for m in exprs},
+            minimum={m: r._mapping[f"min_{m}"] for m in exprs}, maximum={m: r._mapping[f"max_{m}"] for m in exprs},
+            mean={m: float(v) if (v := r._mapping[f"avg_{m}"]) is not None else None for m in exprs},
+        ) for r in rows]
 
     def running_trial_id(self, station: str | None = None) -> int | None:
         """The trial running on ``station`` (default: this one)."""

@@ -1,0 +1,227 @@
+"""Store benchmarks (``sinusim bench --store``): sample write throughput beside a 1 kHz loop, listing latency.
+
+Both engines in one run, on this machine: SQLite in a temporary folder and
+a throwaway PostgreSQL cluster (fsync on, as in production).
+
+- **Writes**: a writer thread inserts 1000-sample batches (the samples of
+  one second of a 1 kHz station) as fast as the store takes them, while a
+  1 kHz ``ControlLoop`` runs a tick that queues one sample to a real
+  ``SampleWriter`` (the station's own stream). Rows/s of the bulk writer,
+  and the loop's deadline misses against the same loop with no writer,
+  measured just before (the baseline of the same run).
+- **Listing**: 10,000 trials of 100 trainees on 4 stations, with metrics;
+  the latency of the trial-table page (default sort, sort by a metric key,
+  one station, one trainee) and of the cohort view (every trial's metrics,
+  aggregated per trainee), with the query plan of the default page.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import insert, select, text
+
+from sinusim.bench.postgres import PostgresCluster, postgres_bindir
+from sinusim.bench.timing import stats_ms
+from sinusim.controller.params import RigParams
+from sinusim.server.schemas import TrialCreate, TrialMetrics
+from sinusim.server.storage import SampleWriter, Store, open_store, utc_now
+from sinusim.server.storage.tables import trials
+
+SAMPLE = (0.0, -0.01, -0.011, 0.5, 0.2, 0.2, 0, "loading", 0.4, 0.01, "optimal")
+STREAM_HZ = 1000.0
+
+
+def _loop_misses(tick: Callable[[int, float], None], duration_s: float) -> dict[str, Any]:
+    from sinusim.server.loop import ControlLoop
+
+    loop = ControlLoop(tick, rate_hz=STREAM_HZ, miss_threshold=10**9, window=int(STREAM_HZ * duration_s) + 16)
+    loop.start()
+    try:
+        time.sleep(duration_s)
+    finally:
+        loop.stop()
+    st = loop.stats()
+    return {"ticks": st.ticks, "deadline_misses": st.deadline_misses, "period_error_p99_ms": st.period_error_p99_ms,
+            "priority": loop.priority}
+
+
+def bench_writes(store: Store, *, duration_s: float, batch: int = 1000) -> dict[str, Any]:
+    """Bulk sample inserts beside a 1 kHz loop streaming into a SampleWriter; baseline: the loop alone."""
+    stream = store.create_trial(TrialCreate(subject="stream"), RigParams())
+    bulk = store.create_trial(TrialCreate(subject="bulk"), RigParams())
+    writer = SampleWriter(store)
+    writer.start()
+    baseline = _loop_misses(lambda _i, _t: None, duration_s)
+    stop = threading.Event()
+    written = [0]
+    commit_ms: list[float] = []
+
+    def bulk_writer() -> None:
+        rows = [SAMPLE] * batch
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            store.add_samples(bulk.id, written[0], rows)
+            commit_ms.append((time.perf_counter() - t0) * 1e3)
+            written[0] += batch
+
+    thread = threading.Thread(target=bulk_writer, name="bench-bulk-writer", daemon=True)
+    t0 = time.perf_counter()
+    thread.start()
+    loaded = _loop_misses(lambda _i, t: writer.append_sample(stream.id, SAMPLE), duration_s)
+    stop.set()
+    thread.join()
+    elapsed = time.perf_counter() - t0
+    writer.stop()
+    streamed = store.get_trial(stream.id).sample_count
+    rows_per_s = written[0] / elapsed
+    return {
+        "engine": store.url.engine,
+        "duration_s": duration_s,
+        "bulk_batch_rows": batch,
+        "bulk_rows_per_s": rows_per_s,
+        "bulk_commit_ms": stats_ms(commit_ms) if commit_ms else None,
+        "x_one_station_1khz": rows_per_s / STREAM_HZ,
+        "stream_rows_written": streamed,
+        "stream_rows_queued": loaded["ticks"],
+        "loop_baseline": baseline,
+        "loop_while_writing": loaded,
+        "miss_ratio": loaded["deadline_misses"] / max(1, baseline["deadline_misses"]),
+    }
+
+
+def seed_trials(store: Store, *, n_trials: int, n_subjects: int, n_stations: int, seed: int = 0) -> None:
+    """``n_trials`` completed trials with metrics, spread over subjects, stations and 200 days."""
+    rng = random.Random(seed)
+    params = RigParams().model_dump(mode="json")
+    start = utc_now() - timedelta(days=200)
+    rows = []
+    for i in range(n_trials):
+        created = start + timedelta(seconds=i * 200 * 86400 / n_trials)
+        metrics = TrialMetrics(
+            rmsd_percent=rng.uniform(0.2, 3.0), max_abs_u=rng.uniform(1, 10), u_max=10.0, constraint_violations=0,
+            fracture_detected=rng.random() < 0.8, fracture_time_s=rng.uniform(1, 5), fracture_force_n=rng.uniform(4, 7),
+            plunge_depth_mm=rng.uniform(0, 5), peak_force_n=rng.uniform(3, 9), solve_ms_median=0.05,
+            solve_ms_p99=0.2, fallbacks=0, controller="qmm-du-rt", model="derived", rate_hz=1000.0)
+        rows.append({
+            "subject": f"trainee-{rng.randrange(n_subjects):03d}", "condition": "", "notes": "", "state": "completed",
+            "created_at": created, "started_at": created, "ended_at": created + timedelta(seconds=20),
+            "params": params, "metrics": metrics.model_dump(mode="json"), "station": f"rig-{i % n_stations}",
+            "rate_hz": 1000.0, "duration_s": rng.uniform(5, 40), "sample_count": 20000,
+        })
+    with store._write() as conn:  # noqa: SLF001 - seeding below the repository, for speed
+        for k in range(0, len(rows), 1000):
+            conn.execute(insert(trials), rows[k:k + 1000])
+    with store.engine.begin() as conn:
+        conn.execute(text("ANALYZE"))
+
+
+def _timed(fn: Callable[[], object], repeats: int) -> dict[str, float]:
+    fn()  # warm the caches and the statement cache
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return stats_ms(times)
+
+
+def cohort(store: Store) -> dict[str, dict[str, float]]:
+    """The cohort view's aggregation: per trainee, trials, last and best peak force, passes of plunge < 2 mm."""
+    summaries, _ = store.trial_summaries(state="completed")
+    out: dict[str, dict[str, float]] = {}
+    for s in summaries:
+        if s.metrics is None:
+            continue
+        row = out.setdefault(s.subject, {"trials": 0, "last_peak_n": 0.0, "best_rmsd": float("inf"), "passes": 0})
+        row["trials"] += 1
+        row["last_peak_n"] = s.metrics.peak_force_n
+        row["best_rmsd"] = min(row["best_rmsd"], s.metrics.rmsd_percent or float("inf"))
+        row["passes"] += int((s.metrics.plunge_depth_mm or 0.0) < 2.0)
+    return out
+
+
+def _plan(store: Store) -> list[str]:
+    query = select(trials.c.id).order_by(trials.c.created_at.desc(), trials.c.id.desc()).limit(50)
+    prefix = "EXPLAIN QUERY PLAN " if store.url.engine == "sqlite" else "EXPLAIN "
+    with store.engine.connect() as conn:
+        sql = str(query.compile(conn, compile_kwargs={"literal_binds": True}))
+        return [" ".join(str(c) for c in row[-1:]) for row in conn.execute(text(prefix + sql))]
+
+
+def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int) -> dict[str, Any]:
+    seed_trials(store, n_trials=n_trials, n_subjects=n_subjects, n_stations=4)
+    cases = {
+        "page (created_at desc)": lambda: store.list_trials(),
+        "page sorted by peak_force_n": lambda: store.list_trials(sort="peak_force_n", order="asc"),
+        "page of one station": lambda: store.list_trials(station="rig-2"),
+        "page of one trainee": lambda: store.list_trials(subject="trainee-042"),
+        "last page (offset 9950)": lambda: store.list_trials(offset=n_trials - 50),
+        "cohort view (all trials, 100 trainees)": lambda: cohort(store),
+    }
+    return {"engine": store.url.engine, "trials": n_trials, "trainees": n_subjects,
+            "cases": {name: _timed(fn, repeats) for name, fn in cases.items()}, "plan": _plan(store)}
+
+
+def run_store(*, quick: bool, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Both benchmarks on SQLite and, if installed, PostgreSQL, in one run."""
+    say = progress or (lambda _m: None)
+    duration_s = 3.0 if quick else 10.0
+    repeats = 20 if quick else 100
+    out: dict[str, Any] = {"load_avg_1min": os.getloadavg()[0], "writes": [], "listing": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        urls = [("sqlite", lambda name: f"sqlite:///{Path(tmp) / name}.db")]
+        cluster = PostgresCluster(fsync=True) if postgres_bindir() is not None else None
+        if cluster is not None:
+            urls.append(("postgresql", lambda name: cluster.create_database(name)))
+        else:
+            out["postgresql"] = "not installed: PostgreSQL rows skipped"
+        try:
+            for engine, make in urls:
+                say(f"{engine}: writes for {duration_s:g} s (loop alone, then beside the writer)")
+                store = open_store(make("writes"), station="bench")
+                out["writes"].append(bench_writes(store, duration_s=duration_s))
+                store.close()
+                say(f"{engine}: listing 10,000 trials x {repeats}")
+                store = open_store(make("listing"), station="bench")
+                out["listing"].append(bench_listing(store, n_trials=10_000, n_subjects=100, repeats=repeats))
+                store.close()
+        finally:
+            if cluster is not None:
+                cluster.stop()
+    return out
+
+
+def format_store_report(res: dict[str, Any]) -> str:
+    lines = [f"Store benchmarks (load average {res['load_avg_1min']:.1f})", "",
+             "| engine | bulk rows/s | x one 1 kHz station | commit of 1000 rows median / p99 ms | stream rows "
+             "written / queued | loop misses alone | loop misses while writing | ratio |",
+             "|---|---|---|---|---|---|---|---|"]
+    for w in res["writes"]:
+        commit = w["bulk_commit_ms"] or {"median_ms": float("nan"), "p99_ms": float("nan")}
+        lines.append(
+            f"| {w['engine']} | {w['bulk_rows_per_s']:,.0f} | {w['x_one_station_1khz']:.0f}x | "
+            f"{commit['median_ms']:.1f} / {commit['p99_ms']:.1f} | {w['stream_rows_written']} / "
+            f"{w['stream_rows_queued']} | {w['loop_baseline']['deadline_misses']} of "
+            f"{w['loop_baseline']['ticks']} | {w['loop_while_writing']['deadline_misses']} of "
+            f"{w['loop_while_writing']['ticks']} | {w['miss_ratio']:.1f} |")
+    lines += ["", "| engine | listing (10,000 trials, 100 trainees) | median ms | p99 ms | max ms |",
+              "|---|---|---|---|---|"]
+    for listing in res["listing"]:
+        for name, st in listing["cases"].items():
+            lines.append(f"| {listing['engine']} | {name} | {st['median_ms']:.1f} | {st['p99_ms']:.1f} | "
+                         f"{st['max_ms']:.1f} |")
+    for listing in res["listing"]:
+        lines += ["", f"{listing['engine']} plan of the default page:", *(f"    {p}" for p in listing["plan"])]
+    if "postgresql" in res:
+        lines += ["", f"PostgreSQL: {res['postgresql']}"]
+    return "\n".join(lines)
+
