@@ -12,7 +12,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Iterable
 from typing import Protocol
 
 from sinusim.controller.assessment.proficiency import (
@@ -40,11 +39,7 @@ from sinusim.server.schemas import (
     TrialAssessmentPublic,
     TrialPublic,
 )
-from sinusim.server.storage import DuplicateError, Store
-
-#: Most completed trials read for one view (a lab's history, far above a cohort's).
-MAX_TRIALS = 100_000
-
+from sinusim.server.storage import DuplicateError, Store, TrialSummary
 
 class AssessmentSettings(Protocol):
     """Where the experts and the rules are kept (the store, shared by every station)."""
@@ -72,14 +67,13 @@ def ensure_subject(store: Store, name: str) -> SubjectPublic | None:
         return next(s for s in store.list_subjects() if s.name == name)
 
 
-def completed_trials(store: Store, *, subject: str | None = None) -> list[TrialPublic]:
-    """The completed trials with trainee metrics, oldest first."""
-    items, _ = store.list_trials(subject=subject, state="completed", limit=MAX_TRIALS)
-    done = [t for t in items if t.metrics is not None and t.metrics.trainee is not None]
-    return sorted(done, key=lambda t: (t.created_at, t.id))
+def completed_trials(store: Store, *, subject: str | None = None) -> list[TrialSummary]:
+    """The completed trials (of every station) with trainee metrics, oldest first."""
+    items, _ = store.trial_summaries(subject=subject, state="completed")
+    return [t for t in items if t.metrics is not None and t.metrics.trainee is not None]
 
 
-def _values(trial: TrialPublic) -> dict[str, float | None]:
+def _values(trial: TrialSummary) -> dict[str, float | None]:
     trainee = trial.metrics.trainee if trial.metrics is not None else None
     return {m.key: getattr(trainee, m.key) for m in METRICS} if trainee is not None else {}
 
@@ -127,7 +121,7 @@ class Assessor:
         return ThresholdsPublic(rules=rules, experts=experts, items=[threshold_public(th[m.key]) for m in METRICS])
 
     @staticmethod
-    def judge(trial: TrialPublic, th: dict[str, DerivedThreshold]) -> TrialAssessmentPublic:
+    def judge(trial: TrialSummary | TrialPublic, th: dict[str, DerivedThreshold]) -> TrialAssessmentPublic:
         trainee = trial.metrics.trainee if trial.metrics is not None else None
         if trainee is None:
             raise ValueError(f"trial {trial.id} has no trainee metrics (it never ran, or ran before this version)")
@@ -164,7 +158,7 @@ class Assessor:
     def cohort(self) -> CohortPublic:
         rules, _, th = self.thresholds()
         experts = self.settings.expert_subject_ids()
-        by_subject: dict[str, list[TrialPublic]] = {}
+        by_subject: dict[str, list[TrialSummary]] = {}
         for trial in completed_trials(self.store):
             by_subject.setdefault(trial.subject, []).append(trial)
         rows = []
@@ -207,27 +201,3 @@ def cohort_csv(cohort: CohortPublic) -> str:
 
 def _cell(value: float | None) -> str:
     return "" if value is None else f"{value:.4g}"
-
-
-class MemoryAssessmentSettings:
-    """Experts and rules held in memory (tests, and a store without the assessment tables)."""
-
-    def __init__(self, rules: ProficiencyRules | None = None, experts: Iterable[int] = ()) -> None:
-        self._rules = rules if rules is not None else ProficiencyRules()
-        self._experts = set(experts)
-
-    def proficiency_rules(self) -> ProficiencyRules:
-        return self._rules
-
-    def set_proficiency_rules(self, rules: ProficiencyRules) -> ProficiencyRules:
-        self._rules = rules
-        return rules
-
-    def expert_subject_ids(self) -> set[int]:
-        return set(self._experts)
-
-    def set_expert(self, subject_id: int, expert: bool) -> None:
-        if expert:
-            self._experts.add(subject_id)
-        else:
-            self._experts.discard(subject_id)

@@ -39,7 +39,8 @@ def test_a_trial_ends_by_itself_after_the_fracture_and_the_release(fresh_client:
     op = c.get("/api/params").json()["operator"]
     c.put("/api/params/operator", json={**op, "mode": "interactive", "push_rate_n_per_s": 40.0}, headers=AUTH)
     trial = c.post("/api/trials", json={"subject": "new-trainee", "condition": "A"}).json()
-    assert any(s["name"] == "new-trainee" for s in c.get("/api/subjects").json()["items"])  # created in place
+    subject = next(s for s in c.get("/api/subjects").json()["items"] if s["name"] == "new-trainee")  # created in place
+    assert c.get(f"/api/subjects/{subject['id']}/calibrations").json() == []
     c.post(f"/api/trials/{trial['id']}/start")
     runtime = c.app.state.runtime  # type: ignore[attr-defined]
     assert wait_until(lambda: runtime.snapshot().task_phase == "ready", 5.0)
@@ -143,3 +144,24 @@ def test_replay_cursor_and_its_snapshot(fresh_client: TestClient):
     end = c.get("/api/replay").json()
     assert end["t_s"] == 6.0 and not end["playing"]  # 2x for 0.2 s runs past the end and stops there
     assert c.delete("/api/replay").status_code == 204 and replay.snapshot() is None
+
+
+def test_experts_and_rules_are_stored_and_shared_by_the_stations(store_url: str):
+    from sinusim.controller.assessment.proficiency import ProficiencyRules, Threshold
+    from sinusim.server.schemas import SubjectCreate
+    from sinusim.server.storage import NotFoundError, open_store
+
+    rig1, rig2 = open_store(store_url, station="rig-1"), open_store(store_url, station="rig-2")
+    assert rig2.proficiency_rules() == ProficiencyRules()  # the defaults before anyone saved
+    expert = rig1.create_subject(SubjectCreate(name="expert-x"))
+    rules = ProficiencyRules(mad_factor=2.5, k_consecutive=5, manual={"plunge_depth_mm": Threshold(upper=4.0)})
+    assert rig1.set_proficiency_rules(rules) == rules
+    rig1.set_expert(expert.id, True)
+    assert rig2.proficiency_rules() == rules and rig2.expert_subject_ids() == {expert.id}
+    rig2.set_expert(expert.id, False)
+    assert rig1.expert_subject_ids() == set()
+    rig2.set_expert(expert.id, True)
+    rig1.delete_subject(expert.id)  # an expert's row goes with the subject
+    assert rig2.expert_subject_ids() == set()
+    with pytest.raises(NotFoundError):
+        rig1.set_expert(expert.id, True)

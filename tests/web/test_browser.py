@@ -319,6 +319,18 @@ def test_subject_calibration_from_the_card(wide: tuple[Any, Console], interactiv
         assert "loosely" in progress.text_content()
         assert item.locator("button.calibrate").is_disabled()
         assert int(progress.get_attribute("data-remaining") or 0) > CALIBRATION_S - 3
+        # The trainee's screen, holding the tool: the notice with its progress, and no new trial meanwhile.
+        trainee_page = page.context.new_page()
+        trainee_page.goto(interactive.base + "/")
+        trainee_page.wait_for_selector("#calibration-banner:not([hidden])")
+        assert "hold the tool loosely" in trainee_page.text_content("#calibration-banner")
+        trainee_page.wait_for_function("() => document.querySelector('#calibration-progress').value > 0")
+        assert trainee_page.is_disabled("#btn-start")
+        trainee_page.click("h1")
+        trainee_page.keyboard.press("Space")
+        trainee_page.wait_for_timeout(500)
+        assert trainee_page.get_attribute("#trial-info", "data-state") != "running"
+        trainee_page.close()
         page.wait_for_function(
             f"() => Number(document.querySelector('#subject-list .cal-progress')?.dataset.remaining) <= {CALIBRATION_S - 3}")
         assert "s left" in progress.text_content()

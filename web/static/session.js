@@ -100,14 +100,23 @@ export function onFrame(frame) {
 
 // -- subjects ---------------------------------------------------------------------------
 
-function calibrationText(subject) {
-  const cal = subject?.calibration;
-  if (!subject) return "";
-  if (!cal) return "arm not calibrated";
+function calibrationText(cal) {
   const when = new Date(cal.calibrated_at).toLocaleString([], { dateStyle: "medium", timeStyle: "short" });
   const quality = cal.converged ? (cal.applied ? "converged, applied" : "converged") : "did not converge";
-  const count = subject.calibration_count > 1 ? `${subject.calibration_count} calibrations, last ` : "calibrated ";
-  return `${count}${when} (${quality}${cal.station ? `, ${cal.station}` : ""})`;
+  return `${when} (${quality}${cal.station ? `, ${cal.station}` : ""})`;
+}
+
+/** The subject's calibration status and history (GET /api/subjects/{id}/calibrations), newest first. */
+async function renderHistory(subject) {
+  const info = $("#session-subject-info");
+  if (!subject.calibration) {
+    info.textContent = "Arm not calibrated: an instructor can calibrate it (Instructor › Subjects).";
+    return;
+  }
+  const history = await api(`/api/subjects/${subject.id}/calibrations`).catch(() => [subject.calibration]);
+  if ($("#session-subject").value !== subject.name) return;
+  const items = [...history].reverse();
+  info.textContent = `Arm calibrated ${items.length}×: ${items.slice(0, 3).map(calibrationText).join(" · ")}${items.length > 3 ? " · …" : ""}`;
 }
 
 async function loadSubjects() {
@@ -137,7 +146,11 @@ function renderSubjectInfo() {
   const name = $("#session-subject").value;
   $("#new-subject-row").hidden = name !== NEW_SUBJECT;
   const s = state.subjects.find((x) => x.name === name);
-  $("#session-subject-info").textContent = name === NEW_SUBJECT ? "" : name ? (s ? calibrationText(s) : "new subject: added with the first trial") : "Trials without a subject are not on any learning curve.";
+  if (s) {
+    renderHistory(s);
+    return;
+  }
+  $("#session-subject-info").textContent = name === NEW_SUBJECT ? "" : name ? "New subject: added with the first trial." : "Trials without a subject are not on any learning curve.";
 }
 
 async function addSubject() {
