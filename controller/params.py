@@ -17,6 +17,7 @@ from sinusim.controller.models.plant import ArmParams
 from sinusim.controller.models.tissue import TissueParams
 from sinusim.controller.models.virtual_env import VirtualToolParams
 from sinusim.controller.mpc.qmm import MpcParams
+from sinusim.controller.schema_ui import ui
 
 ControllerName = Literal["qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd"]
 CONTROLLER_NAMES: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm-du-rt", "qmm-u", "kothare", "pd")
@@ -27,15 +28,22 @@ class ControllerParams(MpcParams):
 
     # The rig's default is the 1 kHz law: the same LMIs as qmm-du, and the only
     # variant whose step fits a 5 ms tick here (docs/BENCHMARKS.md).
-    name: ControllerName = Field("qmm-du-rt", description="Controller: qmm-du (the paper, cvxpy reference), qmm-du-fast (same problem, direct Clarabel), qmm-du-ipm (same problem, dedicated numpy interior-point solver), qmm-du-rt (same LMIs, closed-form first move, 1 kHz), qmm-u, kothare or pd.")
-    model: Literal["paper", "derived"] = Field("derived", description="Model set the controller and observer use.")
+    name: ControllerName = Field("qmm-du-rt", title="Controller", description="Controller: qmm-du (the paper, cvxpy reference), qmm-du-fast (same problem, direct Clarabel), qmm-du-ipm (same problem, dedicated numpy interior-point solver), qmm-du-rt (same LMIs, closed-form first move, 1 kHz), qmm-u, kothare or pd.",
+                                 json_schema_extra=ui(order=1))
+    model: Literal["paper", "derived"] = Field("derived", title="Model set",
+                                               description="Model set the controller and observer use: the paper's "
+                                                           "published matrices, or derived from its equations.",
+                                               json_schema_extra=ui(order=2))
     arm: ArmParams = Field(
         default_factory=ArmParams,
+        title="Trainee's arm assumed",
         description="Arm model (eq 33) the derived model set assumes: the mean arm of Table 3 unless a calibration "
                     "identified the trainee's. The paper set has the Table 3 arm built into eqs (35)-(37).",
+        json_schema_extra=ui(order=10, level="expert"),
     )
-    arm_source: str = Field("table-3", min_length=1, max_length=200,
-                            description="Where `arm` comes from: table-3, or the subject and time of its calibration.")
+    arm_source: str = Field("table-3", min_length=1, max_length=200, title="Arm from",
+                            description="Where `arm` comes from: table-3, or the subject and time of its calibration.",
+                            json_schema_extra=ui(order=4, read_only=True))
 
 
 class ObserverParams(BaseModel):
@@ -44,7 +52,9 @@ class ObserverParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     decay_rate: float = Field(
-        0.9, gt=0.05, le=0.9999, description="Decay rate rho per 5 ms (the paper's Ts) of the closed-loop position observer; the same decay per second at other rates (docs/CONTROLLER.md)."
+        0.9, gt=0.05, le=0.9999, title="Observer decay rate rho",
+        description="Decay rate rho per 5 ms (the paper's Ts) of the closed-loop position observer; the same decay per second at other rates (docs/CONTROLLER.md).",
+        json_schema_extra=ui(order=1, level="expert"),
     )
 
 
@@ -53,17 +63,37 @@ class OperatorParams(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
-    arm: ArmParams = Field(default_factory=ArmParams, description="The true arm of the simulated operator (Table 3 by default).")
+    arm: ArmParams = Field(default_factory=ArmParams, title="Simulated operator's arm",
+                           description="The true arm of the simulated operator (Table 3 by default).",
+                           json_schema_extra=ui(order=20, level="expert"))
     mode: Literal["profile", "interactive"] = Field(
-        "interactive", description="Follow the push set from the dashboard, or replay a force profile from trial start."
+        "interactive", title="Who pushes",
+        description="interactive: the push set from the dashboard (slider or arrow keys); profile: a recorded force "
+                    "profile replayed from trial start.",
+        json_schema_extra=ui(order=1),
     )
-    profile: str = Field("medium", min_length=1, max_length=200, description="Shipped profile name or path to a t,force CSV.")
-    push_n: float = Field(0.0, ge=0, le=8, description="Interactive push of the simulated operator [N].")
-    push_rate_n_per_s: float = Field(4.0, gt=0, le=100, description="How fast the simulated hand follows the push target [N/s].")
-    sensor_noise_n: float = Field(0.01, ge=0, le=1, description="Load-cell noise, standard deviation [N].")
-    sensor_quantum_n: float = Field(0.005, ge=0, le=0.5, description="Load-cell quantisation step [N].")
-    sensor_rate_hz: float = Field(125.0, gt=1, le=10000, description="Load-cell sample rate; held between samples [Hz].")
-    start_position_m: float = Field(-0.015, ge=-0.05, le=0.05, description="Where the tool rests at the start of a trial [m].")
+    profile: str = Field("medium", min_length=1, max_length=200, title="Force profile",
+                         description="Shipped profile name or path to a t,force CSV (profile mode).",
+                         json_schema_extra=ui(order=2))
+    push_n: float = Field(0.0, ge=0, le=8, title="Push",
+                          description="Interactive push of the simulated operator [N].",
+                          json_schema_extra=ui(order=3, unit="N"))
+    push_rate_n_per_s: float = Field(4.0, gt=0, le=100, title="How fast the hand follows the push",
+                                     description="How fast the simulated hand follows the push target [N/s].",
+                                     json_schema_extra=ui(order=4, unit="N/s"))
+    sensor_noise_n: float = Field(0.01, ge=0, le=1, title="Load-cell noise",
+                                  description="Load-cell noise, standard deviation [N].",
+                                  json_schema_extra=ui(order=10, level="expert", unit="N"))
+    sensor_quantum_n: float = Field(0.005, ge=0, le=0.5, title="Load-cell resolution",
+                                    description="Load-cell quantisation step [N].",
+                                    json_schema_extra=ui(order=11, level="expert", unit="N"))
+    sensor_rate_hz: float = Field(125.0, gt=1, le=10000, title="Load-cell sample rate",
+                                  description="Load-cell sample rate; held between samples [Hz].",
+                                  json_schema_extra=ui(order=12, level="expert", unit="Hz"))
+    start_position_m: float = Field(-0.015, ge=-0.05, le=0.05, title="Tool rest position",
+                                    description="Where the tool rests at the start of a trial [m].",
+                                    json_schema_extra=ui(order=13, level="expert", unit="m", display_unit="mm",
+                                                         display_factor=1e3))
 
 
 class RigParams(BaseModel):

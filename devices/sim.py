@@ -79,6 +79,11 @@ class SimRig:
         with self._lock:
             self._push_target_n = min(max(float(newtons), 0.0), 8.0) if newtons == newtons else 0.0
 
+    @property
+    def push_target_n(self) -> float:
+        """The interactive push the simulated hand is following [N]."""
+        return self._push_target_n
+
     def start_operator(self, profile: Profile | str | None = None) -> None:
         """Start replaying ``profile`` (default: the configured one) now."""
         prof = profile if isinstance(profile, Profile) else load_profile(profile or self.params.profile)

@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sinusim.controller.params import ControllerName, ControllerParams, RigParams
 from sinusim.server.auth import load_or_create_token
-from sinusim.server.routes import auth, health, params, presets, sim, subjects, telemetry, trials
+from sinusim.server.routes import auth, health, params, presets, sim, state, subjects, telemetry, trials
 from sinusim.server.routes.telemetry import TelemetryHub
 from sinusim.server.runtime import Runtime
 from sinusim.server.runtime_types import RuntimeConfig
@@ -155,7 +155,7 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
     app = FastAPI(title="SinuSim", version="0.1.0", lifespan=lifespan,
                   description="Haptic training simulator for endoscopic sinus surgery: rig, trials, telemetry.")
     app.add_exception_handler(RequestValidationError, _validation_error)
-    for module in (health, params, presets, trials, subjects, sim, telemetry, auth):
+    for module in (health, params, presets, trials, subjects, sim, state, telemetry, auth):
         app.include_router(module.router)
     if static_dir is not None and (static_dir / "index.html").is_file():
         app.mount("/static", StaticFiles(directory=static_dir), name="static")

@@ -511,7 +511,7 @@ class Runtime:
         design = design_stack(target, rate_hz=self.config.rate_hz)
         design_s = time.perf_counter() - t0
         self._call_in_loop(lambda: self._swap(design, design_s))
-        self.redesign = RedesignStatus("idle", 1.0, "")
+        self.redesign = RedesignStatus("done", 1.0, "", f"{target.controller.name} designed in {design_s:.2f} s")
         radii = ", ".join(f"{r:.3f}" for r in design.observer.spectral_radius_per_region)
         return (f"applied: observer certified at rho {design.observer.rho:.4f} per tick (spectral radii {radii}), "
                 f"{target.controller.name} designed in {design_s:.2f} s")
@@ -582,7 +582,8 @@ class Runtime:
             return
         if gen == self._redesign_gen:
             self._redesign_target = None
-            self.redesign = RedesignStatus("idle", 1.0, "")
+            self.redesign = RedesignStatus("done", 1.0, "", f"{target.controller.name} designed in "
+                                                            f"{time.perf_counter() - t0:.2f} s")
 
     def _swap(self, design: StackDesign, design_s: float) -> None:
         stack = self._require_stack()
@@ -594,6 +595,13 @@ class Runtime:
                               f"observer {params.observer.model_dump_json()}")
 
     # -- simulated operator -----------------------------------------------------------
+    @property
+    def push_n(self) -> float | None:
+        """The interactive push target of the simulated operator [N]; ``None`` without one."""
+        if self.rig is None or isinstance(self.rig, SensorDrivenRig):
+            return None
+        return self.rig.push_target_n
+
     def set_push(self, push_n: float) -> None:
         """Interactive push of the simulated operator [N]; ``ConflictError`` without a sim device."""
         if self.rig is None or isinstance(self.rig, SensorDrivenRig):

@@ -66,6 +66,10 @@ class RuntimeSnapshot:
 
 @dataclass(frozen=True)
 class RedesignStatus:
-    state: str = "idle"  # idle | running | failed
+    """The last controller/observer redesign: ``idle`` (none since start), ``running``, ``done`` or ``failed``;
+    ``detail`` says what was designed and how long it took once it is ``done``."""
+
+    state: str = "idle"  # idle | running | done | failed
     progress: float = 1.0
     error: str = ""
+    detail: str = ""

@@ -234,9 +234,11 @@ class ControllerHealth(BaseModel):
 
 
 class RedesignHealth(BaseModel):
-    state: Literal["idle", "running", "failed"]
+    state: Literal["idle", "running", "done", "failed"] = Field(
+        description="idle: none since the server started; done: the last one succeeded and is in use.")
     progress: float = Field(ge=0, le=1)
     error: str
+    detail: str = Field("", description="What was designed and how long it took, once done.")
 
 
 class CalibrationHealth(BaseModel):
@@ -260,6 +262,39 @@ class HealthPublic(BaseModel):
     trial: TrialRef | None
     safety: str = Field(description="Why the force is held at zero, empty when it is not.")
     viser_url: str | None
+
+
+# -- the state every page mirrors ------------------------------------------------------
+class TrialSummary(BaseModel):
+    """The trial a page shows: the running one, else the newest."""
+
+    id: int
+    state: TrialState
+    subject: str
+    condition: str
+    sample_count: int
+
+
+class PresetState(BaseModel):
+    name: str = Field(description="The preset last loaded or saved on this server.")
+    modified: bool = Field(description="The parameters applied now differ from it.")
+
+
+class StatePublic(BaseModel):
+    """``GET /api/state`` and each message of ``WS /ws/state``: what every control of the page shows."""
+
+    type: Literal["state"] = "state"
+    boot_id: str = Field(description="Changes when the server restarts.")
+    push_n: float | None = Field(description="Push target of the simulated operator [N]; null without one.")
+    operator_mode: str = Field(description="interactive (the push acts) or profile.")
+    trial: TrialSummary | None
+    phase: str = Field(description="Tissue phase now: no_contact, loading or fractured.")
+    fracture: bool
+    calibration: CalibrationHealth
+    preset: PresetState | None
+    redesign: RedesignHealth
+    params_version: str = Field(description="Changes whenever any applied parameter changes.")
+    safety: str = Field(description="Why the force is held at zero, empty when it is not.")
 
 
 # -- telemetry --------------------------------------------------------------------

@@ -25,6 +25,7 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sinusim.controller import paper
+from sinusim.controller.schema_ui import ui
 from sinusim.controller.validation import finite_matrix, positive
 
 ModelName = Literal["paper", "derived"]
@@ -37,11 +38,20 @@ class ArmParams(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
-    mass_kg: float = Field(paper.ARM_MASS_KG, gt=0, le=20, description="Arm mass m_h [kg] (Table 3).")
-    k1_n_per_m: float = Field(paper.ARM_K1_N_PER_M, gt=0, le=1e5, description="Grip stiffness k_h1 [N/m] (Table 3).")
-    k2_n_per_m: float = Field(paper.ARM_K2_N_PER_M, gt=0, le=1e5, description="Arm stiffness k_h2 [N/m] (Table 3).")
-    b1_n_s_per_m: float = Field(paper.ARM_B1_N_S_PER_M, gt=0, le=1e4, description="Grip damping b_h1 [N s/m] (Table 3).")
-    b2_n_s_per_m: float = Field(paper.ARM_B2_N_S_PER_M, gt=0, le=1e4, description="Arm damping b_h2 [N s/m] (Table 3).")
+    mass_kg: float = Field(paper.ARM_MASS_KG, gt=0, le=20, title="Arm mass", description="Arm mass m_h [kg] (Table 3).",
+                           json_schema_extra=ui(order=1, unit="kg", source="Table 3"))
+    k1_n_per_m: float = Field(paper.ARM_K1_N_PER_M, gt=0, le=1e5, title="Grip stiffness",
+                              description="Grip stiffness k_h1 [N/m] (Table 3).",
+                              json_schema_extra=ui(order=2, unit="N/m", source="Table 3"))
+    k2_n_per_m: float = Field(paper.ARM_K2_N_PER_M, gt=0, le=1e5, title="Arm stiffness",
+                              description="Arm stiffness k_h2 [N/m] (Table 3).",
+                              json_schema_extra=ui(order=3, unit="N/m", source="Table 3"))
+    b1_n_s_per_m: float = Field(paper.ARM_B1_N_S_PER_M, gt=0, le=1e4, title="Grip damping",
+                                description="Grip damping b_h1 [N s/m] (Table 3).",
+                                json_schema_extra=ui(order=4, unit="N s/m", source="Table 3"))
+    b2_n_s_per_m: float = Field(paper.ARM_B2_N_S_PER_M, gt=0, le=1e4, title="Arm damping",
+                                description="Arm damping b_h2 [N s/m] (Table 3).",
+                                json_schema_extra=ui(order=5, unit="N s/m", source="Table 3"))
 
     def scaled(self, factors: tuple[float, float, float, float, float]) -> "ArmParams":
         """An arm that differs from this one: (m, k1, k2, b1, b2) multiplied by ``factors``.

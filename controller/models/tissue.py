@@ -22,8 +22,10 @@ from numpy.typing import ArrayLike, NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from sinusim.controller import paper
+from sinusim.controller.schema_ui import ui
 
 MM_PER_M = 1000.0
+GF_N = paper.GRAM_FORCE_N
 S_PER_MIN = 60.0
 
 
@@ -42,37 +44,75 @@ class TissueParams(BaseModel):
 
     static_force_coeffs_gf: tuple[float, float, float, float] = Field(
         paper.STATIC_FORCE_COEFFS_GF,
-        description="F_s(x) polynomial coefficients, highest power first [gf/mm^k] (Table 1).",
+        title="Resistance with depth",
+        description="How hard the orbital floor pushes back at each depth before it breaks: the static force "
+                    "F_s(x) polynomial, highest power first [gf/mm^k] (Table 1).",
+        json_schema_extra=ui(order=1, section="feel", unit="gf/mm^k", display_unit="N/mm^k", display_factor=GF_N,
+                             source="Table 1", terms=("x³", "x²", "x", "constant"), preview=("x", "mm", (2, 5, 10))),
     )
     fracture_displacement_coeffs_mm: tuple[float, float, float] = Field(
         paper.FRACTURE_DISPLACEMENT_COEFFS_MM,
-        description="x_f(v) polynomial coefficients, highest power first [mm/(mm/min)^k] (eq 2).",
+        title="Depth at which the floor breaks",
+        description="Indentation at fracture as a function of the push speed: the x_f(v) polynomial, "
+                    "highest power first [mm/(mm/min)^k] (eq 2).",
+        json_schema_extra=ui(order=10, section="fracture", unit="mm/(mm/min)^k", source="eq 2",
+                             terms=("v²", "v", "constant"), preview=("v", "mm/min", (30, 100, 300))),
     )
     fracture_force_coeffs_gf: tuple[float, float, float] = Field(
         paper.FRACTURE_FORCE_COEFFS_GF,
-        description="F_f(v) polynomial coefficients, highest power first [gf/(mm/min)^k] (Table 1).",
+        title="Force at which the floor breaks",
+        description="Fracture force as a function of the push speed: the F_f(v) polynomial, highest power first "
+                    "[gf/(mm/min)^k] (Table 1).",
+        json_schema_extra=ui(order=11, section="fracture", unit="gf/(mm/min)^k", display_unit="N/(mm/min)^k",
+                             display_factor=GF_N, source="Table 1", terms=("v²", "v", "constant"),
+                             preview=("v", "mm/min", (30, 100, 300))),
     )
     cutting_slope_coeffs_gf_per_mm: tuple[float, float, float, float, float] = Field(
         paper.CUTTING_SLOPE_COEFFS_GF_PER_MM,
-        description="a(v) polynomial coefficients, highest power first [gf/mm/(mm/min)^k] (Table 1).",
+        title="Give after the break",
+        description="How fast the resistance falls per mm once the floor is broken (negative: it gives way): the "
+                    "cutting slope a(v) polynomial, highest power first [gf/mm/(mm/min)^k] (Table 1).",
+        json_schema_extra=ui(order=12, section="fracture", unit="gf/mm/(mm/min)^k", display_unit="N/mm/(mm/min)^k",
+                             display_factor=GF_N, source="Table 1", terms=("v⁴", "v³", "v²", "v", "constant"),
+                             preview=("v", "mm/min", (30, 100, 300))),
     )
-    relaxation_k: float = Field(paper.RELAXATION_K, gt=0, le=1e4, description="K of tau_s = B/K (Table 2).")
-    relaxation_b: float = Field(paper.RELAXATION_B, gt=0, le=1e3, description="B of tau_s = B/K (Table 2) [min].")
+    relaxation_k: float = Field(
+        paper.RELAXATION_K, gt=0, le=1e4, title="Rate stiffness K",
+        description="Stiffness of the speed-dependent part of the resistance; with B it sets the relaxation time "
+                    "tau_s = B/K [gf/mm] (Table 2).",
+        json_schema_extra=ui(order=2, section="feel", unit="gf/mm", display_unit="N/mm", display_factor=GF_N,
+                             source="Table 2"),
+    )
+    relaxation_b: float = Field(
+        paper.RELAXATION_B, gt=0, le=1e3, title="Rate damping B",
+        description="How much a faster push adds to the resistance; tau_s = B/K [min] (Table 2).",
+        json_schema_extra=ui(order=3, section="feel", unit="min", source="Table 2"),
+    )
     stiffness_mode: Literal["constant", "local"] = Field(
-        "constant",
-        description="K(x) in eq (2): 'constant' uses K; 'local' uses dF_s/dx [gf/mm].",
+        "constant", title="Stiffness in the rate term",
+        description="K(x) in eq (2): 'constant' uses K; 'local' uses the slope of the resistance curve dF_s/dx.",
+        json_schema_extra=ui(order=20, level="expert"),
     )
     surface_position_mm: float = Field(
-        -5.0, ge=-50, le=50, description="Tissue surface along the tool axis, device coordinates [mm]."
+        -5.0, ge=-50, le=50, title="Tissue surface position",
+        description="Where the orbital floor starts along the tool axis, in device coordinates (the tool rests at "
+                    "-15 mm) [mm].",
+        json_schema_extra=ui(order=4, section="feel", unit="mm"),
     )
     rate_min_mm_min: float = Field(
-        10.0, gt=0, le=1e4, description="Indentation rates below this are raised to it [mm/min]."
+        10.0, gt=0, le=1e4, title="Slowest push speed modelled",
+        description="Slower pushes are treated as this speed [mm/min].",
+        json_schema_extra=ui(order=21, level="expert", unit="mm/min"),
     )
     rate_max_mm_min: float = Field(
-        600.0, gt=0, le=1e4, description="Indentation rates above this are lowered to it [mm/min]."
+        600.0, gt=0, le=1e4, title="Fastest push speed modelled",
+        description="Faster pushes are treated as this speed [mm/min].",
+        json_schema_extra=ui(order=22, level="expert", unit="mm/min"),
     )
     rate_filter_s: float = Field(
-        0.2, ge=0, le=5, description="Time constant of the low-pass filter on the indentation rate [s]."
+        0.2, ge=0, le=5, title="Push-speed smoothing",
+        description="Time constant of the low-pass filter on the measured push speed [s].",
+        json_schema_extra=ui(order=23, level="expert", unit="s"),
     )
 
     @model_validator(mode="after")

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pydantic import BaseModel, ConfigDict, Field
 
 from sinusim.controller.models.tissue import TissueModel, TissueParams, TissuePhase
+from sinusim.controller.schema_ui import ui
 
 
 class VirtualToolParams(BaseModel):
@@ -26,10 +27,21 @@ class VirtualToolParams(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
-    mass_kg: float = Field(0.5, gt=0.01, le=10, description="Virtual tool mass m_v [kg].")
-    damping_n_s_per_m: float = Field(60.0, gt=0.1, le=1000, description="Virtual tool damping b_v [N s/m].")
-    substep_s: float = Field(2.5e-4, gt=1e-6, le=1e-3, description="Integration step of the virtual tool [s].")
-    travel_limit_m: float = Field(0.05, gt=0.001, le=0.2, description="The tool stops at +/- this position [m].")
+    mass_kg: float = Field(0.5, gt=0.01, le=10, title="Tool mass",
+                           description="Mass m_v of the virtual tool: heavier feels more sluggish [kg].",
+                           json_schema_extra=ui(order=1, unit="kg"))
+    damping_n_s_per_m: float = Field(60.0, gt=0.1, le=1000, title="Tool damping",
+                                     description="Damping b_v of the virtual tool: higher feels like moving "
+                                                 "through honey [N s/m].",
+                                     json_schema_extra=ui(order=2, unit="N s/m"))
+    substep_s: float = Field(2.5e-4, gt=1e-6, le=1e-3, title="Integration step",
+                             description="Integration step of the virtual tool [s].",
+                             json_schema_extra=ui(order=10, level="expert", unit="s", display_unit="ms",
+                                                  display_factor=1e3))
+    travel_limit_m: float = Field(0.05, gt=0.001, le=0.2, title="Travel limit",
+                                  description="The tool stops at +/- this position [m].",
+                                  json_schema_extra=ui(order=11, level="expert", unit="m", display_unit="mm",
+                                                       display_factor=1e3))
 
 
 @dataclass(frozen=True)

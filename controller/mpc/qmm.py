@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sinusim.controller import paper
 from sinusim.controller.models.tracking import TrackingModel
+from sinusim.controller.schema_ui import ui
 
 Variant = Literal["qmm-du", "qmm-u", "kothare"]
 
@@ -42,23 +43,43 @@ class MpcParams(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
-    state_weight: float = Field(paper.MPC_STATE_WEIGHT, gt=0, le=1e6, description="Q = q I on the scaled state (Section 4.2).")
+    state_weight: float = Field(paper.MPC_STATE_WEIGHT, gt=0, le=1e6, title="State weight q",
+                                description="Q = q I on the scaled state (Section 4.2).",
+                                json_schema_extra=ui(order=20, level="expert", source="Section 4.2"))
     position_weight: float = Field(
         1000.0,
         gt=0,
         le=1e6,
+        title="Position-error weight",
         description="Weight on the position error [1/mm^2]; our tuning, the paper's 1.5 is too weak here (REPRODUCTION.md D13).",
+        json_schema_extra=ui(order=21, level="expert", unit="1/mm^2"),
     )
-    input_weight: float = Field(paper.MPC_INPUT_WEIGHT, gt=0, le=1e6, description="R on u or delta-u [1/N^2] (Section 4.2).")
-    epsilon: float = Field(paper.MPC_EPSILON, ge=0, le=1, description="Lower bound on Gamma = gamma Phi^-1, eq (13).")
-    u_max_n: float = Field(paper.FORCE_LIMIT_N, gt=0, le=20, description="Motor force bound |u| <= u_max [N] (eq 8).")
+    input_weight: float = Field(paper.MPC_INPUT_WEIGHT, gt=0, le=1e6, title="Input weight R",
+                                description="R on u or delta-u: higher gives a smoother, less aggressive motor "
+                                            "[1/N^2] (Section 4.2).",
+                                json_schema_extra=ui(order=22, level="expert", unit="1/N^2", source="Section 4.2"))
+    epsilon: float = Field(paper.MPC_EPSILON, ge=0, le=1, title="Gamma lower bound epsilon",
+                           description="Lower bound on Gamma = gamma Phi^-1, eq (13).",
+                           json_schema_extra=ui(order=23, level="expert", source="eq 13"))
+    u_max_n: float = Field(paper.FORCE_LIMIT_N, gt=0, le=20, title="Motor force limit",
+                           description="The largest force the motor may apply to the trainee's hand, |u| <= u_max "
+                                       "[N] (eq 8).",
+                           json_schema_extra=ui(order=3, unit="N", source="Section 4.2"))
     tail_bound_min_n: float = Field(
-        0.2, gt=0, le=20, description="Smallest input bound used for the tail when the feed-forward uses most of u_max [N]."
+        0.2, gt=0, le=20, title="Smallest tail bound",
+        description="Smallest input bound used for the tail when the feed-forward uses most of u_max [N].",
+        json_schema_extra=ui(order=24, level="expert", unit="N"),
     )
-    solver_max_iter: int = Field(100, ge=5, le=500, description="Interior-point iteration limit.")
-    solver_tol: float = Field(1e-6, gt=0, le=1e-2, description="Clarabel gap and feasibility tolerance.")
+    solver_max_iter: int = Field(100, ge=5, le=500, title="Solver iteration limit",
+                                 description="Interior-point iteration limit.",
+                                 json_schema_extra=ui(order=30, level="expert"))
+    solver_tol: float = Field(1e-6, gt=0, le=1e-2, title="Solver tolerance",
+                              description="Clarabel gap and feasibility tolerance.",
+                              json_schema_extra=ui(order=31, level="expert"))
     solver_time_limit_s: float = Field(
-        1.0, gt=0, le=10, description="Solver watchdog [s]; a real-time loop also has its own deadline watchdog."
+        1.0, gt=0, le=10, title="Solver time limit",
+        description="Solver watchdog [s]; a real-time loop also has its own deadline watchdog.",
+        json_schema_extra=ui(order=32, level="expert", unit="s"),
     )
 
 

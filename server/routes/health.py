@@ -8,6 +8,7 @@ from fastapi import APIRouter, Request
 
 from sinusim.devices.base import DeviceState
 from sinusim.server.deps import RuntimeDep, StoreDep
+from sinusim.server.runtime import Runtime
 from sinusim.server.schemas import (
     CalibrationHealth,
     ControllerHealth,
@@ -22,6 +23,11 @@ from sinusim.server.schemas import (
 from sinusim.server.storage import NotFoundError
 
 router = APIRouter(prefix="/api", tags=["health"])
+
+
+def redesign_health(runtime: Runtime) -> RedesignHealth:
+    r = runtime.redesign
+    return RedesignHealth(state=r.state, progress=r.progress, error=r.error, detail=r.detail)  # type: ignore[arg-type]
 
 
 @router.get("/health", response_model=HealthPublic)
@@ -64,8 +70,7 @@ def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPubl
         controller=ControllerHealth(name=params.controller.name, model=params.controller.model, solves=solves,
                                     fallbacks=fallbacks, solve_ms_p99=solve_p99,
                                     last_status=snap.status if snap is not None else ""),
-        redesign=RedesignHealth(state=runtime.redesign.state, progress=runtime.redesign.progress,  # type: ignore[arg-type]
-                                error=runtime.redesign.error),
+        redesign=redesign_health(runtime),
         calibration=CalibrationHealth(running=progress is not None, progress=progress or 0.0),
         trial=trial,
         safety=safety,

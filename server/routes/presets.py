@@ -4,16 +4,30 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Path, Response, status
+from fastapi import APIRouter, Path, Request, Response, status
 
+from sinusim.controller.params import RigParams
 from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
 from sinusim.server.routes.errors import as_http
-from sinusim.server.schemas import PresetPublic
+from sinusim.server.runtime import Runtime
+from sinusim.server.schemas import PresetPublic, PresetState
 
 router = APIRouter(prefix="/api/presets", tags=["presets"])
 
 PresetName = Annotated[str, Path(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.\- ]+$",
                                   description="Preset name: letters, digits, space, _ . -")]
+
+
+def active_preset(app_state: Any, runtime: Runtime) -> PresetState | None:
+    """The preset last loaded or saved here (kept in ``app.state``), and whether the params applied now differ."""
+    active: tuple[str, RigParams] | None = getattr(app_state, "active_preset", None)
+    if active is None:
+        return None
+    return PresetState(name=active[0], modified=runtime.params != active[1])
+
+
+def _remember(request: Request, name: str | None, params: RigParams | None = None) -> None:
+    request.app.state.active_preset = (name, params) if name is not None else None
 
 
 @router.get("", response_model=list[PresetPublic])
@@ -22,9 +36,13 @@ def list_presets(store: StoreDep) -> list[PresetPublic]:
 
 
 @router.put("/{name}", response_model=PresetPublic)
-def save_preset(name: PresetName, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> PresetPublic:
-    """Save the parameters applied now under ``name`` (replaces an existing preset)."""
-    return store.put_preset(name, runtime.params)
+def save_preset(name: PresetName, request: Request, runtime: RuntimeDep, store: StoreDep,
+                _: InstructorDep) -> PresetPublic:
+    """Save the parameters applied now under ``name`` (replaces an existing preset); it becomes the active one."""
+    params = runtime.params
+    saved = store.put_preset(name, params)
+    _remember(request, name, params)
+    return saved
 
 
 @router.get("/{name}")
@@ -33,14 +51,18 @@ def get_preset(name: PresetName, store: StoreDep) -> dict[str, Any]:
 
 
 @router.post("/{name}/load")
-def load_preset(name: PresetName, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> dict[str, Any]:
-    """Apply a preset: ``{name, applied: "now"|"redesigning", params}``."""
+def load_preset(name: PresetName, request: Request, runtime: RuntimeDep, store: StoreDep,
+                _: InstructorDep) -> dict[str, Any]:
+    """Apply a preset: ``{name, applied: "now"|"redesigning", params}``; it becomes the active one."""
     params = as_http(lambda: store.get_preset(name))
     applied = as_http(lambda: runtime.apply_params(params))
+    _remember(request, name, params)
     return {"name": name, "applied": applied, "params": params.model_dump(mode="json")}
 
 
 @router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_preset(name: PresetName, store: StoreDep, _: InstructorDep) -> Response:
+def delete_preset(name: PresetName, request: Request, store: StoreDep, _: InstructorDep) -> Response:
     as_http(lambda: store.delete_preset(name))
+    if (getattr(request.app.state, "active_preset", None) or ("",))[0] == name:
+        _remember(request, None)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -23,7 +23,7 @@ def test_health_shape(client: TestClient) -> None:
     assert set(h) >= {"status", "loop", "device", "sensor", "controller", "redesign", "trial", "viser_url"}
     assert h["loop"]["rate_hz"] == 200 and set(h["loop"]["watchdog"]) == {"tripped", "reason"}
     assert h["device"]["kind"] == "sim" and h["sensor"]["kind"] == "sim"
-    assert h["controller"]["name"] == "pd" and h["redesign"]["state"] in ("idle", "running", "failed")
+    assert h["controller"]["name"] == "pd" and h["redesign"]["state"] in ("idle", "running", "done", "failed")
     assert h["viser_url"] is None
 
 

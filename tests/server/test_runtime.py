@@ -113,7 +113,8 @@ def test_live_change_and_redesign_are_events_of_the_running_trial(runtime: Runti
     old_design = runtime._stack.design  # type: ignore[union-attr]
     new_ctl = runtime.params.controller.model_copy(update={"u_max_n": 5.0})
     assert runtime.update_group("controller", new_ctl) == "redesigning"
-    assert wait_until(lambda: runtime.redesign.state == "idle", 10.0)
+    assert wait_until(lambda: runtime.redesign.state == "done", 10.0)
+    assert runtime.redesign.detail.startswith("pd designed in ")
     assert runtime._stack.design is not old_design and runtime.params.controller.u_max_n == 5.0  # type: ignore[union-attr]
     # the live change made before the redesign survives the swap
     assert runtime._stack.design.params.tissue.surface_position_mm == -4.0  # type: ignore[union-attr]

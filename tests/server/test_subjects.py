@@ -90,7 +90,7 @@ def test_calibration_identifies_stores_applies_and_is_recorded_in_trials(fresh_c
     ctl = c.get("/api/params").json()["controller"]
     assert ArmParams(**ctl["arm"]) == est and "carol" in ctl["arm_source"]
     health = c.get("/api/health").json()
-    assert health["redesign"]["state"] == "idle" and health["loop"]["watchdog"]["tripped"] is False
+    assert health["redesign"]["state"] == "done" and health["loop"]["watchdog"]["tripped"] is False
     # Each trial records the arm its controller assumed.
     tid = c.post("/api/trials", json={"subject": "carol"}).json()["id"]
     assert ArmParams(**c.get(f"/api/trials/{tid}").json()["params"]["controller"]["arm"]) == est

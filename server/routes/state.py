@@ -1,0 +1,112 @@
+"""The state every page mirrors: ``GET /api/state`` and ``WS /ws/state``.
+
+The page never keeps a state of its own for what the server decides: the
+push, the current trial, the tissue phase, an arm calibration, the active
+preset, a redesign and a version of the applied parameters. It reads this
+document on load and on every reconnection, and the socket sends it again
+whenever it changes (checked every :data:`STATE_PERIOD_S`), so every tab
+and every reload shows the same thing. ``boot_id`` changes with each server
+start, which tells a page that reconnected after a restart.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hashlib
+import uuid
+from typing import Any
+
+from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
+
+from sinusim.server.deps import RuntimeDep, StoreDep
+from sinusim.server.routes.health import redesign_health
+from sinusim.server.routes.presets import active_preset
+from sinusim.server.runtime import Runtime
+from sinusim.server.schemas import CalibrationHealth, StatePublic, TrialSummary
+from sinusim.server.storage import NotFoundError, Store
+
+router = APIRouter(tags=["state"])
+
+#: How often a state socket checks for a change [s].
+STATE_PERIOD_S = 0.25
+
+
+def _boot_id(app_state: Any) -> str:
+    boot = getattr(app_state, "boot_id", None)
+    if boot is None:
+        boot = app_state.boot_id = uuid.uuid4().hex
+    return str(boot)
+
+
+def _current_trial(runtime: Runtime, store: Store) -> TrialSummary | None:
+    """The running trial, else the newest one."""
+    trial = None
+    if (trial_id := runtime.active_trial_id) is not None:
+        with contextlib.suppress(NotFoundError):
+            trial = store.get_trial(trial_id)
+    if trial is None:
+        items, _ = store.list_trials(limit=1)
+        trial = items[0] if items else None
+    if trial is None:
+        return None
+    return TrialSummary(id=trial.id, state=trial.state, subject=trial.subject, condition=trial.condition,
+                        sample_count=trial.sample_count)
+
+
+def current_state(app_state: Any, runtime: Runtime, store: Store) -> StatePublic:
+    """The state document now."""
+    snap = runtime.snapshot()
+    params = runtime.params
+    progress = runtime.calibration_progress
+    return StatePublic(
+        boot_id=_boot_id(app_state),
+        push_n=runtime.push_n,
+        operator_mode=params.operator.mode,
+        trial=_current_trial(runtime, store),
+        phase=snap.phase if snap is not None else "no_contact",
+        fracture=snap.fracture if snap is not None else False,
+        calibration=CalibrationHealth(running=progress is not None, progress=progress or 0.0),
+        preset=active_preset(app_state, runtime),
+        redesign=redesign_health(runtime),
+        params_version=hashlib.sha1(params.model_dump_json().encode()).hexdigest()[:16],
+        safety=snap.safety if snap is not None else "starting",
+    )
+
+
+@router.get("/api/state", response_model=StatePublic)
+def get_state(request: Request, runtime: RuntimeDep, store: StoreDep) -> StatePublic:
+    """What every control of the page shows (see the module docstring)."""
+    return current_state(request.app.state, runtime, store)
+
+
+async def _sender(ws: WebSocket) -> None:
+    app_state = ws.app.state
+    last = ""
+    while True:
+        state = await asyncio.to_thread(current_state, app_state, app_state.runtime, app_state.store)
+        text = state.model_dump_json()
+        if text != last:
+            await ws.send_text(text)
+            last = text
+        await asyncio.sleep(STATE_PERIOD_S)
+
+
+async def _until_disconnect(ws: WebSocket) -> None:
+    while (await ws.receive())["type"] != "websocket.disconnect":
+        pass
+
+
+@router.websocket("/ws/state")
+async def state_socket(ws: WebSocket) -> None:
+    """The state document at once, then again whenever it changes."""
+    await ws.accept()
+    tasks = {asyncio.create_task(_until_disconnect(ws)), asyncio.create_task(_sender(ws))}
+    try:
+        await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError, OSError):
+                await task
