@@ -6,6 +6,11 @@ never called from the control thread) and updates the scene nodes in place by
 assigning handle properties; nodes are created once. viser keeps the scene
 state on the server, so a client that joins late sees the current frame.
 
+The dashboard embeds the scene and draws the plots itself, so viser's own
+control panel holds only a one-line status and starts minimized; the camera
+frames the tool, its force arrow at the largest force and the labels
+(:data:`CAMERA_POSITION`, :data:`CAMERA_LOOK_AT`, :data:`CAMERA_FOV_DEG`).
+
 Scene units are centimetres (:data:`SCENE_UNITS_PER_M`); the tool axis is the
 scene's z axis, pointing down into the tissue plate at ``z = 0``.
 """
@@ -15,7 +20,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -28,14 +32,14 @@ from sinusim.controller.models.tissue import TissueParams
 
 #: Scene update rate [Hz].
 SCENE_RATE_HZ: float = 30.0
-#: GUI plot update rate [Hz]; a plot re-sends its whole window, so lower than the scene.
-PLOT_RATE_HZ: float = 10.0
-#: Rolling window of the GUI plots [s].
-PLOT_WINDOW_S: float = 10.0
+#: Update rate of the status line in viser's (minimized) panel [Hz].
+STATUS_RATE_HZ: float = 5.0
 #: Scene units per metre (1 unit = 1 cm).
 SCENE_UNITS_PER_M: float = 100.0
 #: Force arrow length per newton [scene units / N].
-ARROW_UNITS_PER_N: float = 0.6
+ARROW_UNITS_PER_N: float = 0.3
+#: The largest force the arrow must show inside the frame [N] (the push slider's end).
+ARROW_MAX_N: float = 8.0
 #: Plate half-width [scene units] and vertices per side of its mesh.
 PLATE_HALF: float = 3.0
 PLATE_N: int = 31
@@ -46,10 +50,17 @@ HOLE_RADIUS: float = 0.35
 #: Re-send the plate mesh only when the indentation changed by more than this [scene units].
 MESH_EPS: float = 0.005
 #: Tool dimensions [scene units].
-SHAFT_LENGTH: float = 5.0
+SHAFT_LENGTH: float = 3.0
 SHAFT_RADIUS: float = 0.12
 TIP_LENGTH: float = 0.4
 TIP_RADIUS: float = 0.06
+#: The initial camera [scene units] and its vertical field of view [deg]: tool, arrow and labels in frame.
+CAMERA_POSITION: tuple[float, float, float] = (7.5, -9.0, 6.0)
+CAMERA_LOOK_AT: tuple[float, float, float] = (0.0, 0.0, 1.8)
+CAMERA_FOV_DEG: float = 55.0
+#: Where the labels sit: beside the plate, on the camera's side, whatever the tool does [scene units].
+FORCE_LABEL_POSITION: tuple[float, float, float] = (PLATE_HALF, -PLATE_HALF, 0.9)
+PHASE_LABEL_POSITION: tuple[float, float, float] = (-PLATE_HALF, PLATE_HALF, 1.6)
 
 PHASE_LABELS: dict[str, str] = {"no_contact": "no contact", "loading": "loading", "fractured": "FRACTURED"}
 PHASE_COLORS: dict[str, tuple[int, int, int]] = {
@@ -59,9 +70,6 @@ PHASE_COLORS: dict[str, tuple[int, int, int]] = {
 }
 TISSUE_COLOR: tuple[int, int, int] = (205, 120, 110)
 TISSUE_FRACTURED_COLOR: tuple[int, int, int] = (170, 80, 75)
-
-#: The plots' x axis is seconds since the trial started, not a UNIX time.
-_TIME_SCALE: dict[str, viser.uplot.Scale] = {"x": {"time": False}}
 
 Snapshot = Any
 SnapshotFn = Callable[[], Snapshot | None]
@@ -80,15 +88,6 @@ def _number(snapshot: Snapshot, name: str) -> float:
     """A finite float field of a snapshot, 0.0 when it is missing or not finite."""
     value = float(field(snapshot, name, 0.0))
     return value if math.isfinite(value) else 0.0
-
-
-def snapshot_time(snapshot: Snapshot) -> float:
-    """Time of a snapshot [s]: ``t`` (docs/API.md), else the runtime's ``trial_t_s`` or ``t_s``."""
-    for name in ("t", "trial_t_s", "t_s"):
-        value = field(snapshot, name)
-        if value is not None and math.isfinite(float(value)):
-            return float(value)
-    return 0.0
 
 
 @dataclass(frozen=True)
@@ -157,8 +156,10 @@ class SceneNodes:
         self.server = server
         scene, gui = server.scene, server.gui
         gui.configure_theme(control_width="small", show_share_button=False, brand_color=(47, 111, 214))
-        server.initial_camera.position = (6.0, -7.0, 4.5)
-        server.initial_camera.look_at = (0.0, 0.0, 0.0)
+        server.gui.main_panel.minimize()  # the dashboard shows the plots; the scene gets the whole frame
+        server.initial_camera.position = CAMERA_POSITION
+        server.initial_camera.look_at = CAMERA_LOOK_AT
+        server.initial_camera.fov = math.radians(CAMERA_FOV_DEG)
         self.flat, self.faces = plate_grid()
         self.holed_faces = faces_with_hole(self.flat, self.faces, HOLE_RADIUS)
         self.plate = scene.add_mesh_simple(
@@ -172,33 +173,9 @@ class SceneNodes:
         self.arrow = scene.add_arrows(
             "/tool/force", np.zeros((1, 2, 3), np.float32), (40, 110, 230), shaft_radius=0.05, head_radius=0.12, head_length=0.25
         )
-        self.phase_label = scene.add_label("/labels/phase", "no contact", position=(-PLATE_HALF, PLATE_HALF, 2.0))
-        self.force_label = scene.add_label("/labels/force", "F = 0.00 N", position=(0.4, 0.0, 1.0))
+        self.phase_label = scene.add_label("/labels/phase", "no contact", position=PHASE_LABEL_POSITION)
+        self.force_label = scene.add_label("/labels/force", "F = 0.00 N", position=FORCE_LABEL_POSITION)
         self.status = gui.add_markdown("**Waiting for the control loop…**")
-        self.window: deque[tuple[float, float, float, float, float]] = deque()
-        empty = (np.zeros(1), np.zeros(1), np.zeros(1))
-        self.force_plot = gui.add_uplot(
-            empty,
-            (
-                viser.uplot.Series(label="t [s]"),
-                viser.uplot.Series(label="force [N]", stroke="#d9482b", width=2),
-                viser.uplot.Series(label="u [N]", stroke="#3b7dd8", width=1),
-            ),
-            title="Force",
-            scales=_TIME_SCALE,
-            aspect=2.0,
-        )
-        self.disp_plot = gui.add_uplot(
-            empty,
-            (
-                viser.uplot.Series(label="t [s]"),
-                viser.uplot.Series(label="reference [mm]", stroke="#888888", width=1, dash=(4.0, 4.0)),
-                viser.uplot.Series(label="position [mm]", stroke="#2a9d5b", width=2),
-            ),
-            title="Displacement",
-            scales=_TIME_SCALE,
-            aspect=2.0,
-        )
         self.surface_m = TissueParams().surface_position_mm / 1000.0
         self.last_phase = "no_contact"
         self.shown_depth = 0.0
@@ -219,9 +196,9 @@ class SceneNodes:
         self.shaft.position = (0.0, 0.0, tip_z + TIP_LENGTH + SHAFT_LENGTH / 2)
         self._update_plate(max(depth, 0.0), fractured)
         top = tip_z + TIP_LENGTH + SHAFT_LENGTH + 0.1
-        self.arrow.points = np.array([[[0.0, 0.0, top + ARROW_UNITS_PER_N * abs(force)], [0.0, 0.0, top]]], np.float32)
+        length = ARROW_UNITS_PER_N * min(abs(force), ARROW_MAX_N)
+        self.arrow.points = np.array([[[0.0, 0.0, top + length], [0.0, 0.0, top]]], np.float32)
         self.arrow.visible = abs(force) > 0.02
-        self.force_label.position = (0.4, 0.0, top)
         self.force_label.text = f"F = {force:.2f} N"
         self.phase_label.text = f"{PHASE_LABELS.get(phase, phase)}  ·  depth {max(depth, 0.0) * 10:.1f} mm"
         self.tip.color = PHASE_COLORS.get(phase, PHASE_COLORS["no_contact"])
@@ -239,24 +216,8 @@ class SceneNodes:
             self.plate.vertices = dimple(self.flat, target)
             self.shown_depth = target
 
-    def record(self, snap: Snapshot) -> None:
-        """Append the snapshot to the plots' rolling window."""
-        t = snapshot_time(snap)
-        if self.window and t < self.window[-1][0]:
-            self.window.clear()  # a new trial restarted the clock
-        row = (t, _number(snap, "force_n"), _number(snap, "u_n"), _number(snap, "reference_m"), _number(snap, "position_m"))
-        if not self.window or t > self.window[-1][0]:
-            self.window.append(row)
-        while self.window and self.window[0][0] < t - PLOT_WINDOW_S:
-            self.window.popleft()
-
-    def update_plots(self, snap: Snapshot) -> None:
-        """Re-send the rolling window to the GUI plots and the status line."""
-        if len(self.window) < 2:
-            return
-        t, f, u, r, x = (np.asarray(col, dtype=np.float64) for col in zip(*self.window))
-        self.force_plot.data = (t, f, u)
-        self.disp_plot.data = (t, r * 1000.0, x * 1000.0)
+    def update_status(self, snap: Snapshot) -> None:
+        """The one-line status in viser's panel (for someone who opens the scene on its own)."""
         trial = field(snap, "trial_id", None)
         self.status.content = (
             f"**{PHASE_LABELS.get(str(field(snap, 'phase', 'no_contact')), '?')}** · region {int(_number(snap, 'region'))}"
@@ -265,9 +226,9 @@ class SceneNodes:
 
 
 def _run(scene: SceneNodes, snapshot_fn: SnapshotFn, stop: threading.Event) -> None:
-    """The update loop: poll the snapshot, update the scene, and the plots at a lower rate."""
+    """The update loop: poll the snapshot, update the scene, and the status line at a lower rate."""
     period = 1.0 / SCENE_RATE_HZ
-    plot_every = max(1, round(SCENE_RATE_HZ / PLOT_RATE_HZ))
+    status_every = max(1, round(SCENE_RATE_HZ / STATUS_RATE_HZ))
     tick = 0
     next_time = time.monotonic()
     while not stop.is_set():
@@ -275,9 +236,8 @@ def _run(scene: SceneNodes, snapshot_fn: SnapshotFn, stop: threading.Event) -> N
         if snap is not None:
             with scene.server.atomic():
                 scene.update(snap)
-            scene.record(snap)
-            if tick % plot_every == 0:
-                scene.update_plots(snap)
+            if tick % status_every == 0:
+                scene.update_status(snap)
         tick += 1
         next_time += period
         stop.wait(max(0.0, next_time - time.monotonic()))

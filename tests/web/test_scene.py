@@ -11,7 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from sinusim.web.scene import SCENE_UNITS_PER_M, SceneHandle, field, start_scene
+from sinusim.web import scene as scene_module
+from sinusim.web.scene import ARROW_UNITS_PER_N, SCENE_UNITS_PER_M, SceneHandle, field, start_scene
 from tests import helpers
 from tests.helpers import free_port
 
@@ -92,14 +93,13 @@ def test_nodes_follow_the_snapshot_in_place(scene: tuple[SceneHandle, Feed, list
     assert "loading" in nodes.phase_label.text
     assert float(nodes.plate.vertices[:, 2].min()) < -0.05, "the plate is not indented"
     arrow = np.asarray(nodes.arrow.points)
-    assert float(arrow[0, 0, 2] - arrow[0, 1, 2]) == pytest.approx(2.5 * 0.6, rel=1e-3)
+    assert float(arrow[0, 0, 2] - arrow[0, 1, 2]) == pytest.approx(2.5 * ARROW_UNITS_PER_N, rel=1e-3)
 
     feed.set(t=2.0, position_m=0.012, phase="fractured", fracture=True, force_n=6.0, region=2)
     assert wait_until(lambda: bool(nodes.crack.visible))
     assert len(nodes.plate.faces) < flat_faces, "no hole after the fracture"
     assert "FRACTURED" in nodes.phase_label.text
-    assert wait_until(lambda: abs(float(nodes.disp_plot.data[2][-1]) - 12.0) < 1e-6), "the GUI plot lags"
-    assert len(nodes.force_plot.data[0]) >= 3 and float(nodes.force_plot.data[1][-1]) == pytest.approx(6.0)
+    assert wait_until(lambda: "tissue force" in nodes.status.content), "the status line is not written"
     assert added == [], f"nodes re-added per frame: {sorted(set(added))}"
 
 
@@ -111,3 +111,29 @@ def test_stop_ends_the_thread_and_the_server() -> None:
     time.sleep(0.2)
     assert feed.calls == calls
     assert not any(t.name == "sinusim-scene" and t.is_alive() for t in threading.enumerate())
+
+
+def _in_frame(point: tuple[float, float, float], *, aspect: float) -> tuple[float, float]:
+    """Normalised device coordinates of ``point`` seen from the initial camera (|x|, |y| <= 1 is in frame)."""
+    eye, target = np.asarray(scene_module.CAMERA_POSITION), np.asarray(scene_module.CAMERA_LOOK_AT)
+    forward = (target - eye) / np.linalg.norm(target - eye)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    rel = np.asarray(point) - eye
+    depth = float(rel @ forward)
+    assert depth > 0, f"{point} is behind the camera"
+    half_h = np.tan(np.radians(scene_module.CAMERA_FOV_DEG) / 2) * depth
+    return float(rel @ right) / (half_h * aspect), float(rel @ up) / half_h
+
+
+@pytest.mark.parametrize("aspect", [1.0, 16 / 9])
+def test_labels_tool_and_arrow_stay_in_the_initial_frame(aspect: float) -> None:
+    """From the tool at rest (tip 1 cm above the plate) to the tip 5 cm below it, at the largest force."""
+    s = scene_module
+    top_at_rest = 1.0 + s.TIP_LENGTH + s.SHAFT_LENGTH + 0.1
+    points = [s.FORCE_LABEL_POSITION, s.PHASE_LABEL_POSITION, (0.0, 0.0, top_at_rest + ARROW_UNITS_PER_N * s.ARROW_MAX_N),
+              (0.0, 0.0, -4.0), (s.PLATE_HALF, -s.PLATE_HALF, 0.0), (-s.PLATE_HALF, s.PLATE_HALF, 0.0)]
+    for point in points:
+        x, y = _in_frame(point, aspect=aspect)
+        assert abs(x) <= 0.92 and abs(y) <= 0.92, (point, x, y)
