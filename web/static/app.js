@@ -1,27 +1,31 @@
-// SinuSim dashboard: trainee view, status bar and wiring (uses only docs/API.md).
+// SinuSim dashboard: the trainee view and the wiring of the shared modules (uses only docs/API.md).
+//
+// Shared modules, each with its API at its top: ui.js (helpers, announce), api.js (HTTP),
+// connection.js (online/offline), state.js (the server's state), telemetry.js (live frames),
+// plots.js (plot factory), status.js (status bar). Instructor cards: instructor.js and the
+// modules it wires. Every control here shows the server's state (state.js): the push, the
+// trial, the phase; nothing is assumed from what this page sent.
 
 import { api, errorText, query } from "./api.js";
+import { connection, onConnection } from "./connection.js";
 import { initInstructor } from "./instructor.js";
-import { linePlot, xyPlot } from "./plots.js";
-import { startTelemetry } from "./telemetry.js";
+import { linePlot, plotControls, xyPlot } from "./plots.js";
+import { onState, serverState, startState } from "./state.js";
+import { onHealth, startStatus } from "./status.js";
+import { onFrame, onWindow, startTelemetry } from "./telemetry.js";
+import { $, $$, announce } from "./ui.js";
 
-const HEALTH_PERIOD_MS = 1000;
-const PARAMS_EVERY_POLLS = 5;
 const PUSH_STEP_KEYS_N = 0.25;
 const PUSH_SEND_MS = 50;
+/** After a local push change the slider follows this page, not the server, for this long [ms]. */
+const PUSH_LOCAL_MS = 800;
 const TREND_TRIALS = 10;
-const SOLVER_OK = new Set(["", "ok", "optimal", "solved"]);
-const PHASE_TEXT = { no_contact: "no contact", loading: "loading", fractured: "fractured" };
+const PHASE_TEXT = { no_contact: "no contact", loading: "loading", fractured: "fractured", unknown: "no data" };
+const PHASE_STABLE_MS = 250;
+const SCENE_KEY = "sinusim.scene";
+const SCENE_RETRY_MS = 500;
 
-const $ = (sel) => document.querySelector(sel);
-
-const state = {
-  trial: null, // the trial this page created or the server reports as current
-  operator: null, // current operator params, when known
-  deviceKind: null,
-  signedIn: false,
-  refreshTrials: () => undefined,
-};
+const page = { signedIn: false, deviceKind: null, sceneUrl: null, sceneLoads: 0, refreshTrials: () => undefined };
 
 // -- views ------------------------------------------------------------------------
 
@@ -29,96 +33,65 @@ function selectView(view) {
   for (const name of ["trainee", "instructor"]) {
     $(`#view-${name}`).hidden = name !== view;
     $(`#tab-${name}`).setAttribute("aria-selected", String(name === view));
+    $(`#tab-${name}`).tabIndex = name === view ? 0 : -1;
   }
-  // uPlot cannot measure a hidden container; re-fit after showing.
-  window.dispatchEvent(new Event("resize"));
+  if (view === "instructor") page.refreshTrials();
 }
 
-// -- status bar -------------------------------------------------------------------
-
-function setStatus(key, text, level = "ok") {
-  const dd = $(`#statusbar [data-key="${key}"]`);
-  dd.textContent = text;
-  dd.dataset.level = level;
-}
-
-function fmt(value, digits = 1) {
-  return typeof value === "number" && Number.isFinite(value) ? value.toFixed(digits) : "–";
-}
-
-function renderHealth(h) {
-  setStatus("status", h.status + (h.safety ? ` · ${h.safety}` : ""), { ok: "ok", degraded: "warn" }[h.status] ?? "bad");
-  setStatus("rate", `${fmt(h.loop.rate_hz, 0)} Hz`);
-  setStatus("p99", `${fmt(h.loop.period_p99_ms, 2)} ms`);
-  setStatus("misses", `${h.loop.deadline_misses}`, h.loop.consecutive_misses > 0 ? "warn" : "ok");
-  setStatus("watchdog", h.loop.watchdog.tripped ? `tripped: ${h.loop.watchdog.reason}` : "ok", h.loop.watchdog.tripped ? "bad" : "ok");
-  setStatus("device", `${h.device.kind} ${h.device.state}`, h.device.state === "ok" ? "ok" : "warn");
-  setStatus("sensor", `${h.sensor.kind} ${h.sensor.state}${h.sensor.age_ms == null ? "" : ` (${fmt(h.sensor.age_ms, 0)} ms)`}`, h.sensor.state === "ok" ? "ok" : "warn");
-  const c = h.controller;
-  const redesign = {
-    running: ` · redesign ${Math.round(h.redesign.progress * 100)}%`,
-    failed: ` · redesign failed: ${h.redesign.error}`,
-  }[h.redesign.state] ?? "";
-  const solverOk = SOLVER_OK.has(c.last_status) && h.redesign.state !== "failed";
-  setStatus("solver", `${c.name} ${c.last_status} · p99 ${fmt(c.solve_ms_p99, 2)} ms · fb ${c.fallbacks}${redesign}`, solverOk ? "ok" : "warn");
-}
-
-function renderScene(url) {
-  const frame = $("#scene-frame");
-  $("#scene-missing").hidden = Boolean(url);
-  frame.hidden = !url;
-  if (url && frame.dataset.src !== url) {
-    frame.dataset.src = url;
-    frame.src = url;
+function wireViews() {
+  for (const tab of $$("[data-view]")) {
+    tab.addEventListener("click", () => selectView(tab.dataset.view));
+    tab.addEventListener("keydown", (event) => {
+      if (!["ArrowLeft", "ArrowRight"].includes(event.key)) return;
+      const next = tab.dataset.view === "trainee" ? "instructor" : "trainee";
+      selectView(next);
+      $(`#tab-${next}`).focus();
+    });
   }
-}
-
-let polls = 0;
-
-async function pollHealth() {
-  try {
-    if (polls++ % PARAMS_EVERY_POLLS === 0) state.operator = (await api("/api/params")).operator;
-    const h = await api("/api/health");
-    renderHealth(h);
-    renderScene(h.viser_url);
-    state.deviceKind = h.device.kind;
-    await followServerTrial(h.trial);
-    renderPush();
-  } catch (error) {
-    setStatus("status", `unreachable (${errorText(error)})`, "bad");
-  }
-  setTimeout(pollHealth, HEALTH_PERIOD_MS);
 }
 
 // -- trial ------------------------------------------------------------------------
 
-/** Adopt the server's running trial; refresh ours when it stopped running elsewhere. */
-async function followServerTrial(ref) {
-  const ours = state.trial;
-  if (ref && (ref.id !== ours?.id || ref.state !== ours?.state)) setTrial(await api(`/api/trials/${ref.id}`));
-  else if (!ref && ours?.state === "running") setTrial(await api(`/api/trials/${ours.id}`));
-}
-
-function setTrial(trial) {
-  const previous = state.trial;
-  state.trial = trial;
-  renderTrial();
-  if (trial.metrics && (previous?.id !== trial.id || previous?.state !== trial.state)) {
-    renderScore(trial);
-    refreshTrend(trial.subject);
-  }
-  if (previous?.state !== trial.state) state.refreshTrials();
-}
+let shownTrial = null; // the TrialSummary last rendered
 
 function renderTrial() {
-  const t = state.trial;
+  const t = serverState.current?.trial ?? null;
+  const online = connection.online;
+  const info = $("#trial-info");
   const st = t?.state;
-  $("#trial-info").textContent = t ? `Trial ${t.id} · ${t.subject || "no subject"} · ${st}${t.sample_count ? ` · ${t.sample_count} samples` : ""}` : "No trial yet.";
-  $("#trial-info").dataset.state = st ?? "";
-  $("#btn-create").disabled = st === "pending" || st === "running";
-  $("#btn-start").disabled = st !== "pending";
-  $("#btn-stop").disabled = st !== "running";
-  $("#btn-abort").disabled = st !== "running" && st !== "pending";
+  if (!online) {
+    info.textContent = t ? `No connection: trial ${t.id} was ${st} when the connection dropped; its state shows again on reconnection.` : "No connection to the rig.";
+    info.dataset.state = "unknown";
+  } else {
+    info.textContent = t ? `Trial ${t.id} · ${t.subject || "no subject"}${t.condition ? ` · ${t.condition}` : ""} · ${st}${t.sample_count ? ` · ${t.sample_count} samples` : ""}` : "No trial yet.";
+    info.dataset.state = st ?? "";
+  }
+  $("#btn-create").disabled = !online || st === "pending" || st === "running";
+  $("#btn-start").disabled = !online || st !== "pending";
+  $("#btn-stop").disabled = !online || st !== "running";
+  $("#btn-abort").disabled = !online || (st !== "running" && st !== "pending");
+}
+
+async function followTrial(state, previous) {
+  const t = state.trial;
+  const before = shownTrial;
+  shownTrial = t;
+  renderTrial();
+  if (!t || (before?.id === t.id && before?.state === t.state)) return;
+  const ended = t.state === "completed" || t.state === "aborted";
+  if (!ended) {
+    if (t.state === "running" && before?.id === t.id) announce(`Trial ${t.id} started.`);
+    return;
+  }
+  const trial = await api(`/api/trials/${t.id}`).catch(() => null);
+  if (!trial) return;
+  if (trial.metrics) renderScore(trial);
+  if (previous && before?.id === t.id && before?.state === "running") {
+    const m = trial.metrics;
+    announce(`Trial ${t.id} ${t.state}. ${m ? `Peak force ${m.peak_force_n.toFixed(1)} newtons${m.fracture_detected ? `, fracture at ${m.fracture_force_n?.toFixed(1)} newtons` : ", no fracture"}.` : ""}`);
+    refreshTrend(trial.subject);
+  }
+  page.refreshTrials();
 }
 
 async function trialAction(action) {
@@ -128,12 +101,12 @@ async function trialAction(action) {
       const form = $("#trial-form");
       const body = { subject: form.subject.value.trim(), condition: form.condition.value.trim(), notes: form.notes.value.trim() };
       localStorage.setItem("sinusim.subject", body.subject);
-      setTrial(await api("/api/trials", { method: "POST", body }));
+      await api("/api/trials", { method: "POST", body });
       refreshTrend(body.subject);
     } else {
-      setTrial(await api(`/api/trials/${state.trial.id}/${action}`, { method: "POST" }));
+      const id = serverState.current?.trial?.id;
+      await api(`/api/trials/${id}/${action}`, { method: "POST" });
     }
-    if (action === "start" || action === "stop") resetPush();
   } catch (error) {
     $("#trial-error").textContent = errorText(error);
   }
@@ -152,7 +125,7 @@ function wireTrial() {
 
 function renderScore(trial) {
   $("#score-trial").textContent = `trial ${trial.id}`;
-  for (const dd of document.querySelectorAll("#score [data-metric]")) {
+  for (const dd of $$("#score [data-metric]")) {
     const value = trial.metrics?.[dd.dataset.metric];
     dd.textContent = typeof value === "number" ? `${value.toFixed(2)} ${dd.dataset.unit}` : "–";
   }
@@ -162,17 +135,15 @@ let trendPlot = null;
 
 async function refreshTrend(subject) {
   $("#trend-subject").textContent = subject ? `of ${subject}` : "(all subjects)";
-  const page = await api(`/api/trials${query({ subject, state: "completed", limit: TREND_TRIALS })}`);
-  const trials = page.items.filter((t) => t.metrics).sort((a, b) => new Date(a.created_at) - new Date(b.created_at));
+  const trials = (await api(`/api/trials${query({ subject, state: "completed", limit: TREND_TRIALS })}`).catch(() => ({ items: [] })))
+    .items.filter((t) => t.metrics).sort((a, b) => a.id - b.id);
   trendPlot ??= linePlot($("#plot-trend"), {
-    xLabel: "trial id",
-    yLabel: "N · % · mm",
-    integerX: true,
+    title: "Recent trials", xLabel: "trial", yLabel: "N · % · mm", integerX: true,
     series: [
-      { label: "peak force [N]", points: true },
-      { label: "fracture force [N]", points: true },
-      { label: "RMSD [%]", points: true },
-      { label: "plunge [mm]", points: true },
+      { label: "peak force", unit: "N", points: true },
+      { label: "fracture force", unit: "N", points: true },
+      { label: "RMSD", unit: "%", points: true },
+      { label: "plunge", unit: "mm", points: true },
     ],
   });
   $("#trend-empty").hidden = trials.length > 0;
@@ -183,22 +154,27 @@ async function refreshTrend(subject) {
 // -- push -------------------------------------------------------------------------
 
 let pushTimer = null;
+let localPushUntil = 0;
+
+function showPush(value) {
+  $("#push").value = String(value);
+  $("#push-value").textContent = `${Number($("#push").value).toFixed(2)} N`;
+}
 
 function sendPush() {
   pushTimer = null;
   const push_n = Number($("#push").value);
-  api("/api/sim/push", { method: "POST", body: { push_n } }).catch((error) => ($("#push-hint").textContent = errorText(error)));
+  api("/api/sim/push", { method: "POST", body: { push_n } }).catch((error) => {
+    $("#push-hint").hidden = false;
+    $("#push-hint").textContent = errorText(error);
+  });
 }
 
 function setPush(value) {
   const slider = $("#push");
-  slider.value = String(Math.min(Number(slider.max), Math.max(0, value)));
-  $("#push-value").textContent = `${Number(slider.value).toFixed(2)} N`;
+  showPush(Math.min(Number(slider.max), Math.max(0, value)));
+  localPushUntil = performance.now() + PUSH_LOCAL_MS;
   pushTimer ??= setTimeout(sendPush, PUSH_SEND_MS);
-}
-
-function resetPush() {
-  if (state.deviceKind === "sim" && Number($("#push").value) !== 0) setPush(0);
 }
 
 function typingInField(target) {
@@ -209,6 +185,7 @@ function wirePush() {
   $("#push").addEventListener("input", (event) => setPush(Number(event.target.value)));
   document.addEventListener("keydown", (event) => {
     if (!["ArrowUp", "ArrowDown"].includes(event.key) || typingInField(event.target) || $("#view-trainee").hidden) return;
+    if ($("#push").disabled) return;
     event.preventDefault();
     setPush(Number($("#push").value) + (event.key === "ArrowUp" ? PUSH_STEP_KEYS_N : -PUSH_STEP_KEYS_N));
   });
@@ -216,93 +193,156 @@ function wirePush() {
 }
 
 function renderPush() {
-  const sim = state.deviceKind === "sim";
-  const interactive = state.operator?.mode === "interactive";
-  $("#push").disabled = !sim;
+  const state = serverState.current;
+  const sim = state ? state.push_n !== null : true;
+  const interactive = state?.operator_mode === "interactive";
+  if (state && state.push_n !== null && performance.now() > localPushUntil && pushTimer === null) showPush(state.push_n);
+  $("#push").disabled = !connection.online || !sim;
   const hint = $("#push-hint");
-  hint.hidden = sim && interactive;
-  $("#btn-interactive").hidden = !sim || interactive || !state.signedIn;
-  if (!sim) hint.textContent = `The push is for the simulated device; this rig uses “${state.deviceKind ?? "?"}”.`;
-  else if (!interactive) {
-    hint.textContent = state.signedIn
-      ? `The simulated operator follows the “${state.operator?.profile ?? "?"}” profile; switch it to interactive to push from here.`
-      : `The simulated operator follows the “${state.operator?.profile ?? "?"}” profile; an instructor must switch it to interactive for the push to act.`;
+  hint.hidden = !state || (sim && interactive);
+  $("#btn-interactive").hidden = !state || !sim || interactive || !page.signedIn;
+  if (!sim) hint.textContent = `The push is for the simulated device; this rig uses “${page.deviceKind ?? "a real device"}”.`;
+  else if (state && !interactive) {
+    hint.textContent = page.signedIn
+      ? "The simulated operator replays a recorded force profile; switch it to interactive to push from here."
+      : "The simulated operator replays a recorded force profile; an instructor must switch it to interactive for the push to act.";
   }
 }
 
 async function switchInteractive() {
   try {
     const body = { ...(await api("/api/params")).operator, mode: "interactive" };
-    state.operator = (await api("/api/params/operator", { method: "PUT", body, auth: true })).params;
+    await api("/api/params/operator", { method: "PUT", body, auth: true });
   } catch (error) {
     $("#push-hint").textContent = errorText(error);
   }
-  renderPush();
+}
+
+// -- phase ------------------------------------------------------------------------
+
+let phaseTimer = null;
+
+function renderPhase(phase) {
+  const badge = $("#phase-badge");
+  if (badge.dataset.phase === phase) return;
+  badge.dataset.phase = phase;
+  badge.textContent = PHASE_TEXT[phase] ?? phase;
+  clearTimeout(phaseTimer);
+  // Announced once it holds, so a tool resting on the surface does not chatter.
+  if (phase !== "unknown") phaseTimer = setTimeout(() => announce(`Phase: ${PHASE_TEXT[phase] ?? phase}.`), PHASE_STABLE_MS);
 }
 
 // -- live plots -------------------------------------------------------------------
 
-function livePlots() {
-  return {
-    force: linePlot($("#plot-force"), {
-      xLabel: "t [s]",
-      yLabel: "force [N]",
-      series: [{ label: "operator force", width: 2 }, { label: "motor u" }],
-    }),
-    disp: linePlot($("#plot-disp"), {
-      xLabel: "t [s]",
-      yLabel: "position [mm]",
-      series: [{ label: "reference", color: "#8a8f98", dash: [5, 4] }, { label: "actual", color: "#2a9d5b", width: 2 }],
-    }),
-    fd: xyPlot($("#plot-fd"), { xLabel: "position [mm]", yLabel: "force [N]", series: [{ label: "force vs position", color: "#b25ec9" }] }),
-  };
+function startLivePlots() {
+  const force = linePlot($("#plot-force"), {
+    title: "Force", live: true, xLabel: "t [s]", xUnit: "s", yLabel: "force [N]", yRange: [-2, 8],
+    series: [{ label: "operator force", unit: "N", width: 2 }, { label: "motor u", unit: "N" }],
+  });
+  const disp = linePlot($("#plot-disp"), {
+    title: "Displacement", live: true, xLabel: "t [s]", xUnit: "s", yLabel: "position [mm]", yRange: [-20, 20],
+    series: [{ label: "reference", unit: "mm", color: "#5f6673", dash: [5, 4] }, { label: "actual", unit: "mm", color: "#1e7b45", width: 2 }],
+  });
+  const fd = xyPlot($("#plot-fd"), {
+    title: "Force–displacement", live: true, xLabel: "position [mm]", xUnit: "mm", yLabel: "force [N]",
+    xRange: [-20, 20], yRange: [0, 8], series: [{ label: "force", unit: "N", color: "#8e44ad" }],
+  });
+  plotControls($("#live-plot-controls"), [force, disp, fd]);
+  onWindow((w) => {
+    force.setData([w.t, w.force, w.u]);
+    disp.setData([w.t, w.ref, w.pos]);
+    fd.setData([null, [w.pos, w.force]]);
+  });
+  onFrame((frame) => renderPhase(frame.fracture ? "fractured" : frame.phase));
 }
 
-function renderPhase(frame) {
-  const badge = $("#phase-badge");
-  const phase = frame.fracture ? "fractured" : frame.phase;
-  if (badge.dataset.phase === phase) return;
-  badge.dataset.phase = phase;
-  badge.textContent = PHASE_TEXT[phase] ?? phase;
+// -- 3-D scene --------------------------------------------------------------------
+
+function sceneWanted() {
+  return $("#scene-toggle").checked;
 }
 
-function startLive() {
-  const plots = livePlots();
-  startTelemetry({
-    onFrame: renderPhase,
-    draw: (w) => {
-      plots.force.setData([w.t, w.force, w.u]);
-      plots.disp.setData([w.t, w.ref, w.pos]);
-      plots.fd.setData([null, [w.pos, w.force]]);
-    },
-    onStatus: (text) => setStatus("ws", text, text === "connected" ? "ok" : "warn"),
+/** Resolve once the viser server answers (a restarted server brings it up after the API). */
+async function viserReady(url) {
+  for (let i = 0; i < 60; i += 1) {
+    try {
+      await fetch(url, { mode: "no-cors", cache: "no-store" });
+      return true;
+    } catch {
+      await new Promise((r) => setTimeout(r, SCENE_RETRY_MS));
+    }
+  }
+  return false;
+}
+
+async function loadScene() {
+  const frame = $("#scene-frame");
+  const url = page.sceneUrl;
+  $("#scene-missing").hidden = Boolean(url) || !sceneWanted();
+  $("#scene-off").hidden = sceneWanted();
+  if (!sceneWanted() || !url) {
+    frame.hidden = true;
+    if (frame.getAttribute("src") !== "about:blank") frame.src = "about:blank"; // unloads it: no WebGL rendering
+    frame.dataset.src = "";
+    return;
+  }
+  const load = (page.sceneLoads += 1);
+  if (!(await viserReady(url)) || load !== page.sceneLoads || !sceneWanted()) return;
+  frame.hidden = false;
+  frame.dataset.src = url;
+  frame.dataset.load = String(load);
+  frame.src = `${url}/?hideViserLogo&load=${load}`;
+}
+
+function wireScene() {
+  const toggle = $("#scene-toggle");
+  toggle.checked = localStorage.getItem(SCENE_KEY) !== "off";
+  toggle.addEventListener("change", () => {
+    localStorage.setItem(SCENE_KEY, toggle.checked ? "on" : "off");
+    loadScene();
+  });
+  onHealth((h) => {
+    page.deviceKind = h.device.kind;
+    if (h.viser_url !== page.sceneUrl) {
+      page.sceneUrl = h.viser_url;
+      loadScene();
+    }
   });
 }
 
 // -- entry ------------------------------------------------------------------------
 
 async function main() {
-  document.querySelectorAll("[data-view]").forEach((tab) => tab.addEventListener("click", () => selectView(tab.dataset.view)));
+  wireViews();
   wireTrial();
   wirePush();
-  startLive();
-  state.refreshTrials = await initInstructor({
-    onAuthChange: (signedIn) => {
-      state.signedIn = signedIn;
-      renderPush();
-    },
-    onParams: (group, params) => {
-      if (group === "operator") state.operator = params;
-      renderPush();
-    },
-    onParamsReplaced: (all) => {
-      state.operator = all.operator;
-      renderPush();
-    },
+  wireScene();
+  startLivePlots();
+  startTelemetry();
+  onState((state, previous) => {
+    followTrial(state, previous);
+    renderPush();
   });
-  renderTrial();
+  onConnection((online, { reconnected, restarted }) => {
+    renderTrial();
+    renderPush();
+    if (!online) renderPhase("unknown");
+    else if (reconnected || restarted) loadScene(); // the scene's own socket died with the server
+  });
+  startState();
+  startStatus();
+  const instructor = await initInstructor({
+    onAuthChange: (signedIn) => {
+      page.signedIn = signedIn;
+      renderPush();
+    },
+    onParams: () => renderPush(),
+  });
+  page.refreshTrials = instructor.refreshTrials;
   refreshTrend($("#trial-subject").value.trim());
-  pollHealth();
 }
 
-main().catch((error) => setStatus("status", `failed to start: ${errorText(error)}`, "bad"));
+main().catch((error) => {
+  $("#status-word").textContent = "fault";
+  $("#status-reason").textContent = `The page failed to start: ${errorText(error)}`;
+});

@@ -1,21 +1,23 @@
-// Instructor view: sign-in, parameter panels, presets, subjects and arm calibration, trial table, overlays.
+// Instructor view: sign-in, subjects and arm calibration, and the wiring of the other instructor cards
+// (param_panel.js, presets.js, trials.js, overlay.js).
+//
+//   initInstructor(ctx) -> { refreshTrials }   ctx: { onAuthChange(signedIn), onParams(allParams) }
 
-import { api, errorText, query, token } from "./api.js";
-import { clearErrors, fillForm, groupForm, readForm, showErrors } from "./params.js";
-import { xyPlot } from "./plots.js";
+import { api, errorText, token } from "./api.js";
+import { onConnection } from "./connection.js";
+import { initOverlay } from "./overlay.js";
+import { initParamPanel } from "./param_panel.js";
+import { initPresets } from "./presets.js";
+import { initTrials } from "./trials.js";
+import { $, confirmDialog } from "./ui.js";
 
-const GROUPS = ["tissue", "controller", "observer", "operator", "virtual_tool"];
-const EXPORT_FORMATS = ["csv", "json", "mcap", "zip"];
-const OVERLAY_POINTS = 2000;
+let paramPanel = null;
+let signedIn = false;
 
-const $ = (sel) => document.querySelector(sel);
-
-/** Ask for confirmation in the page's <dialog>; resolves true on "ok". */
-function confirmDialog(text) {
-  const dialog = $("#confirm-dialog");
-  $("#confirm-text").textContent = text;
-  dialog.showModal();
-  return new Promise((resolve) => dialog.addEventListener("close", () => resolve(dialog.returnValue === "ok"), { once: true }));
+function cell(text) {
+  const td = document.createElement("td");
+  td.textContent = text;
+  return td;
 }
 
 // -- sign-in ----------------------------------------------------------------------
@@ -29,10 +31,11 @@ async function validToken(value) {
   }
 }
 
-function showSignedIn(signedIn, ctx) {
-  $("#login-card").hidden = signedIn;
-  $("#instructor-body").hidden = !signedIn;
-  ctx.onAuthChange(signedIn);
+function showSignedIn(value, ctx) {
+  signedIn = value;
+  $("#login-card").hidden = value;
+  $("#instructor-body").hidden = !value;
+  ctx.onAuthChange(value);
 }
 
 function wireLogin(ctx) {
@@ -55,261 +58,6 @@ function wireLogin(ctx) {
   });
 }
 
-// -- parameters -------------------------------------------------------------------
-
-const forms = {};
-
-function selectGroup(group) {
-  for (const [name, form] of Object.entries(forms)) form.hidden = name !== group;
-  document.querySelectorAll("#param-tabs button").forEach((b) => b.setAttribute("aria-selected", String(b.dataset.group === group)));
-}
-
-async function submitGroup(event, ctx) {
-  event.preventDefault();
-  const form = event.currentTarget;
-  const group = form.dataset.group;
-  clearErrors(form);
-  try {
-    const result = await api(`/api/params/${group}`, { method: "PUT", body: readForm(form), auth: true });
-    fillForm(form, result.params);
-    form.querySelector(".form-msg").textContent = result.applied === "now" ? "Applied." : "Applied; the controller is being redesigned.";
-    if (group === "controller") renderArmSource(result.params);
-    ctx.onParams(group, result.params);
-  } catch (error) {
-    if (error.status === 422) showErrors(form, error.detail);
-    else form.querySelector(".form-msg").textContent = errorText(error);
-  }
-}
-
-async function buildParamForms(ctx) {
-  const schema = await api("/api/params/schema");
-  const tabs = $("#param-tabs");
-  for (const group of GROUPS.filter((g) => schema.properties[g])) {
-    const form = groupForm(schema, group);
-    form.addEventListener("submit", (event) => submitGroup(event, ctx));
-    forms[group] = form;
-    $("#param-forms").append(form);
-    const tab = document.createElement("button");
-    tab.type = "button";
-    tab.role = "tab";
-    tab.dataset.group = group;
-    tab.textContent = group.replace("_", " ");
-    tab.addEventListener("click", () => selectGroup(group));
-    tabs.append(tab);
-  }
-  selectGroup(GROUPS[0]);
-}
-
-async function refreshParams() {
-  const params = await api("/api/params");
-  for (const [group, form] of Object.entries(forms)) {
-    clearErrors(form);
-    fillForm(form, params[group]);
-  }
-  renderArmSource(params.controller);
-  return params;
-}
-
-// -- presets ----------------------------------------------------------------------
-
-function presetMsg(text) {
-  $("#preset-msg").textContent = text;
-}
-
-async function presetAction(name, action, ctx) {
-  try {
-    if (action === "load") {
-      await api(`/api/presets/${encodeURIComponent(name)}/load`, { method: "POST", auth: true });
-      ctx.onParamsReplaced(await refreshParams());
-      presetMsg(`Loaded “${name}”.`);
-    } else if (await confirmDialog(`Delete preset “${name}”?`)) {
-      await api(`/api/presets/${encodeURIComponent(name)}`, { method: "DELETE", auth: true });
-      presetMsg(`Deleted “${name}”.`);
-    }
-  } catch (error) {
-    presetMsg(errorText(error));
-  }
-  await refreshPresets(ctx);
-}
-
-async function refreshPresets(ctx) {
-  const list = $("#preset-list");
-  const presets = await api("/api/presets");
-  list.replaceChildren(
-    ...presets.map(({ name, created_at: created }) => {
-      const li = document.createElement("li");
-      li.dataset.preset = name;
-      const label = document.createElement("span");
-      label.textContent = `${name} `;
-      const when = document.createElement("small");
-      when.className = "muted";
-      when.textContent = new Date(created).toLocaleString();
-      label.append(when);
-      const load = Object.assign(document.createElement("button"), { type: "button", textContent: "Load", className: "small" });
-      load.addEventListener("click", () => presetAction(name, "load", ctx));
-      const del = Object.assign(document.createElement("button"), { type: "button", textContent: "Delete", className: "small danger" });
-      del.addEventListener("click", () => presetAction(name, "delete", ctx));
-      li.append(label, load, del);
-      return li;
-    }),
-  );
-}
-
-async function savePreset(event, ctx) {
-  event.preventDefault();
-  const name = $("#preset-name").value.trim();
-  try {
-    await api(`/api/presets/${encodeURIComponent(name)}`, { method: "PUT", auth: true });
-    presetMsg(`Saved “${name}”.`);
-  } catch (error) {
-    presetMsg(errorText(error));
-  }
-  await refreshPresets(ctx);
-}
-
-/** PUT the paper defaults for every group that differs from the current params. */
-async function resetDefaults(ctx) {
-  try {
-    const [defaults, current] = await Promise.all([api("/api/params/defaults"), api("/api/params")]);
-    const changed = GROUPS.filter((g) => JSON.stringify(defaults[g]) !== JSON.stringify(current[g]));
-    for (const group of changed) await api(`/api/params/${group}`, { method: "PUT", body: defaults[group], auth: true });
-    ctx.onParamsReplaced(await refreshParams());
-    presetMsg(changed.length ? `Reset ${changed.join(", ")} to the paper defaults.` : "Already at the paper defaults.");
-  } catch (error) {
-    presetMsg(errorText(error));
-  }
-}
-
-// -- trials -----------------------------------------------------------------------
-
-const selected = new Set();
-let overlayPlots = null;
-
-function cell(text) {
-  const td = document.createElement("td");
-  td.textContent = text;
-  return td;
-}
-
-function exportCell(id) {
-  const td = document.createElement("td");
-  td.className = "exports";
-  for (const format of EXPORT_FORMATS) {
-    const a = document.createElement("a");
-    a.href = `/api/trials/${id}/export?format=${format}`;
-    a.download = ""; // keep the server's file name
-    a.textContent = format;
-    a.dataset.format = format;
-    td.append(a);
-  }
-  return td;
-}
-
-function overlayCell(trial) {
-  const td = document.createElement("td");
-  const box = Object.assign(document.createElement("input"), { type: "checkbox", checked: selected.has(trial.id) });
-  box.setAttribute("aria-label", `overlay trial ${trial.id}`);
-  box.addEventListener("change", () => toggleOverlay(trial.id, box.checked));
-  td.append(box);
-  return td;
-}
-
-function deleteCell(trial) {
-  const td = document.createElement("td");
-  const button = Object.assign(document.createElement("button"), { type: "button", textContent: "Delete", className: "small danger" });
-  button.disabled = trial.state === "running";
-  button.addEventListener("click", () => deleteTrial(trial.id));
-  td.append(button);
-  return td;
-}
-
-function trialRow(trial) {
-  const tr = document.createElement("tr");
-  tr.dataset.trial = trial.id;
-  tr.append(
-    overlayCell(trial),
-    cell(trial.id),
-    cell(trial.subject),
-    cell(trial.condition),
-    cell(trial.state),
-    cell(new Date(trial.created_at).toLocaleString()),
-    cell(trial.sample_count),
-    cell(trial.metrics?.peak_force_n?.toFixed(2) ?? "–"),
-    exportCell(trial.id),
-    deleteCell(trial),
-  );
-  return tr;
-}
-
-async function refreshTrials() {
-  const form = $("#filter-form");
-  const filters = { subject: form.subject.value.trim(), state: form.state.value, limit: 100 };
-  try {
-    const page = await api(`/api/trials${query(filters)}`);
-    $("#trial-table tbody").replaceChildren(...page.items.map(trialRow));
-    $("#table-msg").textContent = `${page.items.length} of ${page.total} trials`;
-  } catch (error) {
-    $("#table-msg").textContent = errorText(error);
-  }
-}
-
-async function deleteTrial(id) {
-  if (!(await confirmDialog(`Delete trial ${id} and its samples?`))) return;
-  try {
-    await api(`/api/trials/${id}`, { method: "DELETE", auth: true });
-    selected.delete(id);
-    $("#table-msg").textContent = `Deleted trial ${id}.`;
-  } catch (error) {
-    $("#table-msg").textContent = errorText(error);
-  }
-  await refreshTrials();
-}
-
-// -- overlay ----------------------------------------------------------------------
-
-function toggleOverlay(id, on) {
-  if (on) selected.add(id);
-  else selected.delete(id);
-  while (selected.size > 2) selected.delete(selected.values().next().value);
-  refreshTrials();
-  drawOverlay();
-}
-
-/** [time, force, position mm] columns of one trial's decimated samples. */
-async function trialCurves(id) {
-  const trial = await api(`/api/trials/${id}`);
-  const every = Math.max(1, Math.ceil((trial.sample_count || 1) / OVERLAY_POINTS));
-  const { fields, rows } = await api(`/api/trials/${id}/samples?every=${every}`);
-  const col = (name) => rows.map((r) => r[fields.indexOf(name)]);
-  return { t: col("t"), force: col("force_n"), pos: col("position_m").map((x) => (x == null ? null : x * 1000)) };
-}
-
-/** (Re)build the two overlay plots with one series per trial (uPlot cannot relabel a series). */
-function overlayPlotsFor(ids) {
-  overlayPlots?.force.destroy();
-  overlayPlots?.disp.destroy();
-  const series = ids.map((id) => ({ label: `trial ${id}` }));
-  overlayPlots = {
-    force: xyPlot($("#plot-ov-force"), { xLabel: "t [s]", yLabel: "force [N]", series }),
-    disp: xyPlot($("#plot-ov-disp"), { xLabel: "t [s]", yLabel: "position [mm]", series }),
-  };
-  return overlayPlots;
-}
-
-async function drawOverlay() {
-  const ids = [...selected];
-  $("#overlay-ids").textContent = ids.length === 2 ? `trials ${ids[0]} and ${ids[1]}` : "tick two trials";
-  if (ids.length !== 2) return;
-  try {
-    const [a, b] = await Promise.all(ids.map(trialCurves));
-    const plots = overlayPlotsFor(ids);
-    plots.force.setData([null, [a.t, a.force], [b.t, b.force]]);
-    plots.disp.setData([null, [a.t, a.pos], [b.t, b.pos]]);
-  } catch (error) {
-    $("#overlay-ids").textContent = errorText(error);
-  }
-}
-
 // -- subjects and arm calibration ---------------------------------------------------
 
 /** The arm fields of eq (33): [key, symbol, unit]. */
@@ -326,7 +74,6 @@ const subjectMsgs = new Map(); // subject id -> { text, error } of its last acti
 let calibrating = null; // { id, durationS, startedAt, timer } while a calibration request is pending
 let armSource = "";
 let subjects = []; // the last GET /api/subjects items
-let subjectsCtx = null; // initInstructor's argument, told about the controller group after an arm swap
 
 function subjectMsg(text) {
   $("#subject-msg").textContent = text;
@@ -412,7 +159,6 @@ function calibrationDetails(cal) {
 function progressLine() {
   const p = document.createElement("p");
   p.className = "cal-progress hint";
-  p.setAttribute("role", "status");
   const bar = document.createElement("progress");
   bar.max = calibrating.durationS || 1;
   const text = document.createElement("span");
@@ -443,6 +189,7 @@ function subjectItem(subject) {
   const button = (text, cls, action, disabled) => {
     const b = Object.assign(document.createElement("button"), { type: "button", textContent: text, className: `small ${cls}` });
     b.disabled = disabled;
+    b.dataset.needsServer = "";
     b.addEventListener("click", action);
     return b;
   };
@@ -457,7 +204,6 @@ function subjectItem(subject) {
   const msg = subjectMsgs.get(subject.id);
   const line = document.createElement("p");
   line.className = msg?.error ? "subject-error error" : "subject-result muted";
-  line.setAttribute("role", msg?.error ? "alert" : "status");
   line.textContent = msg?.text ?? "";
   li.append(line);
   if (subject.calibration) li.append(calibrationDetails(subject.calibration));
@@ -481,12 +227,9 @@ async function refreshSubjects() {
   }
 }
 
-/** Re-read the controller group after an arm swap: its form and the arm source follow. */
+/** Re-read the params after an arm swap: the controller form and the arm source follow. */
 async function refreshController() {
-  const params = await api("/api/params");
-  if (forms.controller) fillForm(forms.controller, params.controller);
-  renderArmSource(params.controller);
-  subjectsCtx?.onParams("controller", params.controller);
+  await paramPanel?.refresh({ force: false });
 }
 
 async function createSubject(event) {
@@ -557,28 +300,29 @@ async function deleteSubject(subject) {
 
 let refreshAll = async () => {};
 
-/**
- * Set up the instructor view. `ctx` has onAuthChange(signedIn), onParams(group, params)
- * and onParamsReplaced(allParams), so the trainee view can follow the changes.
- * Returns `refreshTrials` for the caller to run when a trial changes.
- */
+/** Set up the instructor view; returns `refreshTrials` for the caller to run when a trial changes. */
 export async function initInstructor(ctx) {
   wireLogin(ctx);
-  $("#preset-form").addEventListener("submit", (event) => savePreset(event, ctx));
-  $("#btn-defaults").addEventListener("click", () => resetDefaults(ctx));
   $("#subject-form").addEventListener("submit", (event) => createSubject(event));
   $("#calibration-form").addEventListener("submit", (event) => event.preventDefault());
-  $("#filter-form").addEventListener("submit", (event) => {
-    event.preventDefault();
-    refreshTrials();
+  paramPanel = await initParamPanel({
+    onParams: (params) => {
+      renderArmSource(params.controller);
+      ctx.onParams(params);
+    },
   });
-  await buildParamForms(ctx);
-  subjectsCtx = ctx;
-  refreshAll = () => Promise.all([refreshParams(), refreshPresets(ctx), refreshTrials(), refreshSubjects()]);
+  const presets = initPresets({ refreshParams: () => paramPanel.refresh({ force: false }) });
+  let overlay = null;
+  const trials = initTrials({ onSelection: (ids) => overlay?.show(ids), visible: () => signedIn });
+  overlay = initOverlay({ onClear: () => trials.clearSelection() });
+  refreshAll = () => Promise.all([paramPanel.refresh(), presets.refresh(), trials.refresh(), refreshSubjects()]);
+  onConnection((online) => {
+    if (online && signedIn) refreshAll().catch(() => undefined);
+  });
   const stored = token.get();
-  const signedIn = Boolean(stored) && (await validToken(stored));
-  if (stored && !signedIn) token.clear();
-  showSignedIn(signedIn, ctx);
-  if (signedIn) await refreshAll();
-  return () => (token.get() ? refreshTrials() : undefined);
+  const valid = Boolean(stored) && (await validToken(stored));
+  if (stored && !valid) token.clear();
+  showSignedIn(valid, ctx);
+  if (valid) await refreshAll();
+  return { refreshTrials: () => (signedIn ? trials.refresh() : undefined) };
 }

@@ -1,8 +1,19 @@
-// WS /ws/telemetry: a rolling window of frames, redrawn at most once per animation frame.
+// WS /ws/telemetry (shared): one socket, a rolling window, any number of subscribers.
+//
+//   onFrame(fn)            fn(frame) for every frame (docs/API.md "Telemetry")
+//   onWindow(fn)           fn(win) at most MAX_FPS times a second while frames arrive;
+//                          win has column arrays t, force, u, tissue, ref, pos (mm), phase, trialId
+//   onTelemetryStatus(fn)  fn("connected" | "reconnecting", framesPerSecond)
+//   startTelemetry()       connect (reconnects by itself)
+//
+// The x of the window is the trial's time while a trial runs, else the server's clock; a new
+// trial or a clock that went back starts a new window.
 
 const WINDOW_S = 10;
 const MAX_FPS = 30;
-const RECONNECT_MS = 1000;
+const RETRY_MIN_MS = 250;
+const RETRY_MAX_MS = 2000;
+const COLUMNS = ["t", "force", "u", "tissue", "ref", "pos", "phase"];
 
 /** Column buffers of the last WINDOW_S seconds of frames. */
 class RollingWindow {
@@ -11,15 +22,10 @@ class RollingWindow {
   }
 
   clear() {
-    this.t = [];
-    this.force = [];
-    this.u = [];
-    this.ref = [];
-    this.pos = [];
+    for (const key of COLUMNS) this[key] = [];
     this.trialId = undefined;
   }
 
-  /** Append a frame (x: trial time when in a trial); a new trial or a clock that went back starts a new window. */
   push(frame) {
     const t = frame.trial_t ?? frame.t;
     const last = this.t[this.t.length - 1];
@@ -27,36 +33,52 @@ class RollingWindow {
       this.clear();
       this.trialId = frame.trial_id;
     }
+    const mm = (m) => (m == null ? null : m * 1000);
     this.t.push(t);
     this.force.push(frame.force_n);
     this.u.push(frame.u_n);
-    this.ref.push(frame.reference_m == null ? null : frame.reference_m * 1000);
-    this.pos.push(frame.position_m == null ? null : frame.position_m * 1000);
+    this.tissue.push(frame.tissue_force_n ?? null);
+    this.ref.push(mm(frame.reference_m));
+    this.pos.push(mm(frame.position_m));
+    this.phase.push(frame.fracture ? "fractured" : frame.phase);
   }
 
-  /** Drop the frames older than WINDOW_S before the newest. */
   trim() {
     const cutoff = this.t[this.t.length - 1] - WINDOW_S;
     let n = 0;
     while (n < this.t.length && this.t[n] < cutoff) n += 1;
-    if (n) for (const key of ["t", "force", "u", "ref", "pos"]) this[key].splice(0, n);
+    if (n) for (const key of COLUMNS) this[key].splice(0, n);
   }
 }
 
-/**
- * Connect to the telemetry socket; `onFrame(frame)` for every frame,
- * `draw(window)` at most MAX_FPS times a second while frames arrive,
- * `onStatus(text)` on connection changes. Reconnects on close.
- */
-export function startTelemetry({ onFrame, draw, onStatus }) {
+const frameFns = [];
+const windowFns = [];
+const statusFns = [];
+
+export const onFrame = (fn) => frameFns.push(fn);
+export const onWindow = (fn) => windowFns.push(fn);
+export const onTelemetryStatus = (fn) => statusFns.push(fn);
+
+export function startTelemetry() {
   const win = new RollingWindow();
   let dirty = false;
   let lastDraw = 0;
+  let frames = 0;
+  let connected = false;
+  let retryMs = RETRY_MIN_MS;
+
+  const status = (text) => {
+    for (const fn of statusFns) fn(text, frames);
+  };
+  setInterval(() => {
+    if (connected) status("connected");
+    frames = 0;
+  }, 1000);
 
   const tick = (now) => {
     if (dirty && now - lastDraw >= 1000 / MAX_FPS - 1) {
       win.trim();
-      draw(win);
+      for (const fn of windowFns) fn(win);
       dirty = false;
       lastDraw = now;
     }
@@ -67,17 +89,24 @@ export function startTelemetry({ onFrame, draw, onStatus }) {
   const connect = () => {
     const scheme = location.protocol === "https:" ? "wss" : "ws";
     const ws = new WebSocket(`${scheme}://${location.host}/ws/telemetry`);
-    ws.onopen = () => onStatus("connected");
+    ws.onopen = () => {
+      connected = true;
+      retryMs = RETRY_MIN_MS;
+      status("connected");
+    };
     ws.onmessage = (event) => {
       const msg = JSON.parse(event.data);
       if (msg.type !== "frame") return;
+      frames += 1;
       win.push(msg);
-      onFrame(msg);
+      for (const fn of frameFns) fn(msg);
       dirty = true;
     };
     ws.onclose = () => {
-      onStatus("reconnecting");
-      setTimeout(connect, RECONNECT_MS);
+      connected = false;
+      status("reconnecting");
+      setTimeout(connect, retryMs);
+      retryMs = Math.min(retryMs * 2, RETRY_MAX_MS);
     };
   };
   connect();

@@ -1,0 +1,193 @@
+// Instructor: the trials table (filters, sorting, key metrics, pagination, exports, delete, overlay picks).
+//
+//   initTrials({ onSelection }) -> { refresh, selected }
+//     onSelection(ids) when the set of trials ticked for the comparison changes (at most MAX_SELECTED)
+//
+// Sorting is done by the server (GET /api/trials?sort=&order=) when its OpenAPI schema offers
+// `sort`; otherwise the table sorts the newest CLIENT_SORT_LIMIT trials itself and says so.
+
+import { api, errorText, query } from "./api.js";
+import { onState } from "./state.js";
+import { $, confirmDialog, el, fmt } from "./ui.js";
+
+const EXPORT_FORMATS = ["csv", "json", "mcap", "zip"];
+export const MAX_SELECTED = 10;
+const CLIENT_SORT_LIMIT = 500;
+
+/** [key, header, sort key or null, cell text] */
+const COLUMNS = [
+  ["id", "Trial", "id", (t) => String(t.id)],
+  ["subject", "Subject", "subject", (t) => t.subject || "–"],
+  ["condition", "Condition", null, (t) => t.condition || "–"],
+  ["state", "State", "state", (t) => t.state],
+  ["created", "Created", "created_at", (t) => new Date(t.created_at).toLocaleString()],
+  ["duration", "Duration [s]", "duration", (t) => fmt(duration(t), 1)],
+  ["peak", "Peak force [N]", "peak_force_n", (t) => fmt(t.metrics?.peak_force_n, 2)],
+  ["fracture", "Fracture force [N]", "fracture_force_n", (t) => fmt(t.metrics?.fracture_force_n, 2)],
+  ["plunge", "Plunge [mm]", "plunge_depth_mm", (t) => fmt(t.metrics?.plunge_depth_mm, 1)],
+  ["ttf", "Time to fracture [s]", "fracture_time_s", (t) => fmt(t.metrics?.fracture_time_s, 2)],
+  ["rmsd", "Tracking RMSD [%]", "rmsd_percent", (t) => fmt(t.metrics?.rmsd_percent, 2)],
+];
+
+const selected = new Set();
+const view = { sort: "created_at", order: "desc", offset: 0, limit: 25, total: 0 };
+let serverSorts = null; // true/false once the OpenAPI schema was read
+let onSelection = () => undefined;
+
+function duration(t) {
+  if (!t.started_at || !t.ended_at) return null;
+  return (new Date(t.ended_at) - new Date(t.started_at)) / 1000;
+}
+
+function sortValue(t, key) {
+  if (key === "id") return t.id;
+  if (key === "created_at") return new Date(t.created_at).getTime();
+  if (key === "duration") return duration(t);
+  if (key === "subject" || key === "state") return t[key] ?? "";
+  return t.metrics?.[key] ?? null;
+}
+
+function compare(a, b, key, order) {
+  const va = sortValue(a, key);
+  const vb = sortValue(b, key);
+  if (va == null && vb == null) return b.id - a.id;
+  if (va == null) return 1; // missing values last, whatever the order
+  if (vb == null) return -1;
+  const c = typeof va === "string" ? va.localeCompare(vb) : va - vb;
+  return (order === "asc" ? c : -c) || b.id - a.id;
+}
+
+async function detectServerSort() {
+  if (serverSorts !== null) return serverSorts;
+  try {
+    const openapi = await api("/openapi.json");
+    const params = openapi.paths?.["/api/trials"]?.get?.parameters ?? [];
+    serverSorts = params.some((p) => p.name === "sort");
+  } catch {
+    serverSorts = false;
+  }
+  return serverSorts;
+}
+
+function renderHead() {
+  const row = $("#trial-table thead tr");
+  const headers = [el("th", { scope: "col" }, el("span", { class: "visually-hidden", text: "Compare" }), "✓")];
+  for (const [key, label, sortKey] of COLUMNS) {
+    if (!sortKey) {
+      headers.push(el("th", { scope: "col", text: label }));
+      continue;
+    }
+    const active = view.sort === sortKey;
+    const button = el("button", { type: "button", class: "sort", "data-sort": sortKey },
+      label, el("span", { class: "sort-mark", "aria-hidden": "true", text: active ? (view.order === "asc" ? " ▲" : " ▼") : "" }));
+    button.addEventListener("click", () => {
+      view.order = active && view.order === "desc" ? "asc" : active ? "desc" : ["subject", "state"].includes(sortKey) ? "asc" : "desc";
+      view.sort = sortKey;
+      view.offset = 0;
+      refresh();
+    });
+    headers.push(el("th", { scope: "col", "data-col": key, "aria-sort": active ? (view.order === "asc" ? "ascending" : "descending") : "none" }, button));
+  }
+  headers.push(el("th", { scope: "col", text: "Export" }), el("th", { scope: "col" }, el("span", { class: "visually-hidden", text: "Delete" })));
+  row.replaceChildren(...headers);
+}
+
+function row(trial) {
+  const box = el("input", { type: "checkbox", "aria-label": `compare trial ${trial.id}`, checked: selected.has(trial.id) });
+  box.disabled = trial.state === "pending" || (!selected.has(trial.id) && selected.size >= MAX_SELECTED);
+  box.addEventListener("change", () => toggle(trial.id, box.checked));
+  const exports = el("td", { class: "exports" }, ...EXPORT_FORMATS.map((format) => el("a", {
+    href: `/api/trials/${trial.id}/export?format=${format}`, download: "", "data-format": format,
+    "aria-label": `trial ${trial.id} as ${format}`, text: format })));
+  const del = el("button", { type: "button", class: "small danger", "data-needs-server": true, text: "Delete", "aria-label": `Delete trial ${trial.id}` });
+  del.disabled = trial.state === "running";
+  del.addEventListener("click", () => remove(trial.id));
+  return el("tr", { "data-trial": trial.id, "data-state": trial.state },
+    el("td", {}, box), ...COLUMNS.map(([key, , , text]) => el("td", { "data-col": key, text: text(trial) })), exports, el("td", {}, del));
+}
+
+async function fetchPage(filters) {
+  if (await detectServerSort()) {
+    const page = await api(`/api/trials${query({ ...filters, sort: view.sort, order: view.order, offset: view.offset, limit: view.limit })}`);
+    return { items: page.items, total: page.total, note: "" };
+  }
+  const page = await api(`/api/trials${query({ ...filters, limit: CLIENT_SORT_LIMIT })}`);
+  const items = [...page.items].sort((a, b) => compare(a, b, view.sort, view.order));
+  const note = page.total > CLIENT_SORT_LIMIT ? ` (sorted among the newest ${CLIENT_SORT_LIMIT})` : "";
+  return { items: items.slice(view.offset, view.offset + view.limit), total: Math.min(page.total, CLIENT_SORT_LIMIT), realTotal: page.total, note };
+}
+
+export async function refresh() {
+  const form = $("#filter-form");
+  view.limit = Number(form.limit.value);
+  const filters = { subject: form.subject.value.trim(), state: form.state.value };
+  renderHead();
+  try {
+    const page = await fetchPage(filters);
+    view.total = page.total;
+    if (view.offset >= page.total && page.total > 0) {
+      view.offset = Math.max(0, Math.floor((page.total - 1) / view.limit) * view.limit);
+      return refresh();
+    }
+    $("#trial-table tbody").replaceChildren(...page.items.map(row));
+    const first = page.total ? view.offset + 1 : 0;
+    const last = view.offset + page.items.length;
+    $("#table-msg").textContent = page.total ? `${first}–${last} of ${page.realTotal ?? page.total} trials${page.note}` : "No trials match.";
+    $("#page-prev").disabled = view.offset === 0;
+    $("#page-next").disabled = last >= page.total;
+  } catch (error) {
+    $("#table-msg").textContent = errorText(error);
+  }
+  return undefined;
+}
+
+function toggle(id, on) {
+  if (on && selected.size < MAX_SELECTED) selected.add(id);
+  else selected.delete(id);
+  onSelection([...selected]);
+  refresh();
+}
+
+async function remove(id) {
+  if (!(await confirmDialog(`Delete trial ${id} and its samples? This cannot be undone.`))) return;
+  try {
+    await api(`/api/trials/${id}`, { method: "DELETE", auth: true });
+    if (selected.delete(id)) onSelection([...selected]);
+    $("#table-msg").textContent = `Deleted trial ${id}.`;
+  } catch (error) {
+    $("#table-msg").textContent = errorText(error);
+  }
+  await refresh();
+}
+
+export function initTrials(ctx) {
+  onSelection = ctx.onSelection;
+  $("#filter-form").addEventListener("submit", (event) => {
+    event.preventDefault();
+    view.offset = 0;
+    refresh();
+  });
+  $("#page-prev").addEventListener("click", () => {
+    view.offset = Math.max(0, view.offset - view.limit);
+    refresh();
+  });
+  $("#page-next").addEventListener("click", () => {
+    view.offset += view.limit;
+    refresh();
+  });
+  let seen = "";
+  onState((state) => {
+    const key = state.trial ? `${state.trial.id}:${state.trial.state}` : "";
+    if (key !== seen && ctx.visible()) refresh();
+    seen = key;
+  });
+  return {
+    refresh,
+    selected,
+    clearSelection: () => {
+      selected.clear();
+      onSelection([]);
+      refresh();
+    },
+  };
+}
