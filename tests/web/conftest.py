@@ -59,43 +59,68 @@ class Server:
             return int(exc.code)
 
 
-def _wait_healthy(server: Server, proc: subprocess.Popen[bytes], log: Path) -> None:
-    deadline = time.monotonic() + SERVER_START_S
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            pytest.fail(f"sinusim serve exited with {proc.returncode}:\n{log.read_text()[-3000:]}")
-        try:
-            server.request("GET", "/api/health")
+class ServeProcess:
+    """``sinusim serve`` as a subprocess on fixed ports and a data dir, so that it can be killed and started again."""
+
+    def __init__(self, data_dir: Path, *, controller: str = "pd") -> None:
+        self.data_dir = data_dir
+        self.port, self.viser_port = free_port(), free_port()
+        self.controller = controller
+        self.log = data_dir / "serve.log"
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.server = Server(f"http://127.0.0.1:{self.port}", TOKEN)
+
+    def start(self) -> Server:
+        env = {**os.environ, "SINUSIM_INSTRUCTOR_TOKEN": TOKEN}
+        cmd = [
+            sys.executable, "-m", "sinusim.cli", "serve", "--port", str(self.port), "--viser-port", str(self.viser_port),
+            "--controller", self.controller, "--data-dir", str(self.data_dir),
+        ]
+        with self.log.open("ab") as out:
+            self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
+        deadline = time.monotonic() + SERVER_START_S
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                pytest.fail(f"sinusim serve exited with {self.proc.returncode}:\n{self.log.read_text()[-3000:]}")
+            try:
+                self.server.request("GET", "/api/health")
+                return self.server
+            except OSError:
+                time.sleep(0.3)
+        pytest.fail(f"sinusim serve did not answer within {SERVER_START_S} s:\n{self.log.read_text()[-3000:]}")
+
+    def kill(self) -> None:
+        """SIGKILL, as a crash or a pulled plug would end it."""
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait()
+
+    def stop(self) -> None:
+        if self.proc is None or self.proc.poll() is not None:
             return
-        except OSError:
-            time.sleep(0.3)
-    pytest.fail(f"sinusim serve did not answer within {SERVER_START_S} s:\n{log.read_text()[-3000:]}")
+        self.proc.terminate()
+        try:
+            self.proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
 
 
 @pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+def serve(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServeProcess]:
     """The real server on free ports with a temporary data dir, the sim device and the PD controller."""
-    data_dir = tmp_path_factory.mktemp("data")
-    port, viser_port = free_port(), free_port()
-    log = data_dir / "serve.log"
-    env = {**os.environ, "SINUSIM_INSTRUCTOR_TOKEN": TOKEN}
-    cmd = [
-        sys.executable, "-m", "sinusim.cli", "serve", "--port", str(port), "--viser-port", str(viser_port),
-        "--controller", "pd", "--data-dir", str(data_dir),
-    ]
-    with log.open("wb") as out:
-        proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
-    srv = Server(f"http://127.0.0.1:{port}", TOKEN)
+    process = ServeProcess(tmp_path_factory.mktemp("data"))
+    process.start()
     try:
-        _wait_healthy(srv, proc, log)
-        yield srv
+        yield process
     finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
+        process.stop()
+
+
+@pytest.fixture(scope="module")
+def server(serve: ServeProcess) -> Server:
+    """The running server of ``serve``."""
+    return serve.server
 
 
 @pytest.fixture(scope="module")

@@ -107,6 +107,7 @@ function makeView(el, opts, build) {
   canvasBox.className = "plot-canvas";
   el.append(canvasBox);
   const view = { el, paused: false, zoomed: false, data: null, cursorIdx: null, onChange: null };
+  el.plotView = view; // reachable from the element (other modules, tests)
   el.append(buildReadout(view, opts.series, opts.xLabel, opts.xUnit));
   el.tabIndex = 0;
   el.setAttribute("role", "group");
@@ -136,6 +137,12 @@ function makeView(el, opts, build) {
     view.updateReadout();
   };
   view.pause = () => {
+    // The telemetry window grows its arrays in place: freeze a copy, or a redraw would show new data.
+    const copy = (d) => (Array.isArray(d) ? d.map(copy) : d);
+    if (view.data && !view.paused) {
+      view.data = copy(view.data);
+      view.plot.setData(view.data, false);
+    }
     view.paused = true;
     view.onChange?.();
   };

@@ -121,9 +121,9 @@ export async function refresh() {
   const form = $("#filter-form");
   view.limit = Number(form.limit.value);
   const filters = { subject: form.subject.value.trim(), state: form.state.value };
-  renderHead();
   try {
     const page = await fetchPage(filters);
+    renderHead(); // with the rows, so the marked column always matches their order
     view.total = page.total;
     if (view.offset >= page.total && page.total > 0) {
       view.offset = Math.max(0, Math.floor((page.total - 1) / view.limit) * view.limit);
@@ -136,6 +136,7 @@ export async function refresh() {
     $("#page-prev").disabled = view.offset === 0;
     $("#page-next").disabled = last >= page.total;
   } catch (error) {
+    renderHead();
     $("#table-msg").textContent = errorText(error);
   }
   return undefined;
