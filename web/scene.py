@@ -60,7 +60,7 @@ CAMERA_LOOK_AT: tuple[float, float, float] = (0.0, 0.0, 1.8)
 CAMERA_FOV_DEG: float = 55.0
 #: Where the labels sit: beside the plate, on the camera's side, whatever the tool does [scene units].
 FORCE_LABEL_POSITION: tuple[float, float, float] = (PLATE_HALF, -PLATE_HALF, 0.9)
-PHASE_LABEL_POSITION: tuple[float, float, float] = (-PLATE_HALF, PLATE_HALF, 1.6)
+PHASE_LABEL_POSITION: tuple[float, float, float] = (-PLATE_HALF, -PLATE_HALF, 0.6)
 
 PHASE_LABELS: dict[str, str] = {"no_contact": "no contact", "loading": "loading", "fractured": "FRACTURED"}
 PHASE_COLORS: dict[str, tuple[int, int, int]] = {

@@ -18,6 +18,7 @@ from typing import Any
 
 import pytest
 
+from sinusim.controller.paper import GRAM_FORCE_N
 from tests.web.conftest import REPO, Server, pixels
 
 pytestmark = pytest.mark.browser
@@ -60,7 +61,7 @@ def open_page(browser: Any, server: Server, width: int, height: int) -> tuple[An
     page = context.new_page()
     console = Console(page)
     page.goto(server.base + "/")
-    page.wait_for_selector('#statusbar [data-key="ws"]:text("connected")')
+    page.wait_for_function("() => document.body.dataset.connection === 'online'")
     return context, page, console
 
 
@@ -180,24 +181,24 @@ def test_instructor_params_validation_and_delete(narrow: tuple[Any, Console], in
     assert page.is_hidden("#push-hint")
     sign_in(page, interactive.token)
 
-    page.click('#param-tabs button[data-group="tissue"]')
+    page.click("#param-tab-tissue")
     form = page.locator('form[data-group="tissue"]')
     assert form.is_visible() and page.is_hidden('form[data-group="controller"]')
-    k = form.locator('[data-path="relaxation_k"]')
-    new_k = interactive.request("GET", "/api/params")["tissue"]["relaxation_k"] + 1.5
-    k.fill(str(new_k))
+    surface = form.locator('[data-path="surface_position_mm"]')
+    page.wait_for_function("() => document.querySelector('[data-path=surface_position_mm]').value !== ''")
+    new_surface = interactive.request("GET", "/api/params")["tissue"]["surface_position_mm"] + 1.5
+    surface.fill(str(new_surface))
     form.locator("button[type=submit]").click()
     page.wait_for_selector('form[data-group="tissue"] .form-msg:text("Applied")')
-    assert interactive.request("GET", "/api/params")["tissue"]["relaxation_k"] == pytest.approx(new_k)
+    assert interactive.request("GET", "/api/params")["tissue"]["surface_position_mm"] == pytest.approx(new_surface)
 
-    k.fill("-5")
+    surface.fill("-500")
     form.locator("button[type=submit]").click()
-    error = form.locator('.field[data-field="relaxation_k"] .ferror')
-    error.wait_for()
-    page.wait_for_function("() => document.querySelector('.field[data-field=relaxation_k] .ferror').textContent !== ''")
-    assert "greater than 0" in error.text_content()
-    assert "invalid" in (form.locator('.field[data-field="relaxation_k"]').get_attribute("class") or "")
-    assert interactive.request("GET", "/api/params")["tissue"]["relaxation_k"] == pytest.approx(new_k)
+    error = form.locator('.field[data-field="surface_position_mm"] .ferror')
+    page.wait_for_function("() => document.querySelector('.field[data-field=surface_position_mm] .ferror').textContent !== ''")
+    assert "greater than or equal to -50" in error.text_content()
+    assert "invalid" in (form.locator('.field[data-field="surface_position_mm"]').get_attribute("class") or "")
+    assert interactive.request("GET", "/api/params")["tissue"]["surface_position_mm"] == pytest.approx(new_surface)
     page.screenshot(path=str(screenshots / "instructor-768-validation.png"), full_page=True)
 
     doomed = interactive.request("POST", "/api/trials", {"subject": "to-delete", "condition": "", "notes": ""})
@@ -260,9 +261,9 @@ def test_overlay_presets_and_paper_defaults(wide: tuple[Any, Console], interacti
     page.click("#filter-form button[type=submit]")
     for trial_id in ids:
         page.locator(f'#trial-table tr[data-trial="{trial_id}"] input[type=checkbox]').check()
-    page.wait_for_selector(f'#overlay-ids:text("trials {ids[0]} and {ids[1]}")')
-    page.wait_for_selector(f'#plot-ov-force .u-legend :text("trial {ids[1]}")')
-    page.wait_for_selector(f'#plot-ov-disp .u-legend :text("trial {ids[0]}")')
+    page.wait_for_selector(f'#overlay-ids:text("2 trials: {ids[0]}, {ids[1]}")')
+    page.wait_for_selector(f'#plot-ov-force .readout-item:text("trial {ids[1]}")')
+    page.wait_for_selector(f'#plot-ov-disp .readout-item:text("trial {ids[0]}")')
     page.screenshot(path=str(screenshots / "overlay-1280.png"), full_page=True)
 
     tissue = interactive.request("GET", "/api/params")["tissue"]
@@ -273,10 +274,11 @@ def test_overlay_presets_and_paper_defaults(wide: tuple[Any, Console], interacti
     page.click('#preset-list li[data-preset="browser-preset"] button:text("Load")')
     page.wait_for_selector('#preset-msg:text("Loaded")')
     assert interactive.request("GET", "/api/params")["tissue"] == tissue
-    assert float(page.input_value('form[data-group="tissue"] [data-path="relaxation_k"]')) == pytest.approx(tissue["relaxation_k"])
+    shown_k = float(f"{tissue['relaxation_k'] * GRAM_FORCE_N:.6g}")  # shown in N/mm
+    page.wait_for_function(f"() => Number(document.querySelector('form[data-group=tissue] [data-path=relaxation_k]').value) === {shown_k}")
 
     page.click("#btn-defaults")
-    page.wait_for_selector('#preset-msg:text("paper defaults")', timeout=60_000)
+    page.wait_for_selector('#preset-msg:text("paper\'s defaults")', timeout=60_000)
     defaults = interactive.request("GET", "/api/params/defaults")
     assert interactive.request("GET", "/api/params")["tissue"] == defaults["tissue"]
     assert console.unexpected() == []

@@ -593,12 +593,18 @@ def test_restart_mid_trial_disables_then_recovers_the_page_and_the_scene(
             live = [ws for ws in sockets if viser_port in ws.url and not ws.is_closed()]
             page.wait_for_timeout(300)
         assert live, [ws.url for ws in sockets]
-        frame.locator("canvas").first.wait_for(timeout=30_000)
-        page.wait_for_timeout(2000)
-        shot = page.locator("#scene-frame").screenshot()
-        px = pixels(shot)
-        assert len(set(px)) > 30, "the 3-D scene looks blank after the restart"
-        assert sum(1 for r, g, b in px if r > g + 40 and r > b + 40) > len(px) // 100, "no tissue plate in the scene"
+        deadline = time.monotonic() + 45
+        tissue, colours = 0, 0
+        while time.monotonic() < deadline:
+            px = pixels(page.locator("#scene-frame").screenshot())
+            colours = len(set(px))
+            tissue = sum(1 for r, g, b in px if r > g + 40 and r > b + 40)
+            if colours > 30 and tissue > len(px) // 100:
+                break
+            page.wait_for_timeout(1000)
+        page.screenshot(path=str(screenshots / "after-restart.png"))
+        assert colours > 30, "the 3-D scene looks blank after the restart"
+        assert tissue > len(px) // 100, "no tissue plate in the 3-D scene after the restart"
         assert console.unexpected() == []
     finally:
         context.close()

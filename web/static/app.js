@@ -16,6 +16,7 @@ import { onFrame, onWindow, startTelemetry } from "./telemetry.js";
 import { $, $$, announce } from "./ui.js";
 
 const PUSH_STEP_KEYS_N = 0.25;
+/** At most one push request per this interval [ms]. */
 const PUSH_SEND_MS = 50;
 /** After a local push change the slider follows this page, not the server, for this long [ms]. */
 const PUSH_LOCAL_MS = 800;
@@ -153,7 +154,8 @@ async function refreshTrend(subject) {
 
 // -- push -------------------------------------------------------------------------
 
-let pushTimer = null;
+let pushWanted = null; // the value to send next, or null
+let pushInFlight = false;
 let localPushUntil = 0;
 
 function showPush(value) {
@@ -161,20 +163,31 @@ function showPush(value) {
   $("#push-value").textContent = `${Number($("#push").value).toFixed(2)} N`;
 }
 
-function sendPush() {
-  pushTimer = null;
-  const push_n = Number($("#push").value);
-  api("/api/sim/push", { method: "POST", body: { push_n } }).catch((error) => {
-    $("#push-hint").hidden = false;
-    $("#push-hint").textContent = errorText(error);
-  });
+/** Send the wanted push, one request at a time, so the server never ends on an older value. */
+async function flushPush() {
+  pushInFlight = true;
+  while (pushWanted !== null) {
+    const push_n = pushWanted;
+    pushWanted = null;
+    try {
+      await api("/api/sim/push", { method: "POST", body: { push_n } });
+    } catch (error) {
+      pushWanted = null;
+      $("#push-hint").hidden = false;
+      $("#push-hint").textContent = errorText(error);
+    }
+    await new Promise((r) => setTimeout(r, PUSH_SEND_MS));
+  }
+  pushInFlight = false;
+  localPushUntil = performance.now() + PUSH_LOCAL_MS;
 }
 
 function setPush(value) {
   const slider = $("#push");
   showPush(Math.min(Number(slider.max), Math.max(0, value)));
   localPushUntil = performance.now() + PUSH_LOCAL_MS;
-  pushTimer ??= setTimeout(sendPush, PUSH_SEND_MS);
+  pushWanted = Number(slider.value);
+  if (!pushInFlight) flushPush();
 }
 
 function typingInField(target) {
@@ -196,7 +209,7 @@ function renderPush() {
   const state = serverState.current;
   const sim = state ? state.push_n !== null : true;
   const interactive = state?.operator_mode === "interactive";
-  if (state && state.push_n !== null && performance.now() > localPushUntil && pushTimer === null) showPush(state.push_n);
+  if (state && state.push_n !== null && !pushInFlight && performance.now() > localPushUntil) showPush(state.push_n);
   $("#push").disabled = !connection.online || !sim;
   const hint = $("#push-hint");
   hint.hidden = !state || (sim && interactive);
