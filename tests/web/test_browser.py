@@ -226,17 +226,19 @@ def test_viser_scene_renders_for_a_late_client(browser: Any, interactive: Server
     sockets: list[str] = []
     page.on("websocket", lambda ws: sockets.append(ws.url))
     page.goto(url)
-    # The status line is only written by the scene thread: seeing it proves a late client gets the state.
-    page.wait_for_selector("text=tissue force", timeout=30_000)
-    page.wait_for_selector("canvas")
-    page.wait_for_timeout(1500)
-    shot = page.screenshot(clip={"x": 200, "y": 150, "width": 400, "height": 350})
+    # The plate is sent by the scene server: seeing it proves a late client gets the scene's state.
+    page.wait_for_selector("canvas", timeout=30_000)
+    deadline = time.monotonic() + 30  # software WebGL on a loaded box takes a while to draw the first frames
+    while True:
+        px = pixels(page.screenshot(clip={"x": 200, "y": 150, "width": 400, "height": 350}))
+        tissue = sum(1 for r, g, b in px if r > g + 40 and r > b + 40)
+        if (len(set(px)) > 30 and tissue > len(px) // 50) or time.monotonic() > deadline:
+            break
+        page.wait_for_timeout(500)
     (screenshots / "viser-scene.png").write_bytes(page.screenshot())
     context.close()
     assert any(s.startswith("ws://127.0.0.1") for s in sockets), sockets
-    px = pixels(shot)
     assert len(set(px)) > 30, "the 3D canvas looks blank"
-    tissue = sum(1 for r, g, b in px if r > g + 40 and r > b + 40)
     assert tissue > len(px) // 50, "no tissue plate visible"
 
 

@@ -266,7 +266,7 @@ def test_status_bar_in_plain_words_with_details(wide: tuple[Any, Console], rig: 
     for term in ("Control loop", "Deadline misses", "Watchdog", "Haptic device", "Force sensor", "Controller", "Live data"):
         assert term in details
     assert "p99" not in details and " fb " not in details and "relaxed:" not in details
-    page.screenshot(path=str(DOCS_IMG / "status-details.png"), clip={"x": 740, "y": 0, "width": 700, "height": 520})
+    page.screenshot(path=str(DOCS_IMG / "status-details.png"), clip={"x": 740, "y": 0, "width": 700, "height": 640})
     assert (DOCS_IMG / "status-details.png").stat().st_size < DOCS_MAX_BYTES
     page.keyboard.press("Escape")
     assert page.is_hidden("#status-details")
