@@ -40,13 +40,13 @@ def _boot_id(app_state: Any) -> str:
 
 
 def _current_trial(runtime: Runtime, store: Store) -> TrialSummary | None:
-    """The running trial, else the newest one."""
+    """The running trial, else this station's newest one."""
     trial = None
     if (trial_id := runtime.active_trial_id) is not None:
         with contextlib.suppress(NotFoundError):
             trial = store.get_trial(trial_id)
     if trial is None:
-        items, _ = store.list_trials(limit=1)
+        items = store.list_trials(station=store.station, limit=1).items
         trial = items[0] if items else None
     if trial is None:
         return None

@@ -18,6 +18,7 @@ const CLIENT_SORT_LIMIT = 500;
 const COLUMNS = [
   ["id", "Trial", "id", (t) => String(t.id)],
   ["subject", "Subject", "subject", (t) => t.subject || "–"],
+  ["station", "Station", "station", (t) => t.station || "–"],
   ["condition", "Condition", null, (t) => t.condition || "–"],
   ["state", "State", "state", (t) => t.state],
   ["created", "Created", "created_at", (t) => new Date(t.created_at).toLocaleString()],
@@ -43,7 +44,7 @@ function sortValue(t, key) {
   if (key === "id") return t.id;
   if (key === "created_at") return new Date(t.created_at).getTime();
   if (key === "duration") return duration(t);
-  if (key === "subject" || key === "state") return t[key] ?? "";
+  if (key === "subject" || key === "state" || key === "station") return t[key] ?? "";
   return t.metrics?.[key] ?? null;
 }
 
