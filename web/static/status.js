@@ -72,6 +72,7 @@ export function overallState(h, { online, state, rate }) {
   if (h.loop.watchdog.tripped) return { word: "fault", reason: `The control loop missed too many deadlines in a row (${h.loop.watchdog.reason}); the motor force is held at zero until the next trial starts.` };
   if (["fault", "disconnected"].includes(h.device.state)) return { word: "fault", reason: `The haptic device is ${h.device.state}${h.device.reason ? `: ${h.device.reason}` : ""}.` };
   if (["fault", "disconnected"].includes(h.sensor.state)) return { word: "fault", reason: `The force sensor is ${h.sensor.state}${h.sensor.reason ? `: ${h.sensor.reason}` : ""}.` };
+  if (h.storage?.state === "fault") return { word: "fault", reason: `Trials cannot be saved: ${h.storage.reason}. A running trial is stopped; what was saved is kept.` };
   if (h.status === "fault") return { word: "fault", reason: safetyText(h.safety) || "The rig reports a fault." };
   if (h.redesign.state === "failed") return { word: "attention", reason: `The last controller redesign failed; the previous controller stays in use (${h.redesign.error}).` };
   if (h.safety) return { word: "attention", reason: safetyText(h.safety) };
@@ -108,6 +109,7 @@ function renderDetails(h, rate) {
     const r = h.redesign;
     const redesign = { idle: "none since the server started", running: `running (${Math.round(r.progress * 100)} %)`, done: `done: ${r.detail}`, failed: `failed: ${r.error}` }[r.state] ?? r.state;
     rows.push(row("Controller redesign", redesign, r.state === "failed" ? "warn" : "ok"));
+    if (h.storage) rows.push(row("Trial storage", `${h.storage.engine}${h.storage.station ? `, station ${h.storage.station}` : ""}: ${h.storage.state === "ok" ? "ok" : h.storage.reason}`, h.storage.state === "ok" ? "ok" : "bad"));
     if (h.safety) rows.push(row("Motor force", safetyText(h.safety), "warn"));
   }
   rows.push(row("Live data", telemetry.text === "connected" ? `connected, ${telemetry.fps} frames/s` : telemetry.text, telemetry.text === "connected" ? "ok" : "warn"));
