@@ -123,7 +123,13 @@ def test_trial_to_fracture_with_keys_then_export(
     for sel, png in before.items():
         assert canvas_png(page, sel) != png, f"{sel} did not redraw"
     page.wait_for_function("() => !document.querySelector('#scene-frame').hidden")
-    page.wait_for_timeout(1500)  # let the embedded scene draw the hole
+    deadline = time.monotonic() + 30  # let the embedded scene draw (software WebGL is slow on a loaded box)
+    while time.monotonic() < deadline:
+        px = pixels(page.locator("#scene-frame").screenshot())
+        if sum(1 for r, g, b in px if r > g + 40 and r > b + 40) > len(px) // 100:
+            break
+        page.wait_for_timeout(500)
+    page.evaluate("window.scrollTo(0, 0)")  # the frame screenshots scrolled; the sticky bar belongs on top
     DOCS_SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
     page.screenshot(path=str(DOCS_SCREENSHOT), full_page=True)
     assert DOCS_SCREENSHOT.stat().st_size < DOCS_SCREENSHOT_MAX_BYTES
