@@ -30,7 +30,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sinusim.controller.params import ControllerName, ControllerParams, RigParams
 from sinusim.server.auth import load_or_create_token
-from sinusim.server.routes import auth, health, params, presets, sim, subjects, telemetry, trials
+from sinusim.server.routes import auth, health, params, presets, sim, stations, subjects, telemetry, trials
 from sinusim.server.routes.telemetry import TelemetryHub
 from sinusim.server.runtime import Runtime, recover_trials
 from sinusim.server.runtime_types import RuntimeConfig
@@ -219,7 +219,7 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StorageError, _storage_error)
     app.add_exception_handler(RecordError, _record_error)
-    for module in (health, params, presets, trials, subjects, sim, telemetry, auth):
+    for module in (health, params, presets, trials, subjects, stations, sim, telemetry, auth):
         app.include_router(module.router)
     if static_dir is not None and (static_dir / "index.html").is_file():
         app.mount("/static", StaticFiles(directory=static_dir), name="static")

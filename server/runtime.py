@@ -398,7 +398,8 @@ class Runtime:
             if running is not None or self._trial is not None:
                 raise ConflictError(f"trial {running if running is not None else self.active_trial_id} is running")
             if trial.state != "pending":
-                raise ConflictError(f"trial {trial_id} is {trial.state}; only a pending trial can start")
+                where = f" on station {trial.station}" if trial.state == "running" else ""
+                raise ConflictError(f"trial {trial_id} is {trial.state}{where}; only a pending trial can start")
             params = self._params
             if self.rig is not None:
                 # Slow (plant build, profile file): here, not in the loop thread; the rig locks itself.

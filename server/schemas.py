@@ -291,3 +291,29 @@ class TelemetryHello(BaseModel):
     rate_hz: float
     frame_rate_hz: float
     fields: list[str]
+
+
+# -- stations ---------------------------------------------------------------------------
+class StationTrial(BaseModel):
+    id: int
+    state: TrialState
+    subject: str = Field(description="The trainee of that trial.")
+
+
+class StationPublic(BaseModel):
+    """One station (`sinusim serve --station NAME`) of the store."""
+
+    name: str
+    url: str = Field(description="Its live dashboard.")
+    host: str
+    online: bool = Field(description="Its heartbeat (every 2 s) is younger than 10 s and it did not stop.")
+    heartbeat_at: datetime
+    heartbeat_age_s: float = Field(description="Seconds since its last heartbeat [s].")
+    started_at: datetime
+    this: bool = Field(description="The station answering this request.")
+    trial: StationTrial | None = Field(description="Its running trial, else its latest; null if it has none.")
+
+
+class StationsPublic(BaseModel):
+    items: list[StationPublic]
+    station: str = Field(description="The name of the station answering.")

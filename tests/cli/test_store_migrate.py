@@ -1,0 +1,75 @@
+"""``sinusim store migrate``: a station's SQLite history into PostgreSQL, twice, nothing duplicated."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from sinusim.cli.main import main
+from sinusim.controller.params import RigParams
+from sinusim.server.schemas import EventCreate, SubjectCreate, TrialCreate
+from sinusim.server.storage import open_store, utc_now
+from tests.server.test_storage import _calibration, _row
+
+
+def _history(url: str) -> dict[str, int]:
+    store = open_store(url, station="rig-1")
+    store.put_preset("soft", RigParams())
+    ann = store.create_subject(SubjectCreate(name="ann"))
+    store.set_subject_calibration(ann.id, _calibration())
+    ids = []
+    for i in range(3):
+        trial = store.create_trial(TrialCreate(subject="ann", notes=f"n{i}"), RigParams())
+        store.claim_trial(trial.id)
+        store.set_trial_state(trial.id, "running", started_at=utc_now(), rate_hz=200.0)
+        store.add_batch({trial.id: (0, [_row(k * 0.005) for k in range(100 * (i + 1))])},
+                        [EventCreate(trial_id=trial.id, t=0.0, kind="started", detail="x")])
+        store.set_trial_state(trial.id, "completed", ended_at=utc_now())
+        ids.append(trial.id)
+    store.close()
+    return {"trials": 3, "samples": 600, "events": 3}
+
+
+def _report(capsys: pytest.CaptureFixture[str], args: list[str]) -> dict:  # type: ignore[type-arg]
+    assert main(["store", "migrate", *args, "--json"]) == 0
+    return json.loads(capsys.readouterr().out)
+
+
+def test_migrate_copies_once_and_verifies(tmp_path: Path, pg_cluster, capsys: pytest.CaptureFixture[str]) -> None:  # type: ignore[no-untyped-def]
+    source = f"sqlite:///{tmp_path}/rig-1.db"
+    expected = _history(source)
+    target = pg_cluster.create_database()
+    lab = open_store(target, station="rig-2")  # the lab database already has another station's subject
+    lab.create_subject(SubjectCreate(name="ann"))
+    lab.create_trial(TrialCreate(subject="other"), RigParams())
+    first = _report(capsys, ["--from", source, "--to", target])
+    assert first["verified"] and first["mismatches"] == []
+    assert {k: first["copied"][k] for k in expected} == expected
+    assert first["copied"]["presets"] == 1 and first["copied"]["calibrations"] == 1
+    assert first["present"]["subjects"] == 1 and first["copied"]["subjects"] == 0  # matched by name
+    second = _report(capsys, ["--from", source, "--to", target])
+    assert second["verified"] and all(n == 0 for n in second["copied"].values())
+    assert second["present"]["trials"] == 3 and second["present"]["calibrations"] == 1
+    page = lab.list_trials(station="rig-1", sort="id", order="asc")
+    assert page.total == 3 and [t.sample_count for t in page.items] == [100, 200, 300]
+    assert [t.notes for t in page.items] == ["n0", "n1", "n2"]
+    src = open_store(source, station="rig-1")
+    for copied, original in zip(page.items, src.list_trials(sort="id", order="asc").items):
+        assert lab.samples(copied.id) == src.samples(original.id)
+        assert copied.events == original.events and copied.created_at == original.created_at
+    assert lab.list_trials().total == 4  # the lab's own trial is still there, once
+    ann = next(s for s in lab.list_subjects() if s.name == "ann")
+    assert [c.station for c in lab.calibrations(ann.id)] == ["rig-1"]
+
+
+def test_migrate_refuses_a_source_with_a_running_trial(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    source = f"sqlite:///{tmp_path}/s.db"
+    store = open_store(source, station="rig-1")
+    store.claim_trial(store.create_trial(TrialCreate(), RigParams()).id)
+    store.close()
+    assert main(["store", "migrate", "--from", source, "--to", f"sqlite:///{tmp_path}/t.db"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "marked running" in err
+    assert main(["store", "migrate", "--from", "mysql://x", "--to", source]) == 2
