@@ -3,6 +3,7 @@
 import { api, errorText, query, token } from "./api.js";
 import { clearErrors, fillForm, groupForm, readForm, showErrors } from "./params.js";
 import { xyPlot } from "./plots.js";
+import { initLab } from "./lab.js";
 
 const GROUPS = ["tissue", "controller", "observer", "operator", "virtual_tool"];
 const EXPORT_FORMATS = ["csv", "json", "mcap", "zip"];
@@ -229,6 +230,7 @@ function trialRow(trial) {
   tr.append(
     overlayCell(trial),
     cell(trial.id),
+    cell(trial.station),
     cell(trial.subject),
     cell(trial.condition),
     cell(trial.state),
@@ -243,11 +245,13 @@ function trialRow(trial) {
 
 async function refreshTrials() {
   const form = $("#filter-form");
-  const filters = { subject: form.subject.value.trim(), state: form.state.value, limit: 100 };
+  const filters = { subject: form.subject.value.trim(), state: form.state.value, station: form.station.value.trim(),
+                    limit: 100 };
   try {
     const page = await api(`/api/trials${query(filters)}`);
     $("#trial-table tbody").replaceChildren(...page.items.map(trialRow));
-    $("#table-msg").textContent = `${page.items.length} of ${page.total} trials`;
+    const unreadable = page.unreadable?.length ? `; ${page.unreadable.length} unreadable (ids ${page.unreadable.join(", ")})` : "";
+    $("#table-msg").textContent = `${page.items.length} of ${page.total} trials, all stations${unreadable}`;
   } catch (error) {
     $("#table-msg").textContent = errorText(error);
   }
@@ -573,6 +577,7 @@ export async function initInstructor(ctx) {
     refreshTrials();
   });
   await buildParamForms(ctx);
+  initLab($("#lab-card"));
   subjectsCtx = ctx;
   refreshAll = () => Promise.all([refreshParams(), refreshPresets(ctx), refreshTrials(), refreshSubjects()]);
   const stored = token.get();

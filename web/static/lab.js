@@ -21,8 +21,7 @@ function render(card, data) {
     row.dataset.station = s.name;
     const name = cell(row, s.name + (s.this ? " (this station)" : ""));
     name.title = s.host;
-    const state = cell(row, s.online ? "online" : "offline");
-    state.innerHTML = "";
+    const state = row.insertCell();
     const chip = document.createElement("span");
     chip.className = `chip${s.online ? " ok" : ""}`;
     chip.textContent = s.online ? "online" : "offline";
