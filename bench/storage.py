@@ -120,8 +120,10 @@ def seed_trials(store: Store, *, n_trials: int, n_subjects: int, n_stations: int
     with store._write() as conn:  # noqa: SLF001 - seeding below the repository, for speed
         for k in range(0, len(rows), 1000):
             conn.execute(insert(trials), rows[k:k + 1000])
-    with store.engine.begin() as conn:
-        conn.execute(text("ANALYZE"))
+    # What autovacuum (PostgreSQL) keeps up in a running lab: statistics, and the visibility map that lets a
+    # count use an index-only scan.
+    with store.engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
+        conn.execute(text("VACUUM ANALYZE" if store.url.engine == "postgresql" else "ANALYZE"))
 
 
 def _timed(fn: Callable[[], object], repeats: int) -> dict[str, float]:
@@ -134,19 +136,13 @@ def _timed(fn: Callable[[], object], repeats: int) -> dict[str, float]:
     return stats_ms(times)
 
 
-def cohort(store: Store) -> dict[str, dict[str, float]]:
-    """The cohort view's aggregation: per trainee, trials, last and best peak force, passes of plunge < 2 mm."""
-    summaries, _ = store.trial_summaries(state="completed")
-    out: dict[str, dict[str, float]] = {}
-    for s in summaries:
-        if s.metrics is None:
-            continue
-        row = out.setdefault(s.subject, {"trials": 0, "last_peak_n": 0.0, "best_rmsd": float("inf"), "passes": 0})
-        row["trials"] += 1
-        row["last_peak_n"] = s.metrics.peak_force_n
-        row["best_rmsd"] = min(row["best_rmsd"], s.metrics.rmsd_percent or float("inf"))
-        row["passes"] += int((s.metrics.plunge_depth_mm or 0.0) < 2.0)
-    return out
+#: The metrics of the cohort view's columns (trainees x metrics: last, best, trend).
+COHORT_METRICS = ("peak_force_n", "fracture_force_n", "plunge_depth_mm", "fracture_time_s", "rmsd_percent")
+
+
+def cohort(store: Store) -> int:
+    """The cohort view's query: per trainee, each metric's last, min, max and mean; the trainees."""
+    return len(store.cohort(metrics=COHORT_METRICS))
 
 
 def _plan(store: Store) -> list[str]:

@@ -19,7 +19,8 @@ from sqlalchemy import func, insert, select
 from sinusim.server.schemas import SAMPLE_FIELDS, TrialPublic
 from sinusim.server.storage.errors import RecordError
 from sinusim.server.storage.repository import Store
-from sinusim.server.storage.tables import calibrations, events, presets, samples, subjects, trials
+from sinusim.server.storage.tables import calibrations, events, metric_values, presets, samples, subjects, trials
+from sinusim.server.storage.trials import metric_value_rows
 
 _SAMPLE_BATCH = 5000
 
@@ -68,6 +69,8 @@ def _copy_trial(src: Store, dst: Store, trial: TrialPublic, station: str, report
                                            for i, r in enumerate(batch)])
             step += len(batch)
         conn.execute(trials.update().where(trials.c.id == new_id).values(sample_count=step))
+        if values := metric_value_rows(conn.execute(select(trials).where(trials.c.id == new_id)).one()):
+            conn.execute(insert(metric_values), values)
         dst._get_trial(conn, new_id)  # noqa: SLF001 - validated as the API reads it, inside the transaction
     report.copied["events"] += len(trial.events)
     report.copied["samples"] += step

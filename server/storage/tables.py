@@ -53,6 +53,22 @@ events = Table(
     sqlite_autoincrement=True,
 )
 
+# Each numeric (or boolean, as 0/1) metric of a trial as a row, with the trial's fields the listings filter
+# on: sorting 10,000 trials by a metric, or the cohort view's per-trainee statistics, read this narrow table
+# instead of parsing every trial's metrics JSON. Kept by the repository in the transaction that sets the metrics.
+metric_values = Table(
+    "metric_values", metadata,
+    Column("trial_id", RowIdType, ForeignKey("trials.id", ondelete="CASCADE"), primary_key=True),
+    Column("key", Text, primary_key=True),
+    Column("value", Float, nullable=False),
+    Column("subject", Text, nullable=False),
+    Column("station", Text, nullable=False),
+    Column("state", Text, nullable=False),
+    Column("created_at", UtcDateTime, nullable=False),
+    Index("metric_values_key_value", "key", "value"),
+    Index("metric_values_key_subject", "key", "subject", "created_at"),
+)
+
 _SAMPLE_TYPES = {"region": Integer, "phase": Text, "status": Text}
 
 samples = Table(

@@ -17,7 +17,7 @@ from datetime import datetime
 from typing import Any, Literal, get_args
 
 from pydantic import TypeAdapter, ValidationError
-from sqlalchemy import ColumnElement, Connection, Row, Select, and_, func, insert, select, true, update
+from sqlalchemy import ColumnElement, Connection, Row, and_, case, func, insert, select, true, update
 from sqlalchemy import exc as sa_exc
 
 from sinusim.controller.params import RigParams
@@ -32,7 +32,7 @@ from sinusim.server.schemas import (
 )
 from sinusim.server.storage.base import StoreBase, utc_now, valid_id, validated
 from sinusim.server.storage.errors import NotFoundError, RecordError, RunConflictError
-from sinusim.server.storage.tables import calibrations, events, samples, trials
+from sinusim.server.storage.tables import calibrations, events, metric_values, samples, trials
 
 log = logging.getLogger("sinusim.server.storage")
 
@@ -48,20 +48,28 @@ _COLUMN_SORTS: dict[str, ColumnElement[Any]] = {
 }
 
 
-def _metric_sort(name: str, annotation: Any) -> ColumnElement[Any] | None:
+_NOT_NULL_SORTS = frozenset(name for name, col in _COLUMN_SORTS.items() if not getattr(col, "nullable", True))
+
+
+def _metric_kind(annotation: Any) -> str | None:
+    """'number' (int, float or bool: a metric_values row), 'text', or None (not sortable)."""
     kinds = {a for a in (get_args(annotation) or (annotation,)) if a is not type(None)}
-    path = trials.c.metrics[name]
-    if kinds == {bool}:
-        return path.as_boolean()
-    if kinds <= {int, float}:
-        return path.as_float()
-    return path.as_string() if kinds == {str} else None
+    if kinds and kinds <= {int, float, bool}:
+        return "number"
+    return "text" if kinds == {str} else None
 
 
-_METRIC_SORTS = {name: expr for name, info in TrialMetrics.model_fields.items()
-                 if name not in _COLUMN_SORTS and (expr := _metric_sort(name, info.annotation)) is not None}
+_METRIC_KINDS = {name: kind for name, info in TrialMetrics.model_fields.items()
+                 if name not in _COLUMN_SORTS and (kind := _metric_kind(info.annotation)) is not None}
 #: What ``GET /api/trials?sort=`` accepts: trial columns and every metric key.
-TRIAL_SORT_KEYS: tuple[str, ...] = (*_COLUMN_SORTS, *_METRIC_SORTS)
+TRIAL_SORT_KEYS: tuple[str, ...] = (*_COLUMN_SORTS, *_METRIC_KINDS)
+
+
+def metric_value_rows(trial: Row[Any]) -> list[dict[str, Any]]:
+    """The ``metric_values`` rows of a trial row: each numeric or boolean metric (booleans as 0/1)."""
+    return [{"trial_id": trial.id, "key": key, "value": float(value), "subject": trial.subject,
+             "station": trial.station, "state": trial.state, "created_at": trial.created_at}
+            for key, value in (trial.metrics or {}).items() if isinstance(value, bool | int | float)]
 
 
 @dataclass(frozen=True)
@@ -118,13 +126,10 @@ class TrialsRepo(StoreBase):
     """Trials, events and samples."""
 
     # -- reading ---------------------------------------------------------------------------
-    def _events_of(self, conn: Connection, trial_ids: Sequence[int],
-                   page: Select[Any] | None = None) -> dict[int, list[EventPublic]]:
-        """The events of ``trial_ids``, or of the trials ``page`` selects (a subquery: no long IN list)."""
+    def _events_of(self, conn: Connection, trial_ids: Sequence[int]) -> dict[int, list[EventPublic]]:
         out: dict[int, list[EventPublic]] = {i: [] for i in trial_ids}
         if trial_ids:
-            which = (events.c.trial_id.in_(page.with_only_columns(trials.c.id).scalar_subquery()) if page is not None
-                     else events.c.trial_id == trial_ids[0] if len(trial_ids) == 1 else events.c.trial_id.in_(trial_ids))
+            which = events.c.trial_id == trial_ids[0] if len(trial_ids) == 1 else events.c.trial_id.in_(trial_ids)
             rows = conn.execute(select(events).where(which).order_by(events.c.trial_id, events.c.t, events.c.id))
             for row in rows:
                 if row.trial_id in out:
@@ -161,21 +166,32 @@ class TrialsRepo(StoreBase):
         order: Literal["asc", "desc"] = "desc", offset: int = 0, limit: int = 50,
     ) -> TrialPage:
         """A page of the trials of every station matching the filters, sorted (nulls last, then by id)."""
-        key = _COLUMN_SORTS.get(sort)
-        if key is None:
-            key = _METRIC_SORTS.get(sort)
-        if key is None:
+        if sort not in TRIAL_SORT_KEYS:
             raise ValueError(f"sort must be one of {', '.join(TRIAL_SORT_KEYS)}, got {sort!r}")
         if order not in ("asc", "desc"):
             raise ValueError(f"order must be asc or desc, got {order!r}")
         where = and_(true(), *self._filters(subject=subject, state=state, station=station, since=since, until=until))
+        source: Any = trials
+        if sort in _COLUMN_SORTS:
+            key = _COLUMN_SORTS[sort]
+        elif _METRIC_KINDS[sort] == "number":  # the narrow table, not each trial's JSON
+            values = metric_values.alias("v")
+            source = trials.outerjoin(values, and_(values.c.trial_id == trials.c.id, values.c.key == sort))
+            key = values.c.value
+        else:
+            key = trials.c.metrics[sort].as_string()
         direction = (lambda c: c.asc()) if order == "asc" else (lambda c: c.desc())
-        ordering = [direction(key).nulls_last()] + ([direction(trials.c.id)] if sort != "id" else [])
-        page = select(trials).where(where).order_by(*ordering).offset(offset).limit(limit)
+        # NULLS LAST only where a value can be missing: on a NOT NULL column it would keep PostgreSQL off the index.
+        first = direction(key).nulls_last() if sort not in _NOT_NULL_SORTS else direction(key)
+        ordering = [first] + ([direction(trials.c.id)] if sort != "id" else [])
+        # Sort the ids alone, then read the page's rows: sorting whole rows (params included) costs 3x more.
+        page = select(trials.c.id).select_from(source).where(where).order_by(*ordering).offset(offset).limit(limit)
         with self._read() as conn:
             total = int(conn.execute(select(func.count()).select_from(trials).where(where)).scalar_one())
-            rows = conn.execute(page).all()
-            trial_events = self._events_of(conn, [r.id for r in rows], page)
+            ids = list(conn.execute(page).scalars())
+            by_id = {r.id: r for r in conn.execute(select(trials).where(trials.c.id.in_(ids)))} if ids else {}
+            rows = [by_id[i] for i in ids if i in by_id]
+            trial_events = self._events_of(conn, ids)
         items, unreadable = [], []
         for row in rows:
             try:
@@ -209,33 +225,38 @@ class TrialsRepo(StoreBase):
                state: str | None = "completed") -> list[CohortRow]:
         """Per trainee, in SQL: trials, first and last time, and each numeric metric's last, min, max and mean.
 
-        Trials without metrics are left out. Two queries over the trials table, whatever its size.
+        Trials without metrics are left out. One query over the narrow ``metric_values`` table.
         """
-        exprs = {}
         for name in metrics:
-            info = TrialMetrics.model_fields.get(name)
-            kinds = {a for a in (get_args(info.annotation) or (info.annotation,))} - {type(None)} if info else set()
-            if not kinds or not kinds <= {int, float}:
+            if _METRIC_KINDS.get(name) != "number":
                 raise ValueError(f"cohort metrics must be numeric metric keys, got {name!r}")
-            exprs[name] = trials.c.metrics[name].as_float()
-        where = and_(trials.c.metrics.is_not(None),
-                     *self._filters(subject=None, state=state, station=station, since=None, until=None))
-        stats = [f(e).label(f"{kind}_{name}") for name, e in exprs.items()
-                 for kind, f in (("min", func.min), ("max", func.max), ("avg", func.avg))]
-        agg = select(trials.c.subject, func.count().label("n"), func.min(trials.c.created_at).label("first_at"),
-                     func.max(trials.c.created_at).label("last_at"), *stats).where(where).group_by(trials.c.subject)
-        rank = func.row_number().over(partition_by=trials.c.subject,
-                                      order_by=(trials.c.created_at.desc(), trials.c.id.desc())).label("rank")
-        ranked = select(trials.c.subject, *(e.label(name) for name, e in exprs.items()), rank).where(where).subquery()
+        v = metric_values
+        where = [v.c.key.in_(list(metrics))] + [c == x for c, x in ((v.c.state, state), (v.c.station, station))
+                                                if x is not None]
+        rank = func.row_number().over(partition_by=(v.c.subject, v.c.key),
+                                      order_by=(v.c.created_at.desc(), v.c.trial_id.desc())).label("rank")
+        ranked = select(v.c.subject, v.c.key, v.c.value, v.c.trial_id, v.c.created_at, rank).where(*where).subquery()
+        query = (select(ranked.c.subject, ranked.c.key, func.count(), func.min(ranked.c.value),
+                        func.max(ranked.c.value), func.avg(ranked.c.value),
+                        func.max(case((ranked.c.rank == 1, ranked.c.value))),
+                        func.min(ranked.c.created_at), func.max(ranked.c.created_at))
+                 .group_by(ranked.c.subject, ranked.c.key).order_by(ranked.c.subject))
         with self._read() as conn:
-            rows = conn.execute(agg.order_by(trials.c.subject)).all()
-            last = {r.subject: r for r in conn.execute(select(ranked).where(ranked.c.rank == 1))}
-        return [CohortRow(
-            subject=r.subject, trials=int(r.n), first_at=r.first_at, last_at=r.last_at,
-            last={m: getattr(last[r.subject], m) for m in exprs},
-            minimum={m: r._mapping[f"min_{m}"] for m in exprs}, maximum={m: r._mapping[f"max_{m}"] for m in exprs},
-            mean={m: float(v) if (v := r._mapping[f"avg_{m}"]) is not None else None for m in exprs},
-        ) for r in rows]
+            rows = conn.execute(query).all()
+        grouped: dict[str, list[Row[Any]]] = {}
+        for r in rows:
+            grouped.setdefault(r[0], []).append(r)
+        out = []
+        for subject, stats in grouped.items():
+            by_key = {r[1]: r for r in stats}
+            out.append(CohortRow(
+                subject=subject, trials=max(int(r[2]) for r in stats), first_at=min(r[7] for r in stats),
+                last_at=max(r[8] for r in stats),
+                minimum={m: by_key[m][3] if m in by_key else None for m in metrics},
+                maximum={m: by_key[m][4] if m in by_key else None for m in metrics},
+                mean={m: float(by_key[m][5]) if m in by_key else None for m in metrics},
+                last={m: by_key[m][6] if m in by_key else None for m in metrics}))
+        return out
 
     def running_trial_id(self, station: str | None = None) -> int | None:
         """The trial running on ``station`` (default: this one)."""
@@ -321,11 +342,16 @@ class TrialsRepo(StoreBase):
                 if not valid_id(trial_id) or conn.execute(
                         update(trials).where(trials.c.id == trial_id).values(**values)).rowcount == 0:
                     raise NotFoundError(f"trial {trial_id} not found")
-                times = conn.execute(select(trials.c.started_at, trials.c.ended_at)
-                                     .where(trials.c.id == trial_id)).one()
-                if times.started_at is not None and times.ended_at is not None:
+                row = conn.execute(select(trials).where(trials.c.id == trial_id)).one()
+                if row.started_at is not None and row.ended_at is not None:
                     conn.execute(update(trials).where(trials.c.id == trial_id).values(
-                        duration_s=(times.ended_at - times.started_at).total_seconds()))
+                        duration_s=(row.ended_at - row.started_at).total_seconds()))
+                if metrics is not None:
+                    conn.execute(metric_values.delete().where(metric_values.c.trial_id == trial_id))
+                    if rows := metric_value_rows(row):
+                        conn.execute(insert(metric_values), rows)
+                else:
+                    conn.execute(update(metric_values).where(metric_values.c.trial_id == trial_id).values(state=state))
                 return self._get_trial(conn, trial_id)
         except sa_exc.IntegrityError as exc:
             raise RunConflictError(f"station {self.station} already runs a trial") from exc
@@ -343,6 +369,7 @@ class TrialsRepo(StoreBase):
                 trials.c.state == "running", trials.c.station == self.station)).all()
             for trial_id, started_at in rows:
                 last = conn.execute(select(func.max(samples.c.t)).where(samples.c.trial_id == trial_id)).scalar()
+                conn.execute(update(metric_values).where(metric_values.c.trial_id == trial_id).values(state="aborted"))
                 conn.execute(update(trials).where(trials.c.id == trial_id).values(
                     state="aborted", ended_at=now,
                     duration_s=(now - started_at).total_seconds() if started_at is not None else None))

@@ -124,7 +124,7 @@ def test_serve_refuses_a_newer_database_in_one_line(tmp_path: Path) -> None:
 
 
 def test_the_migrations_have_one_head() -> None:
-    assert head_revision() == "0002"
+    assert head_revision() == "0003"
 
 
 def test_the_migrations_make_the_tables_the_code_describes(store_url: str) -> None:
@@ -149,7 +149,7 @@ def test_stations_starting_together_on_an_empty_postgresql_migrate_once(pg_clust
         t.start()
     for t in threads:
         t.join(60)
-    assert results == ["0002"] * 3
+    assert results == [head_revision()] * 3
 
 
 def test_database_files_are_private(tmp_path: Path) -> None:
@@ -158,3 +158,29 @@ def test_database_files_are_private(tmp_path: Path) -> None:
     for suffix in ("", "-wal", "-shm"):
         path = Path(f"{tmp_path}/p.db{suffix}")
         assert path.exists() and stat.S_IMODE(path.stat().st_mode) == 0o600, suffix
+
+
+def test_0003_backfills_the_metric_values_of_existing_trials(store_url: str) -> None:
+    from alembic import command
+
+    from sinusim.server.storage.engine import make_engine, parse_store_url
+    from sinusim.server.storage.migrate import alembic_config
+
+    engine, _ = make_engine(parse_store_url(store_url))
+    cfg = alembic_config()
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "0002")
+        metrics = {"peak_force_n": 6.5, "fracture_detected": True, "controller": "pd"}
+        conn.execute(text("INSERT INTO trials (subject, condition, notes, state, created_at, params, metrics, station) "
+                          "VALUES ('ann', '', '', 'completed', :t, :p, :m, 'rig')"),
+                     {"t": "2026-10-01T10:00:00.000000+00:00", "p": RigParams().model_dump_json(),
+                      "m": json.dumps(metrics)})
+    engine.dispose()
+    store = open_store(store_url, station="rig")
+    assert (store.revision_before, store.revision) == ("0002", "0003")
+    (row,) = store.cohort(metrics=["peak_force_n"], state=None)
+    assert (row.subject, row.trials, row.last["peak_force_n"]) == ("ann", 1, 6.5)
+    with store.engine.connect() as conn:
+        assert {k: v for k, v in conn.execute(text("SELECT key, value FROM metric_values"))} == {
+            "peak_force_n": 6.5, "fracture_detected": 1.0}  # numbers and booleans; text is not a value
