@@ -34,7 +34,8 @@ from sinusim.bench.timing import stats_ms
 from sinusim.controller.params import RigParams
 from sinusim.server.schemas import TrialCreate, TrialMetrics
 from sinusim.server.storage import SampleWriter, Store, open_store, utc_now
-from sinusim.server.storage.tables import trials
+from sinusim.server.storage.tables import metric_values, trials
+from sinusim.server.storage.trials import metric_value_rows
 
 SAMPLE = (0.0, -0.01, -0.011, 0.5, 0.2, 0.2, 0, "loading", 0.4, 0.01, "optimal")
 STREAM_HZ = 1000.0
@@ -120,6 +121,9 @@ def seed_trials(store: Store, *, n_trials: int, n_subjects: int, n_stations: int
     with store._write() as conn:  # noqa: SLF001 - seeding below the repository, for speed
         for k in range(0, len(rows), 1000):
             conn.execute(insert(trials), rows[k:k + 1000])
+        values = [v for row in conn.execute(select(trials)) for v in metric_value_rows(row)]
+        for k in range(0, len(values), 5000):
+            conn.execute(insert(metric_values), values[k:k + 5000])
     # What autovacuum (PostgreSQL) keeps up in a running lab: statistics, and the visibility map that lets a
     # count use an index-only scan.
     with store.engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
@@ -142,7 +146,10 @@ COHORT_METRICS = ("peak_force_n", "fracture_force_n", "plunge_depth_mm", "fractu
 
 def cohort(store: Store) -> int:
     """The cohort view's query: per trainee, each metric's last, min, max and mean; the trainees."""
-    return len(store.cohort(metrics=COHORT_METRICS))
+    rows = store.cohort(metrics=COHORT_METRICS)
+    if len(rows) != 100 or sum(r.trials for r in rows) != 10_000:
+        raise RuntimeError(f"cohort: {len(rows)} trainees, {sum(r.trials for r in rows)} trials")
+    return len(rows)
 
 
 def _plan(store: Store) -> list[str]:

@@ -66,7 +66,8 @@ metric_values = Table(
     Column("state", Text, nullable=False),
     Column("created_at", UtcDateTime, nullable=False),
     Index("metric_values_key_value", "key", "value"),
-    Index("metric_values_key_subject", "key", "subject", "created_at"),
+    # Covers the cohort view: by metric, state and trainee, in time order, with the value.
+    Index("metric_values_cohort", "key", "state", "subject", "created_at", "value"),
 )
 
 _SAMPLE_TYPES = {"region": Integer, "phase": Text, "status": Text}

@@ -233,17 +233,21 @@ class TrialsRepo(StoreBase):
         v = metric_values
         where = [v.c.key.in_(list(metrics))] + [c == x for c, x in ((v.c.state, state), (v.c.station, station))
                                                 if x is not None]
-        rank = func.row_number().over(partition_by=(v.c.subject, v.c.key),
-                                      order_by=(v.c.created_at.desc(), v.c.trial_id.desc())).label("rank")
-        ranked = select(v.c.subject, v.c.key, v.c.value, v.c.trial_id, v.c.created_at, rank).where(*where).subquery()
-        query = (select(ranked.c.subject, ranked.c.key, func.count(), func.min(ranked.c.value),
-                        func.max(ranked.c.value), func.avg(ranked.c.value),
-                        func.max(case((ranked.c.rank == 1, ranked.c.value))),
-                        func.min(ranked.c.created_at), func.max(ranked.c.created_at))
-                 .group_by(ranked.c.subject, ranked.c.key).order_by(ranked.c.subject))
+        groups = (select(v.c.subject, v.c.key, func.count(), func.min(v.c.value), func.max(v.c.value),
+                         func.avg(v.c.value), func.min(v.c.created_at).label("first_at"),
+                         func.max(v.c.created_at).label("last_at"))
+                  .where(*where).group_by(v.c.key, v.c.subject))
+        latest = groups.subquery()
+        # The value at each group's latest time (the covering index finds it).
+        last_values = (select(v.c.subject, v.c.key, func.max(v.c.value))
+                       .join(latest, and_(v.c.key == latest.c.key, v.c.subject == latest.c.subject,
+                                          v.c.created_at == latest.c.last_at))
+                       .where(*where).group_by(v.c.key, v.c.subject))
         with self._read() as conn:
-            rows = conn.execute(query).all()
-        grouped: dict[str, list[Row[Any]]] = {}
+            rows = conn.execute(groups.order_by(v.c.subject)).all()
+            last = {(r[0], r[1]): r[2] for r in conn.execute(last_values)}
+        rows = [(*r[:6], last.get((r[0], r[1])), *r[6:]) for r in rows]
+        grouped: dict[str, list[tuple[Any, ...]]] = {}
         for r in rows:
             grouped.setdefault(r[0], []).append(r)
         out = []

@@ -32,7 +32,7 @@ def upgrade() -> None:
         sa.Column("created_at", UtcDateTime, nullable=False),
     )
     op.create_index("metric_values_key_value", "metric_values", ["key", "value"])
-    op.create_index("metric_values_key_subject", "metric_values", ["key", "subject", "created_at"])
+    op.create_index("metric_values_cohort", "metric_values", ["key", "state", "subject", "created_at", "value"])
     trials = sa.table("trials", sa.column("id", RowIdType), sa.column("subject", sa.Text),
                       sa.column("station", sa.Text), sa.column("state", sa.Text),
                       sa.column("created_at", UtcDateTime), sa.column("metrics", JsonDoc))
