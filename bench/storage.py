@@ -144,11 +144,11 @@ def _timed(fn: Callable[[], object], repeats: int) -> dict[str, float]:
 COHORT_METRICS = ("peak_force_n", "fracture_force_n", "plunge_depth_mm", "fracture_time_s", "rmsd_percent")
 
 
-def cohort(store: Store) -> int:
+def cohort(store: Store, *, n_trials: int) -> int:
     """The cohort view's query: per trainee, each metric's last, min, max and mean; the trainees."""
     rows = store.cohort(metrics=COHORT_METRICS)
-    if len(rows) != 100 or sum(r.trials for r in rows) != 10_000:
-        raise RuntimeError(f"cohort: {len(rows)} trainees, {sum(r.trials for r in rows)} trials")
+    if sum(r.trials for r in rows) != n_trials:
+        raise RuntimeError(f"cohort: {len(rows)} trainees with {sum(r.trials for r in rows)} trials, not {n_trials}")
     return len(rows)
 
 
@@ -167,8 +167,8 @@ def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int)
         "page sorted by peak_force_n": lambda: store.list_trials(sort="peak_force_n", order="asc"),
         "page of one station": lambda: store.list_trials(station="rig-2"),
         "page of one trainee": lambda: store.list_trials(subject="trainee-042"),
-        "last page (offset 9950)": lambda: store.list_trials(offset=n_trials - 50),
-        "cohort view (all trials, 100 trainees)": lambda: cohort(store),
+        f"last page (offset {n_trials - 50})": lambda: store.list_trials(offset=n_trials - 50),
+        f"cohort view (all trials, {n_subjects} trainees)": lambda: cohort(store, n_trials=n_trials),
     }
     return {"engine": store.url.engine, "trials": n_trials, "trainees": n_subjects,
             "cases": {name: _timed(fn, repeats) for name, fn in cases.items()}, "plan": _plan(store)}

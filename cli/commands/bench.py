@@ -1,4 +1,4 @@
-"""``sinusim bench [--quick | --floor SECONDS] [--json]``: controller latency, loop timing and tracking (``sinusim.bench.run``)."""
+"""``sinusim bench [--quick | --floor SECONDS | --store] [--json]``: controller latency, loop timing and tracking (``sinusim.bench.run``)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,12 @@ def _run(args: argparse.Namespace) -> int:
     if args.floor is not None and not (math.isfinite(args.floor) and 0.5 <= args.floor <= 600):
         print(f"sinusim bench: --floor must be 0.5-600 s, got {args.floor:g}", file=sys.stderr)
         return 2
+    if args.store:
+        from sinusim.bench.storage import format_store_report, run_store
+
+        res = run_store(quick=args.quick, progress=progress)
+        print(json.dumps(res) if args.json else format_store_report(res))
+        return 0
     res = run_floor(args.floor, progress=progress) if args.floor is not None else run(quick=args.quick, progress=progress)
     print(json.dumps(res) if args.json else format_report(res))
     return 0
@@ -29,5 +35,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--floor", type=float, metavar="SECONDS", default=None,
                    help="Only this machine's timing floor: a clock-reading probe thread, then an empty-tick 1 kHz "
                         "loop, SECONDS each (0.5-600), and whether the 1 kHz loop targets are reachable here.")
+    p.add_argument("--store", action="store_true",
+                   help="Only the store: sample write throughput beside a 1 kHz loop, and trial-table and cohort "
+                        "listing latency over 10,000 trials, on SQLite and a throwaway PostgreSQL (docs/BENCHMARKS.md).")
     p.add_argument("--json", action="store_true", help="Print one JSON object.")
     p.set_defaults(func=_run)
