@@ -62,6 +62,7 @@ def bench_writes(store: Store, *, duration_s: float, batch: int = 1000) -> dict[
     writer = SampleWriter(store)
     writer.start()
     baseline = _loop_misses(lambda _i, _t: None, duration_s)
+    stream_only = _loop_misses(lambda _i, t: writer.append_sample(stream.id, SAMPLE), duration_s)
     stop = threading.Event()
     written = [0]
     commit_ms: list[float] = []
@@ -92,8 +93,9 @@ def bench_writes(store: Store, *, duration_s: float, batch: int = 1000) -> dict[
         "bulk_commit_ms": stats_ms(commit_ms) if commit_ms else None,
         "x_one_station_1khz": rows_per_s / STREAM_HZ,
         "stream_rows_written": streamed,
-        "stream_rows_queued": loaded["ticks"],
+        "stream_rows_queued": stream_only["ticks"] + loaded["ticks"],
         "loop_baseline": baseline,
+        "loop_with_own_stream": stream_only,
         "loop_while_writing": loaded,
         "miss_ratio": loaded["deadline_misses"] / max(1, baseline["deadline_misses"]),
     }
@@ -206,15 +208,16 @@ def run_store(*, quick: bool, progress: Callable[[str], None] | None = None) -> 
 def format_store_report(res: dict[str, Any]) -> str:
     lines = [f"Store benchmarks (load average {res['load_avg_1min']:.1f})", "",
              "| engine | bulk rows/s | x one 1 kHz station | commit of 1000 rows median / p99 ms | stream rows "
-             "written / queued | loop misses alone | loop misses while writing | ratio |",
-             "|---|---|---|---|---|---|---|---|"]
+             "written / queued | loop misses: empty tick | with its own stream | beside the bulk writer | ratio |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for w in res["writes"]:
         commit = w["bulk_commit_ms"] or {"median_ms": float("nan"), "p99_ms": float("nan")}
         lines.append(
             f"| {w['engine']} | {w['bulk_rows_per_s']:,.0f} | {w['x_one_station_1khz']:.0f}x | "
             f"{commit['median_ms']:.1f} / {commit['p99_ms']:.1f} | {w['stream_rows_written']} / "
             f"{w['stream_rows_queued']} | {w['loop_baseline']['deadline_misses']} of "
-            f"{w['loop_baseline']['ticks']} | {w['loop_while_writing']['deadline_misses']} of "
+            f"{w['loop_baseline']['ticks']} | {w['loop_with_own_stream']['deadline_misses']} of "
+            f"{w['loop_with_own_stream']['ticks']} | {w['loop_while_writing']['deadline_misses']} of "
             f"{w['loop_while_writing']['ticks']} | {w['miss_ratio']:.1f} |")
     lines += ["", "| engine | listing (10,000 trials, 100 trainees) | median ms | p99 ms | max ms |",
               "|---|---|---|---|---|"]
