@@ -90,7 +90,7 @@ def test_a_failing_database_aborts_the_trial_with_one_alarm_and_keeps_its_sample
     assert wait_until(lambda: rig.get("/api/health").json()["status"] == "fault", 10.0)
     health = rig.get("/api/health").json()
     assert health["storage"]["state"] == "fault" and health["storage"]["reason"].startswith(fault)
-    assert rig.app.state.runtime.active_trial_id is None  # type: ignore[attr-defined]  # aborted at once
+    assert wait_until(lambda: rig.app.state.runtime.active_trial_id is None, 5.0)  # type: ignore[attr-defined]
     refused = rig.post("/api/trials", json={"subject": "x"})
     if fault != "disk full":  # on a full disk a small row may still fit in a free page, and that is fine
         assert refused.status_code == 503 and refused.json()["detail"].startswith(f"storage: {fault}")
@@ -130,7 +130,8 @@ def test_a_database_file_deleted_or_replaced_is_a_fault_and_never_recreated(
     assert wait_until(lambda: rig.get("/api/health").json()["status"] == "fault", 10.0)
     health = rig.get("/api/health").json()
     assert health["storage"]["state"] == "fault" and f"was {how}" in health["storage"]["reason"]
-    assert rig.app.state.runtime.active_trial_id is None  # type: ignore[attr-defined]
+    # the writer's next batch (10 ms) finds it too and aborts the trial; health may have seen it first
+    assert wait_until(lambda: rig.app.state.runtime.active_trial_id is None, 5.0)  # type: ignore[attr-defined]
     for response in (rig.post("/api/trials", json={"subject": "x"}), rig.get("/api/trials")):
         assert response.status_code == 503 and f"was {how}" in response.json()["detail"]
     assert rig.get("/api/health").status_code == 200
