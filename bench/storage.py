@@ -34,7 +34,8 @@ from sinusim.bench.timing import stats_ms
 from sinusim.controller.params import RigParams
 from sinusim.server.schemas import TrialCreate, TrialMetrics
 from sinusim.server.storage import SampleWriter, Store, open_store, utc_now
-from sinusim.server.storage.tables import trials
+from sinusim.server.storage.tables import metric_values, trials
+from sinusim.server.storage.trials import metric_value_rows
 
 SAMPLE = (0.0, -0.01, -0.011, 0.5, 0.2, 0.2, 0, "loading", 0.4, 0.01, "optimal")
 STREAM_HZ = 1000.0
@@ -61,6 +62,7 @@ def bench_writes(store: Store, *, duration_s: float, batch: int = 1000) -> dict[
     writer = SampleWriter(store)
     writer.start()
     baseline = _loop_misses(lambda _i, _t: None, duration_s)
+    stream_only = _loop_misses(lambda _i, t: writer.append_sample(stream.id, SAMPLE), duration_s)
     stop = threading.Event()
     written = [0]
     commit_ms: list[float] = []
@@ -91,8 +93,9 @@ def bench_writes(store: Store, *, duration_s: float, batch: int = 1000) -> dict[
         "bulk_commit_ms": stats_ms(commit_ms) if commit_ms else None,
         "x_one_station_1khz": rows_per_s / STREAM_HZ,
         "stream_rows_written": streamed,
-        "stream_rows_queued": loaded["ticks"],
+        "stream_rows_queued": stream_only["ticks"] + loaded["ticks"],
         "loop_baseline": baseline,
+        "loop_with_own_stream": stream_only,
         "loop_while_writing": loaded,
         "miss_ratio": loaded["deadline_misses"] / max(1, baseline["deadline_misses"]),
     }
@@ -120,8 +123,13 @@ def seed_trials(store: Store, *, n_trials: int, n_subjects: int, n_stations: int
     with store._write() as conn:  # noqa: SLF001 - seeding below the repository, for speed
         for k in range(0, len(rows), 1000):
             conn.execute(insert(trials), rows[k:k + 1000])
-    with store.engine.begin() as conn:
-        conn.execute(text("ANALYZE"))
+        values = [v for row in conn.execute(select(trials)) for v in metric_value_rows(row)]
+        for k in range(0, len(values), 5000):
+            conn.execute(insert(metric_values), values[k:k + 5000])
+    # What autovacuum (PostgreSQL) keeps up in a running lab: statistics, and the visibility map that lets a
+    # count use an index-only scan.
+    with store.engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
+        conn.execute(text("VACUUM ANALYZE" if store.url.engine == "postgresql" else "ANALYZE"))
 
 
 def _timed(fn: Callable[[], object], repeats: int) -> dict[str, float]:
@@ -134,19 +142,16 @@ def _timed(fn: Callable[[], object], repeats: int) -> dict[str, float]:
     return stats_ms(times)
 
 
-def cohort(store: Store) -> dict[str, dict[str, float]]:
-    """The cohort view's aggregation: per trainee, trials, last and best peak force, passes of plunge < 2 mm."""
-    summaries, _ = store.trial_summaries(state="completed")
-    out: dict[str, dict[str, float]] = {}
-    for s in summaries:
-        if s.metrics is None:
-            continue
-        row = out.setdefault(s.subject, {"trials": 0, "last_peak_n": 0.0, "best_rmsd": float("inf"), "passes": 0})
-        row["trials"] += 1
-        row["last_peak_n"] = s.metrics.peak_force_n
-        row["best_rmsd"] = min(row["best_rmsd"], s.metrics.rmsd_percent or float("inf"))
-        row["passes"] += int((s.metrics.plunge_depth_mm or 0.0) < 2.0)
-    return out
+#: The metrics of the cohort view's columns (trainees x metrics: last, best, trend).
+COHORT_METRICS = ("peak_force_n", "fracture_force_n", "plunge_depth_mm", "fracture_time_s", "rmsd_percent")
+
+
+def cohort(store: Store, *, n_trials: int) -> int:
+    """The cohort view's query: per trainee, each metric's last, min, max and mean; the trainees."""
+    rows = store.cohort(metrics=COHORT_METRICS)
+    if sum(r.trials for r in rows) != n_trials:
+        raise RuntimeError(f"cohort: {len(rows)} trainees with {sum(r.trials for r in rows)} trials, not {n_trials}")
+    return len(rows)
 
 
 def _plan(store: Store) -> list[str]:
@@ -164,8 +169,8 @@ def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int)
         "page sorted by peak_force_n": lambda: store.list_trials(sort="peak_force_n", order="asc"),
         "page of one station": lambda: store.list_trials(station="rig-2"),
         "page of one trainee": lambda: store.list_trials(subject="trainee-042"),
-        "last page (offset 9950)": lambda: store.list_trials(offset=n_trials - 50),
-        "cohort view (all trials, 100 trainees)": lambda: cohort(store),
+        f"last page (offset {n_trials - 50})": lambda: store.list_trials(offset=n_trials - 50),
+        f"cohort view (all trials, {n_subjects} trainees)": lambda: cohort(store, n_trials=n_trials),
     }
     return {"engine": store.url.engine, "trials": n_trials, "trainees": n_subjects,
             "cases": {name: _timed(fn, repeats) for name, fn in cases.items()}, "plan": _plan(store)}
@@ -203,15 +208,16 @@ def run_store(*, quick: bool, progress: Callable[[str], None] | None = None) -> 
 def format_store_report(res: dict[str, Any]) -> str:
     lines = [f"Store benchmarks (load average {res['load_avg_1min']:.1f})", "",
              "| engine | bulk rows/s | x one 1 kHz station | commit of 1000 rows median / p99 ms | stream rows "
-             "written / queued | loop misses alone | loop misses while writing | ratio |",
-             "|---|---|---|---|---|---|---|---|"]
+             "written / queued | loop misses: empty tick | with its own stream | beside the bulk writer | ratio |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for w in res["writes"]:
         commit = w["bulk_commit_ms"] or {"median_ms": float("nan"), "p99_ms": float("nan")}
         lines.append(
             f"| {w['engine']} | {w['bulk_rows_per_s']:,.0f} | {w['x_one_station_1khz']:.0f}x | "
             f"{commit['median_ms']:.1f} / {commit['p99_ms']:.1f} | {w['stream_rows_written']} / "
             f"{w['stream_rows_queued']} | {w['loop_baseline']['deadline_misses']} of "
-            f"{w['loop_baseline']['ticks']} | {w['loop_while_writing']['deadline_misses']} of "
+            f"{w['loop_baseline']['ticks']} | {w['loop_with_own_stream']['deadline_misses']} of "
+            f"{w['loop_with_own_stream']['ticks']} | {w['loop_while_writing']['deadline_misses']} of "
             f"{w['loop_while_writing']['ticks']} | {w['miss_ratio']:.1f} |")
     lines += ["", "| engine | listing (10,000 trials, 100 trainees) | median ms | p99 ms | max ms |",
               "|---|---|---|---|---|"]

@@ -10,6 +10,7 @@ import { initParamPanel } from "./param_panel.js";
 import { initPresets } from "./presets.js";
 import { initTrials } from "./trials.js";
 import { $, confirmDialog } from "./ui.js";
+import { initLab } from "./lab.js";
 
 let paramPanel = null;
 let signedIn = false;
@@ -58,6 +59,7 @@ function wireLogin(ctx) {
   });
 }
 
+  initLab($("#lab-card"));
 // -- subjects and arm calibration ---------------------------------------------------
 
 /** The arm fields of eq (33): [key, symbol, unit]. */
@@ -319,6 +321,7 @@ export async function initInstructor(ctx) {
   onConnection((online) => {
     if (online && signedIn) refreshAll().catch(() => undefined);
   });
+  initLab($("#lab-card"));
   const stored = token.get();
   const valid = Boolean(stored) && (await validToken(stored));
   if (stored && !valid) token.clear();

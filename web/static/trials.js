@@ -121,7 +121,7 @@ async function fetchPage(filters) {
 export async function refresh() {
   const form = $("#filter-form");
   view.limit = Number(form.limit.value);
-  const filters = { subject: form.subject.value.trim(), state: form.state.value };
+  const filters = { subject: form.subject.value.trim(), state: form.state.value, station: form.station.value.trim() };
   try {
     const page = await fetchPage(filters);
     renderHead(); // with the rows, so the marked column always matches their order
