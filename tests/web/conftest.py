@@ -62,10 +62,11 @@ class Server:
 class ServeProcess:
     """``sinusim serve`` as a subprocess on fixed ports and a data dir, so that it can be killed and started again."""
 
-    def __init__(self, data_dir: Path, *, controller: str = "pd") -> None:
+    def __init__(self, data_dir: Path, *, controller: str = "pd", extra_args: tuple[str, ...] = ()) -> None:
         self.data_dir = data_dir
         self.port, self.viser_port = free_port(), free_port()
         self.controller = controller
+        self.extra_args = extra_args
         self.log = data_dir / "serve.log"
         self.proc: subprocess.Popen[bytes] | None = None
         self.server = Server(f"http://127.0.0.1:{self.port}", TOKEN)
@@ -74,7 +75,7 @@ class ServeProcess:
         env = {**os.environ, "SINUSIM_INSTRUCTOR_TOKEN": TOKEN}
         cmd = [
             sys.executable, "-m", "sinusim.cli", "serve", "--port", str(self.port), "--viser-port", str(self.viser_port),
-            "--controller", self.controller, "--data-dir", str(self.data_dir),
+            "--controller", self.controller, "--data-dir", str(self.data_dir), *self.extra_args,
         ]
         with self.log.open("ab") as out:
             self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)

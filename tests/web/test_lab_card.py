@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import timedelta
@@ -18,8 +15,7 @@ from sinusim.controller.params import RigParams
 from sinusim.server.schemas import TrialCreate
 from sinusim.server.storage import open_store, utc_now
 from sinusim.server.storage.tables import stations
-from tests.helpers import free_port
-from tests.web.conftest import REPO, TOKEN, Server, _wait_healthy
+from tests.web.conftest import ServeProcess, Server
 from tests.web.test_browser import open_page, sign_in
 
 pytestmark = pytest.mark.browser
@@ -43,20 +39,12 @@ def lab(tmp_path_factory: pytest.TempPathFactory) -> Iterator[LabServer]:
     with rig_b.engine.begin() as conn:
         conn.execute(update(stations).where(stations.c.name == "rig-c")
                      .values(heartbeat_at=utc_now() - timedelta(minutes=5)))
-    port = free_port()
-    log = data_dir / "serve.log"
-    with log.open("wb") as out:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "sinusim.cli", "serve", "--port", str(port), "--viser-port", "0", "--controller",
-             "pd", "--data-dir", str(data_dir), "--station", "rig-a"],
-            cwd=REPO, env={**os.environ, "SINUSIM_INSTRUCTOR_TOKEN": TOKEN}, stdout=out, stderr=subprocess.STDOUT)
-    srv = Server(f"http://127.0.0.1:{port}", TOKEN)
+    serve = ServeProcess(data_dir, extra_args=("--viser-port", "0", "--station", "rig-a"))
     try:
-        _wait_healthy(srv, proc, log)
+        srv = serve.start()
         yield LabServer(srv.base, srv.token, url)
     finally:
-        proc.terminate()
-        proc.wait(15)
+        serve.stop()
 
 
 def test_the_lab_card_lists_the_stations_with_links(browser: Any, lab: LabServer, screenshots: Path) -> None:
