@@ -28,8 +28,9 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
 from sinusim.controller.params import ControllerName, ControllerParams, RigParams
-from sinusim.server.auth import load_or_create_token
-from sinusim.server.routes import auth, health, params, presets, sim, subjects, telemetry, trials
+from sinusim.server.auth import TokenError, load_or_create_token
+from sinusim.server.guard import GuardMiddleware, policy_of
+from sinusim.server.routes import auth, health, params, presets, profiles, sim, subjects, telemetry, trials
 from sinusim.server.routes.telemetry import TelemetryHub
 from sinusim.server.runtime import Runtime
 from sinusim.server.runtime_types import RuntimeConfig
@@ -37,6 +38,12 @@ from sinusim.server.storage import open_store
 
 log = logging.getLogger(__name__)
 
+#: Longest string (and most items of a list or object) a 422 echoes of the input it refused.
+ECHO_MAX = 100
+
+
+class StartupError(RuntimeError):
+    """The server cannot start; the message is one line saying what is wrong and what to do."""
 
 
 class SceneHandle(Protocol):
@@ -68,6 +75,15 @@ class Settings(BaseModel):
     instructor_token: str | None = Field(None, description="Token; default env SINUSIM_INSTRUCTOR_TOKEN or the file.")
     stale_sensor_s: float = Field(0.1, gt=0, le=5, description="Largest force-sample age that allows force [s].")
     frame_rate_hz: float = Field(60.0, ge=50, le=100, description="Telemetry frame rate [Hz].")
+    max_telemetry_clients: int = Field(250, ge=1, le=10000, description="Telemetry clients served at once; "
+                                       "more are closed with code 1013 (try again later).")
+    max_body_bytes: int = Field(64 * 1024, ge=1024, le=16 * 1024 * 1024, description="Largest request body [bytes].")
+    upload_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, le=256 * 1024 * 1024,
+                                   description="Largest uploaded profile (PUT /api/profiles/{name}) [bytes].")
+    allowed_hosts: tuple[str, ...] = Field((), description="Host names served besides localhost and IP literals "
+                                                           "(DNS-rebinding protection).")
+    allowed_origins: tuple[str, ...] = Field((), description="Origins (scheme://host:port) allowed to change state "
+                                                             "besides the server's own.")
     exit_on_startup_error: bool = Field(
         False, description="Exit the process with code 2 and a one-line error when the rig cannot start (the CLI)."
     )
@@ -83,20 +99,47 @@ class Settings(BaseModel):
         return self.database_url or f"sqlite:///{(self.data_dir / 'sinusim.db').resolve()}"
 
 
-def _finite_json(value: Any) -> Any:
-    """``value`` with NaN/inf (e.g. echoed in a validation error's ``input``) as strings: JSON has none."""
+def _echo(value: Any, depth: int = 0) -> Any:
+    """``value`` as a 422 may echo it: NaN/inf as strings (JSON has none), long strings and containers cut."""
     if isinstance(value, float) and not math.isfinite(value):
         return str(value)
-    if isinstance(value, dict):
-        return {k: _finite_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite_json(v) for v in value]
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    if isinstance(value, str):
+        value = value.encode("utf-8", "replace").decode("utf-8")  # no lone surrogate can reach the encoder
+        return value if len(value) <= ECHO_MAX else f"{value[:ECHO_MAX]}... ({len(value)} characters)"
+    if isinstance(value, dict | list | tuple):
+        if depth >= 3:
+            return "..."
+        items = list(value.items()) if isinstance(value, dict) else list(value)
+        kept = items[:20]
+        if isinstance(value, dict):
+            out: Any = {str(_echo(k, depth + 1)): _echo(v, depth + 1) for k, v in kept}
+            if len(items) > len(kept):
+                out["..."] = f"{len(items) - len(kept)} more"
+            return out
+        out = [_echo(v, depth + 1) for v in kept]
+        return out + [f"... {len(items) - len(kept)} more"] if len(items) > len(kept) else out
     return value
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     errors = exc.errors() if isinstance(exc, RequestValidationError) else []
-    return JSONResponse({"detail": _finite_json(jsonable_encoder(errors))}, status_code=422)
+    detail = [{**e, "input": _echo(e.get("input")), **({"ctx": _echo(e["ctx"])} if "ctx" in e else {})}
+              for e in errors]
+    return JSONResponse({"detail": jsonable_encoder(detail)}, status_code=422)
+
+
+def _open_data_dir(data_dir: Path) -> None:
+    """Create ``data_dir`` and check it is a writable directory (``StartupError`` otherwise)."""
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        probe = data_dir / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise StartupError(f"--data-dir {data_dir} is not a writable directory ({exc.strerror or exc}); "
+                           "choose another with --data-dir") from None
 
 
 def _start_scene(start_scene: SceneStarter | None, runtime: Runtime, port: int | None) -> tuple[Any, str | None]:
@@ -105,10 +148,41 @@ def _start_scene(start_scene: SceneStarter | None, runtime: Runtime, port: int |
         return None, None
     try:
         handle = start_scene(runtime.snapshot, port=port)
-    except Exception:  # noqa: BLE001 - the scene is optional; the rig runs without it
-        log.exception("viser scene failed to start; continuing without it")
+    except Exception as exc:  # noqa: BLE001 - the scene is optional; the rig runs without it
+        log.error("the 3-D scene did not start (%s); the rig runs without it", exc)
         return None, None
-    return handle, str(getattr(handle, "url", f"http://127.0.0.1:{port}"))
+    url = str(handle.url)
+    if not url.rstrip("/").endswith(f":{port}"):
+        log.warning("3-D scene port %d is busy; the scene is at %s", port, url)
+    log.info("3-D scene %s", url)
+    return handle, url
+
+
+async def _start_rig(settings: Settings) -> tuple[Any, str, Runtime]:
+    """Data dir, store (trials left running recovered), instructor token and the running rig; ``StartupError``."""
+    _open_data_dir(settings.data_dir)
+    try:
+        store = open_store(settings.store_url())
+    except Exception as exc:  # noqa: BLE001 - any failure to open it is one line that names the database
+        raise StartupError(f"cannot open the trials database {settings.store_url()} ({exc}); check --data-dir") from None
+    for trial_id in store.recover_running():
+        log.warning("trial %d was running when the server stopped: marked aborted", trial_id)
+    try:
+        token, created = load_or_create_token(settings.data_dir, explicit=settings.instructor_token)
+    except TokenError as exc:
+        store.close()
+        raise StartupError(str(exc)) from None
+    if created:
+        log.warning("instructor token (stored in %s/instructor_token, shown once): %s", settings.data_dir, token)
+    runtime = Runtime(RuntimeConfig(params=settings.initial_params(), data_dir=settings.data_dir,
+                                    device=settings.device, force_sensor=settings.force_sensor,
+                                    rate_hz=float(settings.rate), stale_sensor_s=settings.stale_sensor_s), store)
+    try:
+        await asyncio.to_thread(runtime.start)  # design_stack is slow; keep the event loop free
+    except Exception as exc:  # noqa: BLE001 - one line that names the fix, not a traceback
+        store.close()
+        raise StartupError(f"cannot start the rig: {exc}") from None
+    return store, token, runtime
 
 
 def create_app(settings: Settings | None = None, *, static_dir: Path | None = None,
@@ -118,27 +192,16 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
-        store = open_store(settings.store_url())
-        for trial_id in store.recover_running():
-            log.warning("trial %d was running when the server stopped: marked aborted", trial_id)
-        token, created = load_or_create_token(settings.data_dir, explicit=settings.instructor_token)
-        if created:
-            log.warning("instructor token (stored in %s/instructor_token, shown once): %s", settings.data_dir, token)
-        runtime = Runtime(RuntimeConfig(params=settings.initial_params(), data_dir=settings.data_dir,
-                                        device=settings.device, force_sensor=settings.force_sensor,
-                                        rate_hz=float(settings.rate), stale_sensor_s=settings.stale_sensor_s),
-                          store)
         try:
-            await asyncio.to_thread(runtime.start)  # design_stack is slow; keep the event loop free
-        except Exception as exc:  # noqa: BLE001 - one line that names the fix, not a traceback
-            store.close()
+            store, token, runtime = await _start_rig(settings)
+        except StartupError as exc:
             if not settings.exit_on_startup_error:
                 raise
-            log.error("cannot start the rig: %s", exc)
+            log.error("cannot start: %s", exc)
             logging.shutdown()
             os._exit(2)  # uvicorn would print a traceback for any exception raised here
-        hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz)
+        hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz,
+                           max_clients=settings.max_telemetry_clients)
         hub.start()
         scene, viser_url = _start_scene(start_scene, runtime, settings.viser_port)
         app.state.settings, app.state.store, app.state.runtime = settings, store, runtime
@@ -155,7 +218,11 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
     app = FastAPI(title="SinuSim", version="0.1.0", lifespan=lifespan,
                   description="Haptic training simulator for endoscopic sinus surgery: rig, trials, telemetry.")
     app.add_exception_handler(RequestValidationError, _validation_error)
-    for module in (health, params, presets, trials, subjects, sim, telemetry, auth):
+    app.add_middleware(GuardMiddleware, policy=policy_of(
+        allowed_hosts=(*settings.allowed_hosts, settings.host), allowed_origins=settings.allowed_origins,
+        max_body_bytes=settings.max_body_bytes, upload_body_bytes=settings.upload_body_bytes,
+        upload_prefixes=(profiles.UPLOAD_PREFIX,)))
+    for module in (health, params, presets, trials, subjects, sim, telemetry, auth, profiles):
         app.include_router(module.router)
     if static_dir is not None and (static_dir / "index.html").is_file():
         app.mount("/static", StaticFiles(directory=static_dir), name="static")

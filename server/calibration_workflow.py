@@ -7,9 +7,11 @@ does not import this module (it sits above the runtime).
 from __future__ import annotations
 
 import math
+from datetime import datetime
 
 from sinusim.controller.estimation.identification import ArmEstimate, identify_arm
 from sinusim.controller.models.plant import ARM_FIELDS, ArmParams
+from sinusim.controller.params import ControllerParams
 from sinusim.server.runtime import Runtime
 from sinusim.server.schemas import ArmCalibrationPublic, CalibrationCreate, SubjectPublic
 from sinusim.server.storage import Store, utc_now
@@ -29,6 +31,27 @@ def calibration_record(est: ArmEstimate, body: CalibrationCreate, *, rate_hz: fl
         samples=est.samples, duration_s=body.duration_s, amplitude_n=body.amplitude_n, rate_hz=rate_hz,
         calibrated_at=utc_now(), applied=applied, detail=detail,
     )
+
+
+def _max_length(model: type[ControllerParams], field: str) -> int:
+    return next(m.max_length for m in model.model_fields[field].metadata if getattr(m, "max_length", None))
+
+
+#: The longest ``controller.arm_source`` the parameters accept.
+ARM_SOURCE_MAX = _max_length(ControllerParams, "arm_source")
+
+
+def arm_source(subject_name: str, calibrated_at: datetime) -> str:
+    """``subject NAME, calibrated TIME``, the name shortened with an ellipsis when it would not fit the field.
+
+    Subject names may be longer than ``arm_source`` allows once the fixed
+    text is added; the record stays valid and the calibration time (with the
+    subject's stored calibration) still identifies the arm.
+    """
+    tail = f", calibrated {calibrated_at.isoformat(timespec='seconds')}"
+    room = ARM_SOURCE_MAX - len("subject ") - len(tail)
+    name = subject_name if len(subject_name) <= room else subject_name[:room - 1] + "\u2026"
+    return f"subject {name}{tail}"
 
 
 def not_applicable_reason(est_converged: bool, ambiguity: float, max_std: float, model: str) -> str:
@@ -56,7 +79,7 @@ def calibrate_subject(runtime: Runtime, store: Store, subject_id: int, body: Cal
         detail = not_applicable_reason(est.converged, est.ambiguity, max(est.relative_std),
                                        runtime.params.controller.model)
         if not detail:
-            source = f"subject {subject.name}, calibrated {utc_now().isoformat(timespec='seconds')}"
+            source = arm_source(subject.name, utc_now())
             try:
                 detail = runtime.apply_arm(est.arm, source=source)
                 applied = True
@@ -77,8 +100,7 @@ def apply_subject(runtime: Runtime, store: Store, subject_id: int) -> SubjectPub
     if reason:
         raise NotApplicableError(reason)
     try:
-        detail = runtime.apply_arm(cal.arm, source=f"subject {subject.name}, calibrated "
-                                                   f"{cal.calibrated_at.isoformat(timespec='seconds')}")
+        detail = runtime.apply_arm(cal.arm, source=arm_source(subject.name, cal.calibrated_at))
     except ValueError as exc:
         raise NotApplicableError(f"the design for this arm failed, old design kept: {exc}") from exc
     return store.set_subject_calibration(subject_id, cal.model_copy(update={"applied": True, "detail": detail}))

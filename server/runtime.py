@@ -46,7 +46,6 @@ from sinusim.controller.assessment.metrics import compute_metrics
 from sinusim.controller.estimation.identification import CalibrationData
 from sinusim.controller.models.plant import ArmParams
 from sinusim.controller.params import REDESIGN_GROUPS, RigParams
-from sinusim.controller.simulation.profiles import load_profile
 from sinusim.controller.stack import ControlStack, StackDesign, design_stack
 from sinusim.devices.base import (
     DeviceState,
@@ -64,6 +63,7 @@ from sinusim.devices.factory import (
 from sinusim.devices.sim import SensorDrivenRig, SimRig
 from sinusim.server.calibration import CalibrationFailed, CalibrationRecorder, arm_mismatch
 from sinusim.server.loop import ControlLoop, LoopStats
+from sinusim.server.profiles import ProfileUnavailable, load_operator_profile
 from sinusim.server.runtime_types import (
     ConflictError,
     RedesignStatus,
@@ -376,13 +376,17 @@ class Runtime:
                 raise ConflictError(f"trial {running if running is not None else self.active_trial_id} is running")
             if trial.state != "pending":
                 raise ConflictError(f"trial {trial_id} is {trial.state}; only a pending trial can start")
+            refusal = self._start_refusal()
+            if refusal:
+                raise ConflictError(f"cannot start a trial: {refusal}")
             params = self._params
             if self.rig is not None:
                 # Slow (plant build, profile file): here, not in the loop thread; the rig locks itself.
                 try:
-                    profile = load_profile(params.operator.profile) if params.operator.mode == "profile" else None
-                except ValueError as exc:
-                    raise ConflictError(f"operator profile {params.operator.profile!r}: {exc}") from exc
+                    profile = (load_operator_profile(params.operator.profile, self.config.data_dir)
+                               if params.operator.mode == "profile" else None)
+                except ProfileUnavailable as exc:
+                    raise ConflictError(f"operator {exc}") from None
                 self.rig.reset()
                 if profile is not None:
                     self.rig.start_operator(profile)
@@ -394,6 +398,13 @@ class Runtime:
             if mismatch:
                 self._event("arm", mismatch, trial=active, t_s=active.t0_s)
             return self.store.get_trial(trial_id)
+
+    def _start_refusal(self) -> str:
+        """Why no trial may start now ('' if one may): a device or force sensor in fault records nothing useful."""
+        for what, status in (("device", self.device_status()), ("force sensor", self.sensor_status())):
+            if status.state in (DeviceState.FAULT, DeviceState.DISCONNECTED):
+                return f"{what} {_status_text(status)}; fix it and try again"
+        return ""
 
     def _restart_from_rest(self) -> None:
         """Loop thread: the stack reset where the tool rests, the watchdog re-armed, the force ramped in again."""
@@ -503,8 +514,10 @@ class Runtime:
         """Design for ``arm`` in this thread (raises ValueError unless certified), then swap it in."""
         with self._params_lock:
             base = self._redesign_target if self._redesign_target is not None else self._params
-            target = base.model_copy(update={
-                "controller": base.controller.model_copy(update={"arm": arm, "arm_source": source})})
+            # Validated, unlike model_copy(update=...): nothing out of its limits reaches the params or the store.
+            controller = type(base.controller).model_validate(
+                {**base.controller.model_dump(), "arm": arm.model_dump(), "arm_source": source})
+            target = base.model_copy(update={"controller": controller})
             self._redesign_gen += 1  # supersedes a background redesign; target carries its changes
             self._redesign_target = None
         t0 = time.perf_counter()

@@ -8,14 +8,16 @@ the models of :mod:`controller.params`, never redefined here.
 
 from __future__ import annotations
 
+import copy
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic_core import PydanticUndefined
 
 from sinusim.controller.estimation.identification import MAX_EXCITATION_N, MULTISINE_PERIOD_S
 from sinusim.controller.models.plant import ArmParams
-from sinusim.controller.params import RigParams
+from sinusim.controller.params import GROUPS, RigParams
 
 TrialState = Literal["pending", "running", "completed", "aborted"]
 TRIAL_STATES: tuple[str, ...] = ("pending", "running", "completed", "aborted")
@@ -123,6 +125,16 @@ class PresetPublic(BaseModel):
     created_at: datetime
 
 
+# -- operator profiles -----------------------------------------------------------------
+class ProfilePublic(BaseModel):
+    """An operator force profile the simulated operator can replay (``operator.profile``)."""
+
+    name: str
+    source: Literal["shipped", "uploaded"]
+    samples: int = Field(description="Rows of the t,force CSV.")
+    duration_s: float = Field(description="Time from the first to the last row [s].")
+
+
 # -- subjects and arm calibration -------------------------------------------------------
 class SubjectBase(_Strict):
     name: str = Field(min_length=1, max_length=200, description="Subject identifier, as in a trial's `subject`.")
@@ -178,6 +190,40 @@ class SubjectsPublic(BaseModel):
 
 
 # -- params ------------------------------------------------------------------------
+#: Fields of a parameter group that only the server sets (an arm calibration or apply): a PUT may leave them out
+#: or send them back unchanged, as GET returned them; any other value is 422.
+SERVER_SET_FIELDS: dict[str, frozenset[str]] = {"controller": frozenset({"arm_source"})}
+
+
+def whole_body(model: type[BaseModel], *, server_set: frozenset[str] = frozenset()) -> type[BaseModel]:
+    """``model`` as a PUT body: every field required, in nested models too; ``server_set`` fields optional.
+
+    A PUT replaces the whole group, so an omitted field is a 422 ``missing``
+    naming it rather than a silent reset to its default.
+    """
+    fields: dict[str, Any] = {}
+    for name, info in model.model_fields.items():
+        annotation = info.annotation
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            annotation = whole_body(annotation)
+        field = copy.copy(info)
+        if name in server_set:
+            annotation = annotation | None  # type: ignore[operator]
+            field.default, field.default_factory = None, None
+            field.description = f"{info.description or ''} Set by the server: leave it out or send it unchanged."
+            field.json_schema_extra = {"readOnly": True}
+        else:
+            field.default, field.default_factory = PydanticUndefined, None
+        fields[name] = (annotation, field)
+    return create_model(f"{model.__name__}Put", __base__=model, __doc__=model.__doc__, **fields)
+
+
+#: The body model of ``PUT /api/params/{group}``, per group.
+GROUP_PUT_BODIES: dict[str, type[BaseModel]] = {
+    group: whole_body(model, server_set=SERVER_SET_FIELDS.get(group, frozenset())) for group, model in GROUPS.items()
+}
+
+
 class ParamsUpdatePublic(BaseModel):
     """Answer to ``PUT /api/params/{group}``."""
 

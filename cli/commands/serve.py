@@ -13,6 +13,17 @@ from sinusim.devices.factory import FORCE_SENSOR_FORMS, HAPTIC_DEVICE_FORMS, par
 log = logging.getLogger("sinusim.serve")
 
 
+def _port(text: str) -> int:
+    """An argparse type: a TCP port 0-65535."""
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a port number (0-65535)") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a port number: use 0-65535")
+    return port
+
+
 def run(args: argparse.Namespace) -> int:
     try:
         parse_haptic_spec(args.device)
@@ -29,14 +40,13 @@ def run(args: argparse.Namespace) -> int:
 
     settings = Settings(host=args.host, port=args.port, viser_port=None if args.viser_port == 0 else args.viser_port,
                         device=args.device, force_sensor=args.force_sensor, rate=args.rate,
-                        controller=args.controller, data_dir=args.data_dir, exit_on_startup_error=True)
+                        controller=args.controller, data_dir=args.data_dir, exit_on_startup_error=True,
+                        allowed_hosts=tuple(args.allowed_host), allowed_origins=tuple(args.allowed_origin))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     log.info("dashboard http://%s:%d/  API docs http://%s:%d/docs  telemetry ws://%s:%d/ws/telemetry",
              args.host, args.port, args.host, args.port, args.host, args.port)
-    if settings.viser_port is not None:
-        log.info("3-D scene http://%s:%d/", args.host, settings.viser_port)
     uvicorn.run(create_web_app(settings), host=args.host, port=args.port, workers=1, log_level="info",
-                ws_ping_interval=20.0)
+                ws_ping_interval=20.0, ws_per_message_deflate=False)  # frames are small; deflate per client is not
     return 0
 
 
@@ -47,8 +57,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
         description="Run the control loop on a device and serve the REST/WebSocket API (docs/API.md).",
     )
     parser.add_argument("--host", default="127.0.0.1", help="bind address (default 127.0.0.1: this machine only)")
-    parser.add_argument("--port", type=int, default=8000, help="HTTP port (default 8000)")
-    parser.add_argument("--viser-port", type=int, default=8080, help="3-D scene port; 0 = no scene (default 8080)")
+    parser.add_argument("--port", type=_port, default=8000, help="HTTP port (default 8000)")
+    parser.add_argument("--viser-port", type=_port, default=8080, help="3-D scene port; 0 = no scene (default 8080)")
+    parser.add_argument("--allowed-host", action="append", default=[], metavar="NAME",
+                        help="also serve requests for this host name (besides localhost and IP addresses); repeatable")
+    parser.add_argument("--allowed-origin", action="append", default=[], metavar="URL",
+                        help="also accept changes from pages of this origin (scheme://host:port); repeatable")
     parser.add_argument("--device", default="sim", help=f"haptic device: {HAPTIC_DEVICE_FORMS} (default sim)")
     parser.add_argument("--force-sensor", default="sim", help=f"force sensor: {FORCE_SENSOR_FORMS} (default sim)")
     parser.add_argument("--rate", type=int, choices=(200, 1000), default=200, help="control rate [Hz] (default 200)")

@@ -7,8 +7,9 @@ from typing import Annotated
 from fastapi import APIRouter, Header, HTTPException, Request, status
 
 from sinusim.server.auth import bearer_token, token_matches
+from sinusim.server.routes.strict import StrictJsonRoute
 
-router = APIRouter(prefix="/api/auth", tags=["auth"])
+router = APIRouter(prefix="/api/auth", tags=["auth"], route_class=StrictJsonRoute)
 
 
 @router.get("/check")

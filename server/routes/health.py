@@ -20,8 +20,9 @@ from sinusim.server.schemas import (
     WatchdogPublic,
 )
 from sinusim.server.storage import NotFoundError
+from sinusim.server.routes.strict import StrictJsonRoute
 
-router = APIRouter(prefix="/api", tags=["health"])
+router = APIRouter(prefix="/api", tags=["health"], route_class=StrictJsonRoute)
 
 
 @router.get("/health", response_model=HealthPublic)

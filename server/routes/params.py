@@ -1,22 +1,31 @@
 """Parameter groups: read, schema, defaults and ``PUT /api/params/{group}`` (instructor).
 
-One PUT route per group, each with that group's pydantic model as its body,
-so the OpenAPI schema is exact and bad bodies are 422 before anything is applied.
+One PUT route per group, each with that group's whole-body model
+(``schemas.GROUP_PUT_BODIES``: every field required) as its body, so the
+OpenAPI schema is exact and a bad or partial body is 422 before anything is
+applied. Server-set fields (``controller.arm_source``) may be left out or
+sent back unchanged; the server keeps them, and names the arm's source
+``manual, set TIME`` when a PUT changes the arm itself.
 """
 
 # No ``from __future__ import annotations``: the per-group routes are built in a
 # closure and FastAPI must see the real body type, not a string.
+from datetime import UTC, datetime
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body
+from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel
 
-from sinusim.controller.params import GROUPS, RigParams
+from sinusim.controller.params import GROUPS, ControllerParams, OperatorParams, RigParams
+from sinusim.server import profiles
 from sinusim.server.deps import InstructorDep, RuntimeDep
 from sinusim.server.routes.errors import as_http
-from sinusim.server.schemas import ParamsUpdatePublic
+from sinusim.server.routes.strict import StrictJsonRoute
+from sinusim.server.runtime import Runtime
+from sinusim.server.schemas import GROUP_PUT_BODIES, SERVER_SET_FIELDS, ParamsUpdatePublic
 
-router = APIRouter(prefix="/api/params", tags=["params"])
+router = APIRouter(prefix="/api/params", tags=["params"], route_class=StrictJsonRoute)
 
 
 @router.get("")
@@ -42,15 +51,39 @@ def apply_or_http(runtime: Any, group: str, value: BaseModel) -> str:
     return as_http(lambda: runtime.update_group(group, value))
 
 
+def _invalid(field: str, value: Any, msg: str) -> RequestValidationError:
+    return RequestValidationError([{"type": "value_error", "loc": ("body", field), "msg": msg, "input": value}])
+
+
+def group_value(runtime: Runtime, group: str, body: BaseModel) -> BaseModel:
+    """The group's own model for a validated PUT body, with the server-set fields the server's."""
+    data = body.model_dump()
+    current = getattr(runtime.params, group)
+    for name in SERVER_SET_FIELDS.get(group, frozenset()):
+        sent = data.pop(name)
+        if sent is not None and sent != getattr(current, name):
+            raise _invalid(name, sent, f"set by the server (now {getattr(current, name)!r}): leave it out or send "
+                                       "it unchanged")
+        data[name] = getattr(current, name)
+    if group == "controller" and isinstance(current, ControllerParams) and data["arm"] != current.arm.model_dump():
+        data["arm_source"] = f"manual, set {datetime.now(UTC).isoformat(timespec='seconds')}"
+    if group == "operator" and isinstance(current, OperatorParams) and data["profile"] != current.profile:
+        if not profiles.available(data["profile"], runtime.config.data_dir):
+            raise _invalid("profile", data["profile"], profiles.unavailable_message(data["profile"]))
+    return GROUPS[group].model_validate(data)
+
+
 def _add_put_route(group: str, model: type[BaseModel]) -> None:
     def put_group(body: Annotated[model, Body()], runtime: RuntimeDep, _: InstructorDep) -> ParamsUpdatePublic:  # type: ignore[valid-type]
-        applied = apply_or_http(runtime, group, body)
-        return ParamsUpdatePublic(group=group, applied=applied, params=body.model_dump(mode="json"))  # type: ignore[arg-type]
+        value = group_value(runtime, group, body)
+        applied = apply_or_http(runtime, group, value)
+        return ParamsUpdatePublic(group=group, applied=applied, params=value.model_dump(mode="json"))  # type: ignore[arg-type]
 
-    put_group.__doc__ = f"Replace the ``{group}`` group (full object). {model.__doc__ or ''}".strip()
+    put_group.__doc__ = (f"Replace the ``{group}`` group: the whole object, every field (a missing one is 422). "
+                         f"{model.__doc__ or ''}").strip()
     router.add_api_route(f"/{group}", put_group, methods=["PUT"], response_model=ParamsUpdatePublic,
                          name=f"put_params_{group}", summary=f"Set {group} parameters")
 
 
-for _group, _model in GROUPS.items():
+for _group, _model in GROUP_PUT_BODIES.items():
     _add_put_route(_group, _model)

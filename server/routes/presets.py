@@ -8,9 +8,10 @@ from fastapi import APIRouter, Path, Response, status
 
 from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
 from sinusim.server.routes.errors import as_http
+from sinusim.server.routes.strict import StrictJsonRoute
 from sinusim.server.schemas import PresetPublic
 
-router = APIRouter(prefix="/api/presets", tags=["presets"])
+router = APIRouter(prefix="/api/presets", tags=["presets"], route_class=StrictJsonRoute)
 
 PresetName = Annotated[str, Path(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.\- ]+$",
                                   description="Preset name: letters, digits, space, _ . -")]

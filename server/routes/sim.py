@@ -6,9 +6,10 @@ from fastapi import APIRouter
 
 from sinusim.server.deps import RuntimeDep
 from sinusim.server.routes.errors import as_http
+from sinusim.server.routes.strict import StrictJsonRoute
 from sinusim.server.schemas import PushCreate, PushPublic
 
-router = APIRouter(prefix="/api/sim", tags=["sim"])
+router = APIRouter(prefix="/api/sim", tags=["sim"], route_class=StrictJsonRoute)
 
 
 @router.post("/push", response_model=PushPublic)

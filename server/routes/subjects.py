@@ -7,9 +7,10 @@ from fastapi import APIRouter, Response, status
 from sinusim.server.calibration_workflow import apply_subject, calibrate_subject
 from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
 from sinusim.server.routes.errors import as_http
+from sinusim.server.routes.strict import StrictJsonRoute
 from sinusim.server.schemas import CalibrationCreate, SubjectCreate, SubjectPublic, SubjectsPublic
 
-router = APIRouter(prefix="/api/subjects", tags=["subjects"])
+router = APIRouter(prefix="/api/subjects", tags=["subjects"], route_class=StrictJsonRoute)
 
 
 @router.post("", response_model=SubjectPublic, status_code=status.HTTP_201_CREATED)

@@ -6,6 +6,11 @@ every client's :class:`ClientQueue` (bounded; the oldest frame is dropped
 when full). Each connection sends from its own queue, so a slow client only
 loses its own frames: the control thread never pushes to clients and
 never waits for them.
+
+Per frame and client the event loop does one queue append and one send:
+no task, future or encoding per client. At most ``max_clients`` are served;
+one more is accepted and closed at once with code 1013 (try again later),
+and a bad ``format`` with 1008 (policy violation).
 """
 
 from __future__ import annotations
@@ -84,14 +89,17 @@ class TelemetryHub:
         Frame rate [Hz], 50-100 per docs/API.md (a new frame only when the snapshot changed).
     queue_size : int
         Frames each client may lag behind before the oldest is dropped.
+    max_clients : int
+        Clients served at once; ``add`` refuses more.
     """
 
     def __init__(self, snapshot_fn: Callable[[], RuntimeSnapshot | None], *, rate_hz: float,
-                 frame_rate_hz: float = 60.0, queue_size: int = 64) -> None:
+                 frame_rate_hz: float = 60.0, queue_size: int = 64, max_clients: int = 250) -> None:
         self.snapshot_fn = snapshot_fn
         self.rate_hz = rate_hz
         self.frame_rate_hz = frame_rate_hz
         self.queue_size = queue_size
+        self.max_clients = max_clients
         self.clients: set[ClientQueue] = set()
         self.seq = 0
         self._t0_s = time.perf_counter()
@@ -101,7 +109,10 @@ class TelemetryHub:
         return TelemetryHello(rate_hz=self.rate_hz, frame_rate_hz=self.frame_rate_hz,
                               fields=list(FRAME_FIELDS)).model_dump()
 
-    def add(self, fmt: Format) -> ClientQueue:
+    def add(self, fmt: Format) -> ClientQueue | None:
+        """A queue for a new client, ``None`` when ``max_clients`` are served."""
+        if len(self.clients) >= self.max_clients:
+            return None
         queue = ClientQueue(fmt, size=self.queue_size)
         self.clients.add(queue)
         return queue
@@ -157,38 +168,42 @@ async def _drain_incoming(ws: WebSocket) -> None:
             return
 
 
+async def _send_frames(ws: WebSocket, queue: ClientQueue) -> None:
+    send = ws.send_bytes if queue.format == "msgpack" else ws.send_text
+    while True:
+        for data in await queue.get():
+            await send(data)  # type: ignore[operator]
+
+
 @router.websocket("/ws/telemetry")
 async def telemetry(ws: WebSocket, format: str = "json") -> None:  # noqa: A002 - API name
     """Hello, then frames at the hub's rate; ``?format=msgpack`` for binary frames."""
+    await ws.accept()  # closing before the accept would be an HTTP 403, not the documented close codes
     if format not in ("json", "msgpack"):
         await ws.close(code=1008, reason="format must be json or msgpack")
         return
     hub: TelemetryHub = ws.app.state.telemetry
-    await ws.accept()
-    binary = format == "msgpack"
-    hello = hub.hello()
-    if binary:
-        await ws.send_bytes(msgpack.packb(hello))
-    else:
-        await ws.send_text(json.dumps(hello))
     queue = hub.add(format)  # type: ignore[arg-type]
-    reader = asyncio.create_task(_drain_incoming(ws))
+    if queue is None:
+        await ws.close(code=1013, reason=f"{hub.max_clients} telemetry clients are connected; try again later")
+        return
+    sender: asyncio.Task[None] | None = None
     try:
-        while not reader.done():
-            getter = asyncio.ensure_future(queue.get())
-            done, _ = await asyncio.wait({getter, reader}, return_when=asyncio.FIRST_COMPLETED)
-            if getter not in done:
-                getter.cancel()
-                break
-            for data in getter.result():
-                if binary:
-                    await ws.send_bytes(data)  # type: ignore[arg-type]
-                else:
-                    await ws.send_text(data)  # type: ignore[arg-type]
+        hello = hub.hello()
+        if queue.format == "msgpack":
+            await ws.send_bytes(msgpack.packb(hello))
+        else:
+            await ws.send_text(json.dumps(hello))
+        sender = asyncio.create_task(_send_frames(ws, queue))
+        reader = asyncio.create_task(_drain_incoming(ws))
+        await asyncio.wait({sender, reader}, return_when=asyncio.FIRST_COMPLETED)
+        for task in (sender, reader):
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError, OSError):
+                await task
     except (WebSocketDisconnect, RuntimeError, OSError):
         pass  # the client went away mid-send
     finally:
         hub.remove(queue)
-        reader.cancel()
-        with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
-            await reader
+        if sender is not None and not sender.done():
+            sender.cancel()

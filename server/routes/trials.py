@@ -11,6 +11,7 @@ from fastapi import APIRouter, HTTPException, Query, Response, status
 from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
 from sinusim.server.export import MEDIA_TYPES, build_export, clean_row, export_name
 from sinusim.server.routes.errors import as_http
+from sinusim.server.routes.strict import StrictJsonRoute
 from sinusim.server.schemas import (
     SAMPLE_FIELDS,
     SAMPLE_UNITS,
@@ -21,7 +22,7 @@ from sinusim.server.schemas import (
     TrialState,
 )
 
-router = APIRouter(prefix="/api/trials", tags=["trials"])
+router = APIRouter(prefix="/api/trials", tags=["trials"], route_class=StrictJsonRoute)
 
 
 def _utc(value: datetime | None) -> datetime | None:

@@ -18,7 +18,8 @@ AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
 def make_settings(data_dir: Path, **kw: object) -> Settings:
-    return Settings(viser_port=None, controller="pd", data_dir=data_dir, instructor_token=TOKEN, **kw)
+    return Settings(viser_port=None, controller="pd", data_dir=data_dir, instructor_token=TOKEN,
+                    allowed_hosts=("testserver",), **kw)  # TestClient's Host
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,8 @@ from sinusim.web.app import STATIC_DIR, create_web_app
 
 
 def _settings(tmp_path: Path) -> Settings:
-    return Settings(viser_port=None, controller="pd", data_dir=tmp_path, instructor_token="t")
+    return Settings(viser_port=None, controller="pd", data_dir=tmp_path, instructor_token="t",
+                    allowed_hosts=("testserver",))  # TestClient's Host
 
 
 def test_web_app_serves_the_dashboard_and_its_scripts(tmp_path: Path) -> None:

@@ -1,0 +1,53 @@
+"""Request bodies at the API boundary: strict JSON, validated from the raw bytes.
+
+FastAPI validates a body after ``json.loads`` in pydantic's lax Python mode,
+where ``"0.5"`` becomes 0.5, ``true`` becomes 1.0 and a lone surrogate
+(``"\\ud800"``) passes as a string until something tries to encode it.
+:class:`StrictJsonRoute` first validates the raw body against the route's
+body model in pydantic's *strict JSON* mode: a number must be a JSON number
+(an integer field a JSON integer), a string a JSON string, a boolean
+``true``/``false``; arrays still fill tuples and objects fill nested models.
+The JSON parser refuses lone surrogates and invalid UTF-8. Any failure is the
+usual 422 (``loc`` starts with ``"body"``), before the endpoint runs. Every
+router of the app uses this route class.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Coroutine
+from typing import Any
+
+from fastapi import Request, Response
+from fastapi.exceptions import RequestValidationError
+from fastapi.routing import APIRoute
+from pydantic import BaseModel, ValidationError
+
+
+def _body_model(route: APIRoute) -> type[BaseModel] | None:
+    params = route.dependant.body_params
+    if len(params) != 1:
+        return None
+    annotation = params[0].field_info.annotation
+    return annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
+
+
+class StrictJsonRoute(APIRoute):
+    """An ``APIRoute`` whose JSON body is validated strictly, from its bytes, before FastAPI's own validation."""
+
+    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+        handler = super().get_route_handler()
+        model = _body_model(self)
+        if model is None:
+            return handler
+
+        async def strict_handler(request: Request) -> Response:
+            body = await request.body()  # cached: FastAPI's handler reads the same bytes
+            if body.strip():
+                try:
+                    model.model_validate_json(body, strict=True)
+                except ValidationError as exc:
+                    errors = exc.errors(include_url=False)
+                    raise RequestValidationError([{**e, "loc": ("body", *e["loc"])} for e in errors]) from None
+            return await handler(request)
+
+        return strict_handler
