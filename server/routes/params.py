@@ -17,6 +17,7 @@ from fastapi import APIRouter, Body
 from fastapi.exceptions import RequestValidationError
 from pydantic import BaseModel
 
+from sinusim.controller.models.plant import ArmParams
 from sinusim.controller.params import GROUPS, ControllerParams, OperatorParams, RigParams
 from sinusim.server import profiles
 from sinusim.server.deps import InstructorDep, RuntimeDep
@@ -55,18 +56,33 @@ def _invalid(field: str, value: Any, msg: str) -> RequestValidationError:
     return RequestValidationError([{"type": "value_error", "loc": ("body", field), "msg": msg, "input": value}])
 
 
+def _arm_source(current: ControllerParams, arm: dict[str, Any]) -> str:
+    """Where the arm of a PUT comes from: unchanged keeps its source, Table 3 is ``table-3``, else by hand."""
+    if arm == current.arm.model_dump():
+        return current.arm_source
+    if ArmParams.model_validate(arm) == ArmParams():
+        return str(ControllerParams.model_fields["arm_source"].default)
+    return f"manual, set {datetime.now(UTC).isoformat(timespec='seconds')}"
+
+
 def group_value(runtime: Runtime, group: str, body: BaseModel) -> BaseModel:
-    """The group's own model for a validated PUT body, with the server-set fields the server's."""
+    """The group's own model for a validated PUT body, with the server-set fields the server's.
+
+    A server-set field may be left out, sent as GET returned it, or sent as
+    the server would set it for this body (``table-3`` with the Table 3 arm,
+    as in ``/api/params/defaults``); any other value is 422.
+    """
     data = body.model_dump()
     current = getattr(runtime.params, group)
+    derived: dict[str, Any] = {}
+    if group == "controller" and isinstance(current, ControllerParams):
+        derived["arm_source"] = _arm_source(current, data["arm"])
     for name in SERVER_SET_FIELDS.get(group, frozenset()):
-        sent = data.pop(name)
-        if sent is not None and sent != getattr(current, name):
+        sent, now = data.pop(name), derived.get(name, getattr(current, name))
+        if sent is not None and sent not in (now, getattr(current, name)):
             raise _invalid(name, sent, f"set by the server (now {getattr(current, name)!r}): leave it out or send "
                                        "it unchanged")
-        data[name] = getattr(current, name)
-    if group == "controller" and isinstance(current, ControllerParams) and data["arm"] != current.arm.model_dump():
-        data["arm_source"] = f"manual, set {datetime.now(UTC).isoformat(timespec='seconds')}"
+        data[name] = now
     if group == "operator" and isinstance(current, OperatorParams) and data["profile"] != current.profile:
         if not profiles.available(data["profile"], runtime.config.data_dir):
             raise _invalid("profile", data["profile"], profiles.unavailable_message(data["profile"]))

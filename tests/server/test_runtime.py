@@ -11,6 +11,7 @@ import pytest
 from sinusim.controller.models.tissue import TissueParams
 from sinusim.controller.params import ControllerParams, ObserverParams, RigParams
 from sinusim.devices.base import DeviceState, DeviceStatus, ForceSample
+from sinusim.server.profiles import save_uploaded
 from sinusim.server.runtime import Runtime
 from sinusim.server.runtime_types import ConflictError, RuntimeConfig
 from sinusim.server.schemas import TrialCreate
@@ -147,9 +148,8 @@ def test_sim_sensor_needs_the_sim_device(tmp_path: Path) -> None:
 
 
 def test_a_replayed_profile_completes_its_trial(tmp_path: Path) -> None:
-    short = tmp_path / "short.csv"
-    short.write_text("t,force\n0,0\n0.5,1.0\n1.0,0.0\n")
-    op = RigParams().operator.model_copy(update={"mode": "profile", "profile": str(short)})
+    save_uploaded("short", b"t,force\n0,0\n0.5,1.0\n1.0,0.0\n", tmp_path)  # as PUT /api/profiles/short does
+    op = RigParams().operator.model_copy(update={"mode": "profile", "profile": "short"})
     params = RigParams(controller=ControllerParams(name="pd"), operator=op)
     rt = Runtime(RuntimeConfig(params=params, data_dir=tmp_path), open_store(f"sqlite:///{tmp_path}/t.db"))
     rt.start()
