@@ -7,14 +7,16 @@ from datetime import UTC, datetime
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Response, status
+from fastapi.responses import StreamingResponse
 
 from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
-from sinusim.server.export import MEDIA_TYPES, build_export, clean_row, export_name
+from sinusim.server.export import MEDIA_TYPES, clean_row, export_name, iter_export
 from sinusim.server.routes.errors import as_http
 from sinusim.server.routes.strict import StrictJsonRoute
 from sinusim.server.schemas import (
     SAMPLE_FIELDS,
     SAMPLE_UNITS,
+    SampleRow,
     SamplesPublic,
     TrialCreate,
     TrialPublic,
@@ -94,13 +96,17 @@ def delete_trial(trial_id: int, runtime: RuntimeDep, store: StoreDep, _: Instruc
 
 @router.get("/{trial_id}/export")
 async def export_trial(trial_id: int, store: StoreDep,
-                       format: Literal["csv", "json", "mcap", "zip"] = "csv") -> Response:  # noqa: A002 - API name
-    """The trial as an attachment; built in a worker thread, off the event loop."""
+                       format: Literal["csv", "json", "mcap", "zip"] = "csv") -> StreamingResponse:  # noqa: A002 - API name
+    """The trial as an attachment, streamed: read in a worker thread, then encoded there piece by piece.
 
-    def build() -> tuple[str, bytes]:
-        trial = as_http(lambda: store.get_trial(trial_id))
-        return export_name(trial, format), build_export(trial, store.samples(trial_id), format)
+    The record and its samples are read before the response starts, so a
+    failed read is an error status, never a truncated file.
+    """
 
-    name, data = await asyncio.to_thread(build)
-    return Response(data, media_type=MEDIA_TYPES[format],
-                    headers={"Content-Disposition": f'attachment; filename="{name}"'})
+    def read() -> tuple[TrialPublic, list[SampleRow]]:
+        return as_http(lambda: store.get_trial(trial_id)), store.samples(trial_id)
+
+    trial, rows = await asyncio.to_thread(read)
+    # A sync iterator: Starlette runs each next() in its worker threads, off the event loop.
+    return StreamingResponse(iter_export(trial, rows, format), media_type=MEDIA_TYPES[format],
+                             headers={"Content-Disposition": f'attachment; filename="{export_name(trial, format)}"'})

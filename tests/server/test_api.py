@@ -167,6 +167,8 @@ def test_export_formats_parse_back(client: TestClient) -> None:
     doc = client.get(f"/api/trials/{trial['id']}/export", params={"format": "json"}).json()
     assert doc["trial"]["id"] == trial["id"] and doc["trial"]["metrics"] == done["metrics"]
     assert doc["trial"]["params"]["controller"]["name"] == "pd" and doc["trial"]["events"]
+    # The samples, as the samples route gives them (#18).
+    assert doc["samples"] == client.get(f"/api/trials/{trial['id']}/samples").json()
     mcap_bytes = client.get(f"/api/trials/{trial['id']}/export", params={"format": "mcap"}).content
     reader = make_reader(io.BytesIO(mcap_bytes))
     topics: dict[str, list] = {}
@@ -178,6 +180,8 @@ def test_export_formats_parse_back(client: TestClient) -> None:
     assert times == sorted(times) and times[0] > 1.6e18  # wall-clock ns
     z = zipfile.ZipFile(io.BytesIO(client.get(f"/api/trials/{trial['id']}/export", params={"format": "zip"}).content))
     assert sorted(z.namelist()) == sorted(f"sinusim_trial_{trial['id']}.{e}" for e in ("csv", "json", "mcap"))
+    assert json.loads(z.read(f"sinusim_trial_{trial['id']}.json")) == doc
+    assert z.read(f"sinusim_trial_{trial['id']}.csv").decode() == r.text
     assert client.get(f"/api/trials/{trial['id']}/export", params={"format": "xls"}).status_code == 422
 
 
