@@ -20,6 +20,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
@@ -37,6 +38,10 @@ from sinusim.server.runtime_types import RuntimeConfig
 from sinusim.server.storage import open_store
 
 log = logging.getLogger(__name__)
+
+#: Worker threads for blocking routes (database, exports): few, so that they and the control loop do not queue
+#: for the GIL behind dozens of request threads; the rest of a burst waits on the event loop, costing nothing.
+WORKER_THREADS = 8
 
 #: Longest string (and most items of a list or object) a 422 echoes of the input it refused.
 ECHO_MAX = 100
@@ -80,6 +85,8 @@ class Settings(BaseModel):
     max_body_bytes: int = Field(64 * 1024, ge=1024, le=16 * 1024 * 1024, description="Largest request body [bytes].")
     upload_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, le=256 * 1024 * 1024,
                                    description="Largest uploaded profile (PUT /api/profiles/{name}) [bytes].")
+    max_active_requests: int = Field(16, ge=1, le=1024, description="HTTP requests worked on at once; more wait "
+                                     "their turn.")
     allowed_hosts: tuple[str, ...] = Field((), description="Host names served besides localhost and IP literals "
                                                            "(DNS-rebinding protection).")
     allowed_origins: tuple[str, ...] = Field((), description="Origins (scheme://host:port) allowed to change state "
@@ -200,6 +207,7 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
             log.error("cannot start: %s", exc)
             logging.shutdown()
             os._exit(2)  # uvicorn would print a traceback for any exception raised here
+        anyio.to_thread.current_default_thread_limiter().total_tokens = WORKER_THREADS
         hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz,
                            max_clients=settings.max_telemetry_clients)
         hub.start()
@@ -221,7 +229,7 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
     app.add_middleware(GuardMiddleware, policy=policy_of(
         allowed_hosts=(*settings.allowed_hosts, settings.host), allowed_origins=settings.allowed_origins,
         max_body_bytes=settings.max_body_bytes, upload_body_bytes=settings.upload_body_bytes,
-        upload_prefixes=(profiles.UPLOAD_PREFIX,)))
+        upload_prefixes=(profiles.UPLOAD_PREFIX,), max_active_requests=settings.max_active_requests))
     for module in (health, params, presets, trials, subjects, sim, telemetry, auth, profiles):
         app.include_router(module.router)
     if static_dir is not None and (static_dir / "index.html").is_file():

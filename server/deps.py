@@ -1,4 +1,8 @@
-"""FastAPI dependencies as ``Annotated`` aliases: the runtime, the store and instructor auth."""
+"""FastAPI dependencies as ``Annotated`` aliases: the runtime, the store and instructor auth.
+
+They are ``async`` because they never block: FastAPI runs a plain ``def``
+dependency in a worker thread, a hop per request that costs GIL time.
+"""
 
 from __future__ import annotations
 
@@ -11,15 +15,15 @@ from sinusim.server.runtime import Runtime
 from sinusim.server.storage import Store
 
 
-def get_runtime(request: Request) -> Runtime:
+async def get_runtime(request: Request) -> Runtime:
     return request.app.state.runtime
 
 
-def get_store(request: Request) -> Store:
+async def get_store(request: Request) -> Store:
     return request.app.state.store
 
 
-def require_instructor(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
+async def require_instructor(request: Request, authorization: Annotated[str | None, Header()] = None) -> None:
     """401 without a bearer token, 403 with a wrong one."""
     token = bearer_token(authorization)
     if token is None:

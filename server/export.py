@@ -92,7 +92,9 @@ def iter_csv(rows: Sequence[SampleRow]) -> Iterator[bytes]:
     yield ("# units: " + ", ".join(SAMPLE_UNITS) + "\n" + ",".join(SAMPLE_FIELDS) + "\n").encode()
     for piece in _pieces(rows):
         buf = io.StringIO()
-        csv.writer(buf, lineterminator="\n").writerows(piece)
+        writer = csv.writer(buf, lineterminator="\n")
+        for row in piece:  # row by row: writerows is one C call that holds the GIL for the whole piece
+            writer.writerow(row)
         yield buf.getvalue().encode()
 
 

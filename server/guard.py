@@ -17,10 +17,16 @@ Body size
     ``max_body_bytes`` per request, ``upload_body_bytes`` under
     ``upload_prefixes``: 413 at once when ``Content-Length`` says more, or
     as soon as a streamed body passes the limit.
+Concurrency
+    At most ``max_active_requests`` HTTP requests are worked on at once; the
+    others wait their turn in arrival order, costing nothing. The event loop
+    thus always has time for the telemetry frames, and the control loop
+    shares the GIL with few threads, however many requests arrive together.
 """
 
 from __future__ import annotations
 
+import asyncio
 import ipaddress
 import json
 from collections.abc import Iterable
@@ -46,6 +52,7 @@ class GuardPolicy:
     max_body_bytes: int = 64 * 1024
     upload_body_bytes: int = 4 * 1024 * 1024
     upload_prefixes: tuple[str, ...] = field(default=())
+    max_active_requests: int = 16
 
     def host_allowed(self, host_header: str) -> bool:
         host = split_host(host_header)
@@ -109,6 +116,7 @@ class GuardMiddleware:
     def __init__(self, app: ASGIApp, *, policy: GuardPolicy) -> None:
         self.app = app
         self.policy = policy
+        self._active: asyncio.Semaphore | None = None  # made on the server's event loop
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         kind = scope["type"]
@@ -128,7 +136,10 @@ class GuardMiddleware:
         if kind == "websocket":
             await self.app(scope, receive, send)
             return
-        await self._bounded(scope, receive, send, headers)
+        if self._active is None:
+            self._active = asyncio.Semaphore(self.policy.max_active_requests)
+        async with self._active:
+            await self._bounded(scope, receive, send, headers)
 
     def _refusal(self, kind: str, method: str, scheme: str, host: str,
                  headers: dict[str, str]) -> tuple[int, str] | None:
@@ -185,11 +196,12 @@ class GuardMiddleware:
 
 
 def policy_of(*, allowed_hosts: Iterable[str], allowed_origins: Iterable[str], max_body_bytes: int,
-              upload_body_bytes: int, upload_prefixes: tuple[str, ...]) -> GuardPolicy:
+              upload_body_bytes: int, upload_prefixes: tuple[str, ...], max_active_requests: int) -> GuardPolicy:
     """A :class:`GuardPolicy` with the names normalised (lower case, no trailing slash)."""
     return GuardPolicy(
         allowed_hosts=frozenset(h.strip().lower().strip("[]") for h in allowed_hosts if h.strip()),
         allowed_origins=frozenset(o.strip().rstrip("/") for o in allowed_origins if o.strip()),
         max_body_bytes=max_body_bytes, upload_body_bytes=upload_body_bytes, upload_prefixes=upload_prefixes,
+        max_active_requests=max_active_requests,
     )
 

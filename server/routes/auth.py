@@ -13,7 +13,7 @@ router = APIRouter(prefix="/api/auth", tags=["auth"], route_class=StrictJsonRout
 
 
 @router.get("/check")
-def check(request: Request, authorization: Annotated[str | None, Header()] = None) -> dict[str, bool]:
+async def check(request: Request, authorization: Annotated[str | None, Header()] = None) -> dict[str, bool]:
     """200 ``{"instructor": true}`` for the right token, 401 otherwise (missing or wrong)."""
     token = bearer_token(authorization)
     if token is None or not token_matches(token, request.app.state.instructor_token):

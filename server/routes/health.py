@@ -7,7 +7,7 @@ import math
 from fastapi import APIRouter, Request
 
 from sinusim.devices.base import DeviceState
-from sinusim.server.deps import RuntimeDep, StoreDep
+from sinusim.server.deps import RuntimeDep
 from sinusim.server.schemas import (
     CalibrationHealth,
     ControllerHealth,
@@ -19,14 +19,14 @@ from sinusim.server.schemas import (
     TrialRef,
     WatchdogPublic,
 )
-from sinusim.server.storage import NotFoundError
 from sinusim.server.routes.strict import StrictJsonRoute
 
 router = APIRouter(prefix="/api", tags=["health"], route_class=StrictJsonRoute)
 
 
 @router.get("/health", response_model=HealthPublic)
-def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPublic:
+async def health(request: Request, runtime: RuntimeDep) -> HealthPublic:
+    """Reads only what the runtime holds in memory: on the event loop, no worker thread, no database."""
     stats = runtime.loop_stats()
     snap = runtime.snapshot()
     dev, sen = runtime.device_status(), runtime.sensor_status()
@@ -41,12 +41,8 @@ def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPubl
         overall = "degraded"
     else:
         overall = "ok"
-    trial = None
-    if (trial_id := runtime.active_trial_id) is not None:
-        try:
-            trial = TrialRef(id=trial_id, state=store.get_trial(trial_id).state)
-        except NotFoundError:
-            trial = None
+    trial_id = runtime.active_trial_id  # recording now, so its record is running
+    trial = TrialRef(id=trial_id, state="running") if trial_id is not None else None
     age_s = snap.sensor_age_s if snap is not None else math.inf
     progress = runtime.calibration_progress
     return HealthPublic(

@@ -30,19 +30,19 @@ router = APIRouter(prefix="/api/params", tags=["params"], route_class=StrictJson
 
 
 @router.get("")
-def get_params(runtime: RuntimeDep) -> dict[str, Any]:
+async def get_params(runtime: RuntimeDep) -> dict[str, Any]:
     """The parameters applied now, by group."""
     return runtime.params.model_dump(mode="json")
 
 
 @router.get("/schema")
-def get_schema() -> dict[str, Any]:
+async def get_schema() -> dict[str, Any]:
     """JSON schema of ``RigParams`` (each group a ``$defs`` entry)."""
     return RigParams.model_json_schema()
 
 
 @router.get("/defaults")
-def get_defaults() -> dict[str, Any]:
+async def get_defaults() -> dict[str, Any]:
     """The paper's defaults, same shape as ``GET /api/params``."""
     return RigParams().model_dump(mode="json")
 
