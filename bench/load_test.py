@@ -404,6 +404,27 @@ def run_load(*, clients: int = 200, requests: int = 500, seconds: float = 20.0, 
     return report
 
 
+def format_load(report: dict[str, Any]) -> str:
+    """A few lines per phase and the targets."""
+    lines = [f"load test at {report['rate_hz']} Hz, controller {report['controller']}, "
+             f"{report['trial_samples']} samples exported"]
+    for phase in ("idle", "probe", "export", "load"):
+        row = report[phase]
+        text = (f"  {phase:7s} misses {row['deadline_misses']:5d}  period p99 {row['period_error_p99_ms']:7.2f} ms")
+        if "frames_per_client_hz_min" in row:
+            text += (f"  frames/client min {row['frames_per_client_hz_min']:5.1f} Hz  "
+                     f"max gap {row['frame_gap_max_ms']:6.1f} ms")
+        if row.get("rest_responses"):
+            text += (f"  REST {row['rest_per_s']:.0f}/s median {row['rest_latency_median_ms']:.0f} ms "
+                     f"p99 {row['rest_latency_p99_ms']:.0f} ms")
+        lines.append(text + (f"  errors {row['errors']}" if row["errors"] else ""))
+    t = report["targets"]
+    lines.append(f"  targets: misses x{t['miss_ratio']} of idle ({'met' if t['miss_ratio_met'] else 'NOT met'}), "
+                 f"frames/client min {t['frames_per_client_hz_min']} Hz ({'met' if t['frames_met'] else 'NOT met'}), "
+                 f"export stall {t['export_stall_ms']} ms ({'met' if t['export_stall_met'] else 'NOT met'})")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--clients", type=int, default=200)

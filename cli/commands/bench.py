@@ -1,4 +1,4 @@
-"""``sinusim bench [--quick | --floor SECONDS] [--json]``: controller latency, loop timing and tracking (``sinusim.bench.run``)."""
+"""``sinusim bench [--quick | --floor SECONDS | --load] [--json]``: controller latency, loop timing and tracking (``sinusim.bench.run``); ``--load``: the loop under web load (``sinusim.bench.load_test``)."""
 
 from __future__ import annotations
 
@@ -18,6 +18,13 @@ def _run(args: argparse.Namespace) -> int:
     if args.floor is not None and not (math.isfinite(args.floor) and 0.5 <= args.floor <= 600):
         print(f"sinusim bench: --floor must be 0.5-600 s, got {args.floor:g}", file=sys.stderr)
         return 2
+    if args.load:
+        from sinusim.bench.load_test import format_load, run_load
+
+        seconds = 10.0 if args.quick else 20.0
+        res = run_load(seconds=seconds, trial_s=120.0 if args.quick else 600.0, progress=progress)
+        print(json.dumps(res) if args.json else format_load(res))
+        return 0
     res = run_floor(args.floor, progress=progress) if args.floor is not None else run(quick=args.quick, progress=progress)
     print(json.dumps(res) if args.json else format_report(res))
     return 0
@@ -29,5 +36,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--floor", type=float, metavar="SECONDS", default=None,
                    help="Only this machine's timing floor: a clock-reading probe thread, then an empty-tick 1 kHz "
                         "loop, SECONDS each (0.5-600), and whether the 1 kHz loop targets are reachable here.")
+    p.add_argument("--load", action="store_true",
+                   help="Only the loop under web load: 200 telemetry clients and 500 REST requests in flight against "
+                        "`sinusim serve`, against an idle baseline of the same run (--quick: 10 s phases).")
     p.add_argument("--json", action="store_true", help="Print one JSON object.")
     p.set_defaults(func=_run)
