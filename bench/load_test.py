@@ -256,6 +256,14 @@ class Server:
                     raise SystemExit("sinusim serve did not start") from None
                 time.sleep(0.3)
 
+    def cpu_s(self) -> float:
+        """CPU time the server process has used [s] (Linux /proc; 0 elsewhere)."""
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return 0.0
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
     def stop(self) -> None:
         self.proc.terminate()
         try:
@@ -290,18 +298,21 @@ async def _phase(server: Server, seconds: float, *, clients: int = 0, requests: 
         tasks.append(asyncio.create_task(_exporter(server.port, window, export_trial, exports, errors)))
     await asyncio.sleep(2.0 if clients or requests else 0.5)  # connect and settle
     before = await asyncio.to_thread(server.health)
+    cpu0 = server.cpu_s()
     window.start = time.perf_counter()
     window.end = window.start + seconds
     side = asyncio.create_task(asyncio.to_thread(during)) if during is not None else None
     await asyncio.sleep(seconds)
     after = await asyncio.to_thread(server.health)
+    cpu = server.cpu_s() - cpu0
     window.stop.set()
     if tasks:
         _, pending = await asyncio.wait(tasks, timeout=30.0)
         for task in pending:
             task.cancel()
     extra = await side if side is not None else None
-    out = _loop_delta(before, after, seconds) | {"clients": clients, "requests_in_flight": requests}
+    out = _loop_delta(before, after, seconds) | {"clients": clients, "requests_in_flight": requests,
+                                                 "server_cpu_cores": round(cpu / seconds, 2)}
     if clients:
         rates = sorted(t.frames / seconds for t in telemetry)
         out |= {
@@ -410,7 +421,8 @@ def format_load(report: dict[str, Any]) -> str:
              f"{report['trial_samples']} samples exported"]
     for phase in ("idle", "probe", "export", "load"):
         row = report[phase]
-        text = (f"  {phase:7s} misses {row['deadline_misses']:5d}  period p99 {row['period_error_p99_ms']:7.2f} ms")
+        text = (f"  {phase:7s} misses {row['deadline_misses']:5d}  period p99 {row['period_error_p99_ms']:7.2f} ms"
+                f"  server CPU {row['server_cpu_cores']:.2f} cores  load avg {row['load_average_1min']:.1f}")
         if "frames_per_client_hz_min" in row:
             text += (f"  frames/client min {row['frames_per_client_hz_min']:5.1f} Hz  "
                      f"max gap {row['frame_gap_max_ms']:6.1f} ms")

@@ -18,8 +18,9 @@ Body size
     ``upload_prefixes``: 413 at once when ``Content-Length`` says more, or
     as soon as a streamed body passes the limit.
 Concurrency
-    At most ``max_active_requests`` HTTP requests are worked on at once; the
-    others wait their turn in arrival order, costing nothing. The event loop
+    At most ``max_active_requests`` reads (GET, HEAD, OPTIONS) are worked on
+    at once; the others wait their turn in arrival order, costing nothing.
+    State-changing requests (a trial stop or abort) never wait behind them. The event loop
     thus always has time for the telemetry frames, and the control loop
     shares the GIL with few threads, however many requests arrive together.
 """
@@ -135,6 +136,9 @@ class GuardMiddleware:
             return
         if kind == "websocket":
             await self.app(scope, receive, send)
+            return
+        if scope.get("method", "GET").upper() not in SAFE_METHODS:
+            await self._bounded(scope, receive, send, headers)  # a stop or an abort never waits behind reads
             return
         if self._active is None:
             self._active = asyncio.Semaphore(self.policy.max_active_requests)

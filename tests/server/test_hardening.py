@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import stat
 from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 from starlette.websockets import WebSocketDisconnect
@@ -16,6 +18,7 @@ from sinusim.controller.estimation.identification import simulate_calibration
 from sinusim.controller.models.plant import ArmParams
 from sinusim.server.app import create_app
 from sinusim.server.auth import TOKEN_ENV, TOKEN_FILE, TokenError, load_or_create_token
+from sinusim.server.guard import GuardMiddleware
 from tests.server.conftest import AUTH, make_settings
 
 JSON = {"Content-Type": "application/json"}
@@ -287,3 +290,33 @@ def test_a_token_file_others_can_read_is_refused(tmp_path: Path, monkeypatch: py
         load_or_create_token(tmp_path)
     os.chmod(tmp_path / TOKEN_FILE, 0o600)
     assert load_or_create_token(tmp_path) == (token, False)
+
+
+
+def _guard(app: object) -> GuardMiddleware:
+    layer = app.middleware_stack  # type: ignore[attr-defined]
+    while not isinstance(layer, GuardMiddleware):
+        layer = layer.app
+    return layer
+
+
+def test_reads_wait_their_turn_but_an_abort_does_not(tmp_path: Path) -> None:
+    app = create_app(make_settings(tmp_path, max_active_requests=1))
+
+    async def scenario() -> tuple[int, bool, int]:
+        async with app.router.lifespan_context(app):
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://testserver") as ac:
+                tid = (await ac.post("/api/trials", json={})).json()["id"]
+                await ac.get("/api/health")  # the guard makes its read semaphore
+                active = _guard(app)._active
+                assert active is not None
+                await active.acquire()  # a slow read (an export download) holds the only place
+                read = asyncio.create_task(ac.get("/api/health"))
+                await asyncio.sleep(0.2)
+                abort = await asyncio.wait_for(ac.post(f"/api/trials/{tid}/abort"), 10.0)
+                waited = not read.done()
+                active.release()
+                return abort.status_code, waited, (await read).status_code
+
+    abort_status, read_waited, read_status = asyncio.run(scenario())
+    assert abort_status == 200 and read_waited and read_status == 200
