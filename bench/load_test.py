@@ -376,17 +376,22 @@ def targets(report: dict[str, Any]) -> dict[str, Any]:
 
 
 def run_load(*, clients: int = 200, requests: int = 500, seconds: float = 20.0, rate: int = 200,
-             controller: str = "qmm-du-rt", trial_s: float = 600.0, profile: bool = False,
+             controller: str = "qmm-du-rt", trial_s: float = 600.0, profile: bool = False, niceness: int = 10,
              progress: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """All four phases against one server; the report (see the module)."""
+    """All four phases against one server; the report (see the module).
+
+    ``niceness`` is added to this process's (the load generator's) after the server starts; it cannot be
+    undone, so a caller that goes on running other work (the test suite) passes 0.
+    """
     say = progress or (lambda _msg: None)
     with tempfile.TemporaryDirectory() as tmp:
         data_dir = Path(tmp)
         say(f"seeding a {trial_s:g} s trial")
         trial_id = _seed_trial(data_dir, seconds=trial_s, rate_hz=rate)
         server = Server(rate=rate, controller=controller, data_dir=data_dir)
-        with contextlib.suppress(PermissionError, OSError):
-            os.nice(10)  # the generator yields the CPU to the server
+        if niceness:
+            with contextlib.suppress(PermissionError, OSError):
+                os.nice(niceness)  # the generator yields the CPU to the server
         try:
             server.wait_ready()
             time.sleep(2.0)

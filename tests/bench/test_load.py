@@ -9,7 +9,7 @@ from sinusim.bench.load_test import format_load, run_load
 
 @pytest.mark.slow
 def test_a_short_load_run_keeps_every_client_served() -> None:
-    report = run_load(clients=20, requests=20, seconds=2.0, trial_s=20.0, controller="pd")
+    report = run_load(clients=20, requests=20, seconds=2.0, trial_s=20.0, controller="pd", niceness=0)
     for phase in ("idle", "probe", "export", "load"):
         assert report[phase]["errors"] == {}, (phase, report[phase])
         assert report[phase]["watchdog_tripped"] is False
