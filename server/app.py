@@ -15,6 +15,7 @@ import asyncio
 import logging
 import math
 import os
+import socket
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
 from pathlib import Path
@@ -33,9 +34,16 @@ from sinusim.server.auth import TokenError, load_or_create_token
 from sinusim.server.guard import GuardMiddleware, policy_of
 from sinusim.server.routes import auth, health, params, presets, profiles, sim, subjects, telemetry, trials
 from sinusim.server.routes.telemetry import TelemetryHub
-from sinusim.server.runtime import Runtime
+from sinusim.server.runtime import Runtime, recover_trials
 from sinusim.server.runtime_types import RuntimeConfig
-from sinusim.server.storage import open_store
+from sinusim.server.storage import (
+    RecordError,
+    StationHeartbeat,
+    StorageError,
+    Store,
+    default_station_name,
+    open_store,
+)
 
 log = logging.getLogger(__name__)
 
@@ -76,7 +84,12 @@ class Settings(BaseModel):
     rate: Literal[200, 1000] = 200
     controller: ControllerName | None = Field(None, description="Controller at start; None = the params default.")
     data_dir: Path = Path("data")
-    database_url: str | None = Field(None, description="Repository URL; default sqlite:///<data_dir>/sinusim.db.")
+    store: str | None = Field(None, description=(
+        "Store URL: sqlite:///PATH or postgresql://USER:PASSWORD@HOST:PORT/DB; default sqlite:///<data_dir>/sinusim.db."))
+    station: str | None = Field(None, min_length=1, max_length=100,
+                                description="This station's name in the store; default the host name.")
+    public_url: str | None = Field(None, max_length=500, description=(
+        "The dashboard URL other stations link to; default http://HOST:PORT/ (the host name if bound to all)."))
     instructor_token: str | None = Field(None, description="Token; default env SINUSIM_INSTRUCTOR_TOKEN or the file.")
     stale_sensor_s: float = Field(0.1, gt=0, le=5, description="Largest force-sample age that allows force [s].")
     frame_rate_hz: float = Field(60.0, ge=50, le=100, description="Telemetry frame rate [Hz].")
@@ -103,7 +116,16 @@ class Settings(BaseModel):
         return params
 
     def store_url(self) -> str:
-        return self.database_url or f"sqlite:///{(self.data_dir / 'sinusim.db').resolve()}"
+        return self.store or f"sqlite:///{(self.data_dir / 'sinusim.db').resolve()}"
+
+    def station_name(self) -> str:
+        return self.station or default_station_name()
+
+    def dashboard_url(self) -> str:
+        if self.public_url:
+            return self.public_url
+        host = socket.getfqdn() if self.host in ("0.0.0.0", "::", "") else self.host
+        return f"http://{f'[{host}]' if ':' in host else host}:{self.port}/"
 
 
 def _echo(value: Any, depth: int = 0) -> Any:
@@ -128,6 +150,39 @@ def _echo(value: Any, depth: int = 0) -> Any:
         out = [_echo(v, depth + 1) for v in kept]
         return out + [f"... {len(items) - len(kept)} more"] if len(items) > len(kept) else out
     return value
+
+
+async def _storage_error(request: Request, exc: Exception) -> JSONResponse:
+    """503: the database cannot be used now (the store logged the incident once)."""
+    reason = exc.reason if isinstance(exc, StorageError) else str(exc)
+    return JSONResponse({"detail": f"storage: {reason}"}, status_code=503)
+
+
+async def _record_error(request: Request, exc: Exception) -> JSONResponse:
+    """409: a record that does not validate was refused, or a stored one no longer does."""
+    return JSONResponse({"detail": str(exc)}, status_code=409)
+
+
+def _exit_on(settings: Settings, message: str) -> None:
+    """With ``exit_on_startup_error`` (the CLI): one line and exit code 2; else the caller raises."""
+    if settings.exit_on_startup_error:
+        log.error("%s", message)
+        logging.shutdown()
+        os._exit(2)  # uvicorn would print a traceback for any exception raised here
+
+
+def _open_store(settings: Settings) -> Store:
+    """The store, migrated, this station registered, its trials left running by a kill recovered."""
+    store = open_store(settings.store_url(), station=settings.station_name())
+    if store.revision_before != store.revision:
+        log.info("store %s at schema %s (was %s)", store.url.display, store.revision, store.revision_before or "new")
+    if adopted := store.adopt_unassigned():
+        log.info("%d trials from before stations now belong to station %s", adopted, store.station)
+    for trial_id in recover_trials(store, rate_hz=float(settings.rate)):
+        log.warning("trial %d was running when the server stopped: marked aborted, metrics from its samples",
+                    trial_id)
+    store.register_station(url=settings.dashboard_url(), host=socket.gethostname(), pid=os.getpid())
+    return store
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
@@ -165,18 +220,22 @@ def _start_scene(start_scene: SceneStarter | None, runtime: Runtime, port: int |
     return handle, url
 
 
-async def _start_rig(settings: Settings) -> tuple[Any, str, Runtime]:
-    """Data dir, store (trials left running recovered), instructor token and the running rig; ``StartupError``."""
+async def _start_rig(settings: Settings) -> tuple[Store, StationHeartbeat, str, Runtime]:
+    """Data dir, store (migrated, trials left running recovered), heartbeat, token and the running rig.
+
+    Raises ``StartupError`` with one line saying what is wrong and what to do.
+    """
     _open_data_dir(settings.data_dir)
     try:
-        store = open_store(settings.store_url())
-    except Exception as exc:  # noqa: BLE001 - any failure to open it is one line that names the database
-        raise StartupError(f"cannot open the trials database {settings.store_url()} ({exc}); check --data-dir") from None
-    for trial_id in store.recover_running():
-        log.warning("trial %d was running when the server stopped: marked aborted", trial_id)
+        store = await asyncio.to_thread(_open_store, settings)
+    except (StorageError, ValueError) as exc:
+        raise StartupError(f"cannot open the store: {exc}") from None
+    heartbeat = StationHeartbeat(store)
+    heartbeat.start()
     try:
         token, created = load_or_create_token(settings.data_dir, explicit=settings.instructor_token)
     except TokenError as exc:
+        heartbeat.stop()
         store.close()
         raise StartupError(str(exc)) from None
     if created:
@@ -187,9 +246,10 @@ async def _start_rig(settings: Settings) -> tuple[Any, str, Runtime]:
     try:
         await asyncio.to_thread(runtime.start)  # design_stack is slow; keep the event loop free
     except Exception as exc:  # noqa: BLE001 - one line that names the fix, not a traceback
+        heartbeat.stop()
         store.close()
         raise StartupError(f"cannot start the rig: {exc}") from None
-    return store, token, runtime
+    return store, heartbeat, token, runtime
 
 
 def create_app(settings: Settings | None = None, *, static_dir: Path | None = None,
@@ -200,13 +260,10 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
-            store, token, runtime = await _start_rig(settings)
+            store, heartbeat, token, runtime = await _start_rig(settings)
         except StartupError as exc:
-            if not settings.exit_on_startup_error:
-                raise
-            log.error("cannot start: %s", exc)
-            logging.shutdown()
-            os._exit(2)  # uvicorn would print a traceback for any exception raised here
+            _exit_on(settings, f"cannot start: {exc}")
+            raise
         anyio.to_thread.current_default_thread_limiter().total_tokens = WORKER_THREADS
         hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz,
                            max_clients=settings.max_telemetry_clients)
@@ -221,11 +278,18 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
                 scene.stop()
             await hub.stop()
             await asyncio.to_thread(runtime.stop)
+            heartbeat.stop()
+            try:
+                store.station_stopped()
+            except StorageError:
+                pass  # the heartbeat will age instead; the store logged the incident
             store.close()
 
     app = FastAPI(title="SinuSim", version="0.1.0", lifespan=lifespan,
                   description="Haptic training simulator for endoscopic sinus surgery: rig, trials, telemetry.")
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StorageError, _storage_error)
+    app.add_exception_handler(RecordError, _record_error)
     app.add_middleware(GuardMiddleware, policy=policy_of(
         allowed_hosts=(*settings.allowed_hosts, settings.host), allowed_origins=settings.allowed_origins,
         max_body_bytes=settings.max_body_bytes, upload_body_bytes=settings.upload_body_bytes,

@@ -7,7 +7,7 @@ import math
 from fastapi import APIRouter, Request
 
 from sinusim.devices.base import DeviceState
-from sinusim.server.deps import RuntimeDep
+from sinusim.server.deps import RuntimeDep, StoreDep
 from sinusim.server.schemas import (
     CalibrationHealth,
     ControllerHealth,
@@ -16,6 +16,7 @@ from sinusim.server.schemas import (
     LoopHealth,
     RedesignHealth,
     SensorHealth,
+    StorageHealth,
     TrialRef,
     WatchdogPublic,
 )
@@ -25,8 +26,8 @@ router = APIRouter(prefix="/api", tags=["health"], route_class=StrictJsonRoute)
 
 
 @router.get("/health", response_model=HealthPublic)
-async def health(request: Request, runtime: RuntimeDep) -> HealthPublic:
-    """Reads only what the runtime holds in memory: on the event loop, no worker thread, no database."""
+async def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPublic:
+    """On the event loop, no worker thread: the runtime's memory and the store's status (no database query)."""
     stats = runtime.loop_stats()
     snap = runtime.snapshot()
     dev, sen = runtime.device_status(), runtime.sensor_status()
@@ -35,13 +36,18 @@ async def health(request: Request, runtime: RuntimeDep) -> HealthPublic:
     tripped = bool(stats and stats.watchdog_tripped)
     faults = {dev.state, sen.state} & {DeviceState.FAULT, DeviceState.DISCONNECTED}
     safety = snap.safety if snap is not None else "starting"
-    if tripped or faults:
+    stored = store.status()
+    writer_fault = runtime.writer.fault
+    storage = StorageHealth(state="fault" if stored.state == "fault" or writer_fault else "ok",
+                            reason=stored.reason or writer_fault, engine=stored.engine,  # type: ignore[arg-type]
+                            url=stored.url, station=stored.station, pending_samples=runtime.writer.pending)
+    if tripped or faults or storage.state == "fault":
         overall = "fault"
     elif safety or runtime.redesign.state == "failed":
         overall = "degraded"
     else:
         overall = "ok"
-    trial_id = runtime.active_trial_id  # recording now, so its record is running
+    trial_id = runtime.active_trial_id  # recording now, so its record is running (no database read)
     trial = TrialRef(id=trial_id, state="running") if trial_id is not None else None
     age_s = snap.sensor_age_s if snap is not None else math.inf
     progress = runtime.calibration_progress
@@ -64,6 +70,7 @@ async def health(request: Request, runtime: RuntimeDep) -> HealthPublic:
         redesign=RedesignHealth(state=runtime.redesign.state, progress=runtime.redesign.progress,  # type: ignore[arg-type]
                                 error=runtime.redesign.error),
         calibration=CalibrationHealth(running=progress is not None, progress=progress or 0.0),
+        storage=storage,
         trial=trial,
         safety=safety,
         viser_url=request.app.state.viser_url,
