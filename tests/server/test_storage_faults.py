@@ -130,7 +130,8 @@ def test_a_database_file_deleted_or_replaced_is_a_fault_and_never_recreated(
     assert wait_until(lambda: rig.get("/api/health").json()["status"] == "fault", 10.0)
     health = rig.get("/api/health").json()
     assert health["storage"]["state"] == "fault" and f"was {how}" in health["storage"]["reason"]
-    assert rig.app.state.runtime.active_trial_id is None  # type: ignore[attr-defined]
+    # The writer aborts the trial at its next commit (within ~10 ms of health seeing the file gone).
+    assert wait_until(lambda: rig.app.state.runtime.active_trial_id is None, 2.0)  # type: ignore[attr-defined]
     for response in (rig.post("/api/trials", json={"subject": "x"}), rig.get("/api/trials")):
         assert response.status_code == 503 and f"was {how}" in response.json()["detail"]
     assert rig.get("/api/health").status_code == 200
