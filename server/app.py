@@ -32,7 +32,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from sinusim.controller.params import ControllerName, ControllerParams, RigParams
 from sinusim.server.auth import TokenError, load_or_create_token
 from sinusim.server.guard import GuardMiddleware, policy_of
-from sinusim.server.routes import auth, health, params, presets, profiles, sim, subjects, telemetry, trials
+from sinusim.server.routes import auth, health, params, presets, profiles, sim, state, subjects, telemetry, trials
 from sinusim.server.routes.telemetry import TelemetryHub
 from sinusim.server.runtime import Runtime, recover_trials
 from sinusim.server.runtime_types import RuntimeConfig
@@ -294,7 +294,7 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
         allowed_hosts=(*settings.allowed_hosts, settings.host), allowed_origins=settings.allowed_origins,
         max_body_bytes=settings.max_body_bytes, upload_body_bytes=settings.upload_body_bytes,
         upload_prefixes=(profiles.UPLOAD_PREFIX,), max_active_requests=settings.max_active_requests))
-    for module in (health, params, presets, trials, subjects, sim, telemetry, auth, profiles):
+    for module in (health, params, presets, trials, subjects, sim, state, telemetry, auth, profiles):
         app.include_router(module.router)
     if static_dir is not None and (static_dir / "index.html").is_file():
         app.mount("/static", StaticFiles(directory=static_dir), name="static")
