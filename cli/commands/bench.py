@@ -1,4 +1,4 @@
-"""``sinusim bench [--quick | --floor SECONDS | --store] [--json]``: controller latency, loop timing and tracking (``sinusim.bench.run``)."""
+"""``sinusim bench [--quick | --floor SECONDS | --store | --load] [--json]``: controller latency, loop timing and tracking (``sinusim.bench.run``); ``--store``: the store (``sinusim.bench.storage``); ``--load``: the loop under web load (``sinusim.bench.load_test``)."""
 
 from __future__ import annotations
 
@@ -24,6 +24,13 @@ def _run(args: argparse.Namespace) -> int:
         res = run_store(quick=args.quick, progress=progress)
         print(json.dumps(res) if args.json else format_store_report(res))
         return 0
+    if args.load:
+        from sinusim.bench.load_test import format_load, run_load
+
+        seconds = 10.0 if args.quick else 20.0
+        res = run_load(seconds=seconds, trial_s=120.0 if args.quick else 600.0, progress=progress)
+        print(json.dumps(res) if args.json else format_load(res))
+        return 0
     res = run_floor(args.floor, progress=progress) if args.floor is not None else run(quick=args.quick, progress=progress)
     print(json.dumps(res) if args.json else format_report(res))
     return 0
@@ -38,5 +45,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--store", action="store_true",
                    help="Only the store: sample write throughput beside a 1 kHz loop, and trial-table and cohort "
                         "listing latency over 10,000 trials, on SQLite and a throwaway PostgreSQL (docs/BENCHMARKS.md).")
+    p.add_argument("--load", action="store_true",
+                   help="Only the loop under web load: 200 telemetry clients and 500 REST requests in flight against "
+                        "`sinusim serve`, against an idle baseline of the same run (--quick: 10 s phases).")
     p.add_argument("--json", action="store_true", help="Print one JSON object.")
     p.set_defaults(func=_run)

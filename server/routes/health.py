@@ -21,9 +21,9 @@ from sinusim.server.schemas import (
     TrialRef,
     WatchdogPublic,
 )
-from sinusim.server.storage import NotFoundError, RecordError, StorageError
+from sinusim.server.routes.strict import StrictJsonRoute
 
-router = APIRouter(prefix="/api", tags=["health"])
+router = APIRouter(prefix="/api", tags=["health"], route_class=StrictJsonRoute)
 
 
 def redesign_health(runtime: Runtime) -> RedesignHealth:
@@ -32,7 +32,8 @@ def redesign_health(runtime: Runtime) -> RedesignHealth:
 
 
 @router.get("/health", response_model=HealthPublic)
-def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPublic:
+async def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPublic:
+    """On the event loop, no worker thread: the runtime's memory and the store's status (no database query)."""
     stats = runtime.loop_stats()
     snap = runtime.snapshot()
     dev, sen = runtime.device_status(), runtime.sensor_status()
@@ -52,12 +53,8 @@ def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPubl
         overall = "degraded"
     else:
         overall = "ok"
-    trial = None
-    if (trial_id := runtime.active_trial_id) is not None:
-        try:
-            trial = TrialRef(id=trial_id, state=store.get_trial(trial_id).state)
-        except (NotFoundError, RecordError, StorageError):
-            trial = TrialRef(id=trial_id, state="running")  # the loop records it; the store cannot say more now
+    trial_id = runtime.active_trial_id  # recording now, so its record is running (no database read)
+    trial = TrialRef(id=trial_id, state="running") if trial_id is not None else None
     age_s = snap.sensor_age_s if snap is not None else math.inf
     progress = runtime.calibration_progress
     return HealthPublic(
