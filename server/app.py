@@ -21,6 +21,7 @@ from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
@@ -29,10 +30,13 @@ from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel, ConfigDict, Field
 
 from sinusim.controller.params import ControllerName, ControllerParams, RigParams
-from sinusim.server.auth import load_or_create_token
+from sinusim.server.auth import TokenError, load_or_create_token
 from sinusim.server.assessment import Assessor
+from sinusim.server.guard import GuardMiddleware, policy_of
 from sinusim.server.replay import Replay, scene_source
-from sinusim.server.routes import assessment, auth, health, params, presets, replay, sim, subjects, telemetry, trials
+from sinusim.server.routes import (
+    assessment, auth, health, params, presets, profiles, replay, sim, state, stations, subjects, telemetry, trials,
+)
 from sinusim.server.routes.telemetry import TelemetryHub
 from sinusim.server.runtime import Runtime, recover_trials
 from sinusim.server.runtime_types import RuntimeConfig
@@ -47,6 +51,16 @@ from sinusim.server.storage import (
 
 log = logging.getLogger(__name__)
 
+#: Worker threads for blocking routes (database, exports): few, so that they and the control loop do not queue
+#: for the GIL behind dozens of request threads; the rest of a burst waits on the event loop, costing nothing.
+WORKER_THREADS = 8
+
+#: Longest string (and most items of a list or object) a 422 echoes of the input it refused.
+ECHO_MAX = 100
+
+
+class StartupError(RuntimeError):
+    """The server cannot start; the message is one line saying what is wrong and what to do."""
 
 
 class SceneHandle(Protocol):
@@ -83,6 +97,17 @@ class Settings(BaseModel):
     instructor_token: str | None = Field(None, description="Token; default env SINUSIM_INSTRUCTOR_TOKEN or the file.")
     stale_sensor_s: float = Field(0.1, gt=0, le=5, description="Largest force-sample age that allows force [s].")
     frame_rate_hz: float = Field(60.0, ge=50, le=100, description="Telemetry frame rate [Hz].")
+    max_telemetry_clients: int = Field(250, ge=1, le=10000, description="Telemetry clients served at once; "
+                                       "more are closed with code 1013 (try again later).")
+    max_body_bytes: int = Field(64 * 1024, ge=1024, le=16 * 1024 * 1024, description="Largest request body [bytes].")
+    upload_body_bytes: int = Field(4 * 1024 * 1024, ge=1024, le=256 * 1024 * 1024,
+                                   description="Largest uploaded profile (PUT /api/profiles/{name}) [bytes].")
+    max_active_requests: int = Field(16, ge=1, le=1024, description="HTTP requests worked on at once; more wait "
+                                     "their turn.")
+    allowed_hosts: tuple[str, ...] = Field((), description="Host names served besides localhost and IP literals "
+                                                           "(DNS-rebinding protection).")
+    allowed_origins: tuple[str, ...] = Field((), description="Origins (scheme://host:port) allowed to change state "
+                                                             "besides the server's own.")
     exit_on_startup_error: bool = Field(
         False, description="Exit the process with code 2 and a one-line error when the rig cannot start (the CLI)."
     )
@@ -107,14 +132,27 @@ class Settings(BaseModel):
         return f"http://{f'[{host}]' if ':' in host else host}:{self.port}/"
 
 
-def _finite_json(value: Any) -> Any:
-    """``value`` with NaN/inf (e.g. echoed in a validation error's ``input``) as strings: JSON has none."""
+def _echo(value: Any, depth: int = 0) -> Any:
+    """``value`` as a 422 may echo it: NaN/inf as strings (JSON has none), long strings and containers cut."""
     if isinstance(value, float) and not math.isfinite(value):
         return str(value)
-    if isinstance(value, dict):
-        return {k: _finite_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite_json(v) for v in value]
+    if isinstance(value, bytes):
+        value = value.decode("utf-8", "replace")
+    if isinstance(value, str):
+        value = value.encode("utf-8", "replace").decode("utf-8")  # no lone surrogate can reach the encoder
+        return value if len(value) <= ECHO_MAX else f"{value[:ECHO_MAX]}... ({len(value)} characters)"
+    if isinstance(value, dict | list | tuple):
+        if depth >= 3:
+            return "..."
+        items = list(value.items()) if isinstance(value, dict) else list(value)
+        kept = items[:20]
+        if isinstance(value, dict):
+            out: Any = {str(_echo(k, depth + 1)): _echo(v, depth + 1) for k, v in kept}
+            if len(items) > len(kept):
+                out["..."] = f"{len(items) - len(kept)} more"
+            return out
+        out = [_echo(v, depth + 1) for v in kept]
+        return out + [f"... {len(items) - len(kept)} more"] if len(items) > len(kept) else out
     return value
 
 
@@ -139,11 +177,7 @@ def _exit_on(settings: Settings, message: str) -> None:
 
 def _open_store(settings: Settings) -> Store:
     """The store, migrated, this station registered, its trials left running by a kill recovered."""
-    try:
-        store = open_store(settings.store_url(), station=settings.station_name())
-    except (StorageError, ValueError) as exc:
-        _exit_on(settings, f"cannot open the store: {exc}")
-        raise
+    store = open_store(settings.store_url(), station=settings.station_name())
     if store.revision_before != store.revision:
         log.info("store %s at schema %s (was %s)", store.url.display, store.revision, store.revision_before or "new")
     if adopted := store.adopt_unassigned():
@@ -157,7 +191,21 @@ def _open_store(settings: Settings) -> Store:
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     errors = exc.errors() if isinstance(exc, RequestValidationError) else []
-    return JSONResponse({"detail": _finite_json(jsonable_encoder(errors))}, status_code=422)
+    detail = [{**e, "input": _echo(e.get("input")), **({"ctx": _echo(e["ctx"])} if "ctx" in e else {})}
+              for e in errors]
+    return JSONResponse({"detail": jsonable_encoder(detail)}, status_code=422)
+
+
+def _open_data_dir(data_dir: Path) -> None:
+    """Create ``data_dir`` and check it is a writable directory (``StartupError`` otherwise)."""
+    try:
+        data_dir.mkdir(parents=True, exist_ok=True)
+        probe = data_dir / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise StartupError(f"--data-dir {data_dir} is not a writable directory ({exc.strerror or exc}); "
+                           "choose another with --data-dir") from None
 
 
 def _start_scene(start_scene: SceneStarter | None, runtime: Runtime, replayer: Replay,
@@ -167,10 +215,46 @@ def _start_scene(start_scene: SceneStarter | None, runtime: Runtime, replayer: R
         return None, None
     try:
         handle = start_scene(scene_source(runtime.snapshot, lambda: runtime.active_trial_id, replayer), port=port)
-    except Exception:  # noqa: BLE001 - the scene is optional; the rig runs without it
-        log.exception("viser scene failed to start; continuing without it")
+    except Exception as exc:  # noqa: BLE001 - the scene is optional; the rig runs without it
+        log.error("the 3-D scene did not start (%s); the rig runs without it", exc)
         return None, None
-    return handle, str(getattr(handle, "url", f"http://127.0.0.1:{port}"))
+    url = str(handle.url)
+    if not url.rstrip("/").endswith(f":{port}"):
+        log.warning("3-D scene port %d is busy; the scene is at %s", port, url)
+    log.info("3-D scene %s", url)
+    return handle, url
+
+
+async def _start_rig(settings: Settings) -> tuple[Store, StationHeartbeat, str, Runtime]:
+    """Data dir, store (migrated, trials left running recovered), heartbeat, token and the running rig.
+
+    Raises ``StartupError`` with one line saying what is wrong and what to do.
+    """
+    _open_data_dir(settings.data_dir)
+    try:
+        store = await asyncio.to_thread(_open_store, settings)
+    except (StorageError, ValueError) as exc:
+        raise StartupError(f"cannot open the store: {exc}") from None
+    heartbeat = StationHeartbeat(store)
+    heartbeat.start()
+    try:
+        token, created = load_or_create_token(settings.data_dir, explicit=settings.instructor_token)
+    except TokenError as exc:
+        heartbeat.stop()
+        store.close()
+        raise StartupError(str(exc)) from None
+    if created:
+        log.warning("instructor token (stored in %s/instructor_token, shown once): %s", settings.data_dir, token)
+    runtime = Runtime(RuntimeConfig(params=settings.initial_params(), data_dir=settings.data_dir,
+                                    device=settings.device, force_sensor=settings.force_sensor,
+                                    rate_hz=float(settings.rate), stale_sensor_s=settings.stale_sensor_s), store)
+    try:
+        await asyncio.to_thread(runtime.start)  # design_stack is slow; keep the event loop free
+    except Exception as exc:  # noqa: BLE001 - one line that names the fix, not a traceback
+        heartbeat.stop()
+        store.close()
+        raise StartupError(f"cannot start the rig: {exc}") from None
+    return store, heartbeat, token, runtime
 
 
 def create_app(settings: Settings | None = None, *, static_dir: Path | None = None,
@@ -180,25 +264,14 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        settings.data_dir.mkdir(parents=True, exist_ok=True)
-        store = await asyncio.to_thread(_open_store, settings)
-        heartbeat = StationHeartbeat(store)
-        heartbeat.start()
-        token, created = load_or_create_token(settings.data_dir, explicit=settings.instructor_token)
-        if created:
-            log.warning("instructor token (stored in %s/instructor_token, shown once): %s", settings.data_dir, token)
-        runtime = Runtime(RuntimeConfig(params=settings.initial_params(), data_dir=settings.data_dir,
-                                        device=settings.device, force_sensor=settings.force_sensor,
-                                        rate_hz=float(settings.rate), stale_sensor_s=settings.stale_sensor_s),
-                          store)
         try:
-            await asyncio.to_thread(runtime.start)  # design_stack is slow; keep the event loop free
-        except Exception as exc:  # noqa: BLE001 - one line that names the fix, not a traceback
-            heartbeat.stop()
-            store.close()
-            _exit_on(settings, f"cannot start the rig: {exc}")
+            store, heartbeat, token, runtime = await _start_rig(settings)
+        except StartupError as exc:
+            _exit_on(settings, f"cannot start: {exc}")
             raise
-        hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz)
+        anyio.to_thread.current_default_thread_limiter().total_tokens = WORKER_THREADS
+        hub = TelemetryHub(runtime.snapshot, rate_hz=runtime.rate_hz, frame_rate_hz=settings.frame_rate_hz,
+                           max_clients=settings.max_telemetry_clients)
         hub.start()
         replayer = Replay(store)
         scene, viser_url = _start_scene(start_scene, runtime, replayer, settings.viser_port)
@@ -224,7 +297,11 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StorageError, _storage_error)
     app.add_exception_handler(RecordError, _record_error)
-    for module in (health, params, presets, trials, subjects, sim, telemetry, auth, assessment, replay):
+    app.add_middleware(GuardMiddleware, policy=policy_of(
+        allowed_hosts=(*settings.allowed_hosts, settings.host), allowed_origins=settings.allowed_origins,
+        max_body_bytes=settings.max_body_bytes, upload_body_bytes=settings.upload_body_bytes,
+        upload_prefixes=(profiles.UPLOAD_PREFIX,), max_active_requests=settings.max_active_requests))
+    for module in (health, params, presets, trials, subjects, stations, sim, state, telemetry, auth, profiles, assessment, replay):
         app.include_router(module.router)
     if static_dir is not None and (static_dir / "index.html").is_file():
         app.mount("/static", StaticFiles(directory=static_dir), name="static")

@@ -86,15 +86,16 @@ function curvePlot(spec) {
   $("#curve-grid").append(box);
   entry = { box, threshold: spec };
   entry.plot = linePlot(box.querySelector(".curve-plot"), {
-    xLabel: "trial", yLabel: spec.unit === "-" ? "" : spec.unit, height: 130, integerX: true,
-    plugins: [markersPlugin(() => {
+    title: spec.label, xLabel: "trial", yLabel: spec.unit === "-" ? "" : spec.unit, height: 130, integerX: true,
+    hooks: markersPlugin(() => {
       const t = entry.threshold;
       const y = [];
       if (t.upper != null) y.push({ value: t.upper, color: "#b7791f", dash: [5, 3], width: 1.5, label: t.lower != null ? "" : "threshold" });
       if (t.lower != null) y.push({ value: t.lower, color: "#b7791f", dash: [5, 3], width: 1.5 });
       return { y };
-    })],
-    series: [{ label: "value", color: "#8a8f98", points: true }, { label: "pass", color: "#1f8a4c", points: true, width: 0 }, { label: "fail", color: "#c53030", points: true, width: 0 }],
+    }),
+    series: [{ label: "value", unit: spec.unit, color: "#5f6673", points: true }, { label: "pass", unit: spec.unit, color: "#1e7b45", points: true, width: 0 },
+      { label: "fail", unit: spec.unit, color: "#c0392b", points: true, width: 0 }],
   });
   ctx.curvePlots.set(spec.key, entry);
   return entry;

@@ -1,7 +1,7 @@
 // uPlot plugin: vertical markers (the fracture instant), horizontal lines (thresholds), shaded bands (task phases).
 
 /**
- * `get()` returns `{ x: [{value, label, color, dash}], y: [{value, label, color, dash}], bands: [{from, to, label, color}] }`
+ * Hooks for plots.js (`hooks: markersPlugin(get)`). `get()` returns `{ x: [{value, label, color, dash}], y: [{value, label, color, dash}], bands: [{from, to, label, color}] }`
  * (any key may be missing); values in the plot's own x / y units. Drawn after the series, redrawn on every draw.
  */
 export function markersPlugin(get) {
@@ -52,7 +52,7 @@ export function markersPlugin(get) {
     for (const m of marks.y ?? []) line(m, false);
     ctx.restore();
   };
-  return { hooks: { draw } };
+  return { draw: [draw] };
 }
 
 /** The fracture marker for a plot whose x is trial time. */

@@ -34,13 +34,14 @@ function orbitLine() {
 function plots() {
   view.plots ??= {
     force: linePlot($("#review-force"), {
-      xLabel: "t [s]", yLabel: "force [N]", height: 180, plugins: [markersPlugin(marks)],
-      series: [{ label: "operator force", width: 2 }, { label: "felt (tissue) force", color: "#7c3aed", width: 2.5 }],
+      title: "Review: force", xLabel: "t [s]", xUnit: "s", yLabel: "force [N]", yRange: [0, 8], height: 180,
+      hooks: markersPlugin(marks),
+      series: [{ label: "operator force", unit: "N", width: 2 }, { label: "felt (tissue) force", unit: "N", color: "#7c3aed", width: 2.5 }],
     }),
     disp: linePlot($("#review-disp"), {
-      xLabel: "t [s]", yLabel: "position [mm]", height: 180,
-      plugins: [markersPlugin(() => ({ ...marks(), y: orbitLine() }))],
-      series: [{ label: "tool", color: "#2a9d5b", width: 2 }],
+      title: "Review: position", xLabel: "t [s]", xUnit: "s", yLabel: "position [mm]", yRange: [-20, 20], height: 180,
+      hooks: markersPlugin(() => ({ ...marks(), y: orbitLine() })),
+      series: [{ label: "tool", unit: "mm", color: "#1e7b45", width: 2 }],
     }),
   };
   return view.plots;
@@ -58,7 +59,7 @@ function renderCursor() {
   $("#review-time").textContent = `${view.cursor.toFixed(2)} / ${view.duration.toFixed(2)} s`;
   $("#review-play").textContent = view.playing ? "Pause" : "Play";
   $("#review-play").setAttribute("aria-pressed", String(view.playing));
-  for (const p of Object.values(view.plots ?? {})) p.redraw(false, false);
+  for (const p of Object.values(view.plots ?? {})) p.plot.redraw(false, false);
 }
 
 let sending = Promise.resolve();

@@ -7,8 +7,8 @@
 Both are shared by every station of the store. Trainee metrics need no table: they are
 stored with each trial's ``metrics`` (``metrics.trainee``).
 
-Revision ID: 0003
-Revises: 0002
+Revision ID: 0004
+Revises: 0003
 Create Date: 2026-12-16
 """
 
@@ -19,8 +19,8 @@ from alembic import op
 
 from sinusim.server.storage.types import JsonDoc, RowIdType, UtcDateTime
 
-revision = "0003"
-down_revision = "0002"
+revision = "0004"
+down_revision = "0003"
 branch_labels = None
 depends_on = None
 
