@@ -81,6 +81,14 @@ class Console:
         return [e for e in self.errors if not any(n in e for n in noise)]
 
 
+
+def choose_subject(page: Any, name: str) -> None:
+    """Pick ``name`` in the session card's subject list, creating it in place (issue #17's picker)."""
+    page.select_option("#session-subject", "__new__")
+    page.fill("#new-subject-name", name)
+    page.click("#btn-add-subject")
+    page.wait_for_function(f"() => document.querySelector('#session-subject').value === '{name}'")
+
 def open_page(browser: Any, server: Server, *, width: int = 1440, height: int = 900, scene: bool = False,
               hook: bool = False) -> tuple[Any, Any, Console]:
     context = browser.new_context(viewport={"width": width, "height": height}, accept_downloads=True)
@@ -144,20 +152,20 @@ def test_reload_and_two_tabs_show_the_servers_push_and_trial(browser: Any, rig: 
         b.wait_for_function("() => Number(document.querySelector('#push').value) === 3.25")
         assert rig.request("GET", "/api/sim/push") == {"push_n": 3.25}
 
-        a.fill("#trial-subject", "sync-1")
-        a.click("#btn-create")
+        choose_subject(a, "sync-1")
+        a.click("#btn-next")
         b.wait_for_selector('#trial-info[data-state="pending"]')
         assert "sync-1" in b.text_content("#trial-info") and b.is_enabled("#btn-start")
         b.click("#btn-start")
         a.wait_for_selector('#trial-info[data-state="running"]')
-        assert a.is_enabled("#btn-stop") and a.is_disabled("#btn-start") and a.is_disabled("#btn-create")
+        assert a.is_enabled("#btn-stop") and a.is_disabled("#btn-start") and a.is_disabled("#btn-next")
         a.reload()
         a.wait_for_selector('#trial-info[data-state="running"]')
         assert a.is_enabled("#btn-stop")
         a.click("#btn-stop")
         b.wait_for_selector('#trial-info[data-state="completed"]')
         b.wait_for_function("() => Number(document.querySelector('#push').value) === 0")  # the server released it
-        b.wait_for_function("() => document.querySelector('[data-metric=peak_force_n]').textContent.endsWith(' N')")
+        b.wait_for_function("() => document.querySelector('#score [data-metric=peak_force_n] .value')?.textContent.endsWith(' N')")
         assert console_a.unexpected() == [] and console_b.unexpected() == []
     finally:
         ctx_a.close()
@@ -518,7 +526,7 @@ def test_phone_layout_puts_the_trial_and_score_first(browser: Any, rig: Server) 
         assert top[".trial"] < top[".score"] < top[".push"] < top["#plot-force"] < top[".scene"], top
         assert top[".score"] < 844, "the score card is on the first screen"
         assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
-        for sel in ("#btn-create", "#btn-start", "#btn-stop"):
+        for sel in ("#btn-next", "#btn-start", "#btn-stop"):
             assert page.eval_on_selector(sel, "e => e.getBoundingClientRect().height") >= 40, "touch target"
         page.screenshot(path=str(DOCS_IMG / "phone-trainee.png"), full_page=False)
         assert (DOCS_IMG / "phone-trainee.png").stat().st_size < DOCS_MAX_BYTES
@@ -536,7 +544,7 @@ def test_keyboard_reaches_every_action(wide: tuple[Any, Console], rig: Server) -
     for _ in range(80):
         page.keyboard.press("Tab")
         seen.add(page.evaluate("() => document.activeElement.id || document.activeElement.className || document.activeElement.tagName"))
-    for needed in ("btn-create", "push", "status-state", "scene-toggle", "plot-force", "plot-disp", "plot-fd"):
+    for needed in ("btn-next", "push", "status-state", "scene-toggle", "plot-force", "plot-disp", "plot-fd"):
         assert needed in seen or any(needed in s for s in seen), (needed, sorted(seen))
     assert console.unexpected() == []
 
@@ -555,8 +563,8 @@ def test_restart_mid_trial_disables_then_recovers_the_page_and_the_scene(
         page.wait_for_timeout(1500)
         assert not frame.get_by_text("tissue force").first.is_visible()
         press(page, "ArrowUp", 12)
-        page.fill("#trial-subject", "restart-1")
-        page.click("#btn-create")
+        choose_subject(page, "restart-1")
+        page.click("#btn-next")
         page.wait_for_selector('#trial-info[data-state="pending"]')
         page.click("#btn-start")
         page.wait_for_selector('#trial-info[data-state="running"]')
@@ -568,7 +576,7 @@ def test_restart_mid_trial_disables_then_recovers_the_page_and_the_scene(
         assert page.text_content("#status-word") == "fault"
         assert page.get_attribute("#trial-info", "data-state") == "unknown"
         assert "running" not in page.text_content("#trial-info").split(":")[0]
-        for button in ("#btn-stop", "#btn-start", "#btn-create", "#btn-abort", "#push"):
+        for button in ("#btn-stop", "#btn-start", "#btn-next", "#btn-abort", "#push"):
             assert page.is_disabled(button), button
         page.click("#tab-instructor")
         assert page.is_disabled("#login-form button[type=submit]") or page.is_visible("#instructor-body")
@@ -579,7 +587,7 @@ def test_restart_mid_trial_disables_then_recovers_the_page_and_the_scene(
         page.wait_for_selector("#offline-banner", state="hidden", timeout=30_000)
         page.wait_for_selector('#trial-info[data-state="aborted"]', timeout=10_000)
         assert str(trial_id) in page.text_content("#trial-info")
-        assert page.text_content("#trial-error") == "" and page.is_enabled("#btn-create")
+        assert page.text_content("#trial-error") == "" and page.is_enabled("#btn-next")
         page.wait_for_function("() => Number(document.querySelector('#push').value) === 0")
         events = rig.request("GET", f"/api/trials/{trial_id}")["events"]
         assert any("server restarted while running" in e["detail"] for e in events)

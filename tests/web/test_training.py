@@ -46,7 +46,7 @@ def open_page(browser: Any, server: Server, width: int, height: int) -> tuple[An
     page = context.new_page()
     console = Console(page)
     page.goto(server.base + "/")
-    page.wait_for_selector('#statusbar [data-key="ws"]:text("connected")')
+    page.wait_for_function("() => document.body.dataset.connection === 'online'")
     return context, page, console
 
 
@@ -144,7 +144,7 @@ def test_two_keyboard_trials_end_by_themselves(wide: tuple[Any, Console], rig: S
     assert "past the floor" in page.text_content("#cue-orbit") or "Not past" in page.text_content("#cue-orbit")
     # The felt (tissue) force is plotted and the fracture instant is marked, in the whole trial's review.
     page.wait_for_selector(f"#review-title:text('trial {first['id']}')")
-    assert "felt (tissue) force" in page.text_content("#review-force .u-legend")
+    assert "felt (tissue) force" in page.text_content("#review-force .readout")
     page.wait_for_timeout(300)
     review_png = canvas_png(page, "#review-force")
     assert has_colour(review_png, MARKER_RGB) > 30, "no fracture marker on the review plot"

@@ -249,7 +249,6 @@ async function main() {
   });
   initAssessment({ currentSubject: session.currentSubject });
   initReview({ currentSubject: session.currentSubject });
-  onHealth((h) => session.onHealth(h));
   wirePush();
   wireScene();
   startLivePlots();

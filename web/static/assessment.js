@@ -4,6 +4,7 @@
 import { api, errorText, token } from "./api.js";
 import { markersPlugin } from "./markers.js";
 import { linePlot } from "./plots.js";
+import { announce } from "./ui.js";
 
 const $ = (sel) => document.querySelector(sel);
 const VERDICT_TEXT = {
@@ -65,6 +66,7 @@ export async function showTrialScore(trial, running = null) {
       return row;
     });
     card.replaceChildren(...rows);
+    announce(`Trial ${trial.id} ${trial.state}. ${$("#verdict").textContent}.`);
     $("#rig-quality").textContent = `Rig quality (not the trainee's score): tracking RMSD ${num(judged.rmsd_percent, "%")}`;
   } catch (error) {
     $("#verdict").textContent = `No score: ${errorText(error)}`;

@@ -2,6 +2,9 @@
 // calibration status, Space/N keyboard flow, fracture cue and sound, and the calibration notice.
 
 import { api, errorText, token } from "./api.js";
+import { connection, onConnection } from "./connection.js";
+import { onState } from "./state.js";
+import { announce } from "./ui.js";
 
 const PHASES = ["ready", "approach", "contact", "loading", "fracture", "stop", "done"];
 const PHASE_TEXT = { ready: "Ready", approach: "Approach", contact: "Contact", loading: "Loading", fracture: "Fracture", stop: "Stop & release", done: "Done" };
@@ -70,6 +73,7 @@ function renderCue(frame) {
     state.fractureShown = frame.trial_id;
     cue.hidden = false;
     cue.dataset.level = "alarm";
+    announce("Fracture: stop and release.");
     beep();
   }
   if (cue.hidden) return;
@@ -192,16 +196,22 @@ export function currentSubject() {
 function renderTrial() {
   const t = state.trial;
   const st = t?.state;
+  const online = connection.online;
   const info = $("#trial-info");
-  info.textContent = t
-    ? `Trial ${t.id} · ${t.subject || "no subject"}${t.condition ? ` · ${t.condition}` : ""} · ${st === "pending" ? "ready: press Space to start" : st}${t.sample_count ? ` · ${t.sample_count} samples` : ""}`
-    : "No trial yet: press Space to start one.";
-  info.dataset.state = st ?? "";
-  const busy = state.calibrating;
+  if (!online) {
+    info.textContent = t ? `No connection: trial ${t.id} was ${st} when the connection dropped; its state shows again on reconnection.` : "No connection to the rig.";
+    info.dataset.state = "unknown";
+  } else {
+    info.textContent = t
+      ? `Trial ${t.id} · ${t.subject || "no subject"}${t.condition ? ` · ${t.condition}` : ""} · ${st === "pending" ? "ready: press Space to start" : st}${t.sample_count ? ` · ${t.sample_count} samples` : ""}`
+      : "No trial yet: press Space to start one.";
+    info.dataset.state = st ?? "";
+  }
+  const busy = state.calibrating || !online;
   $("#btn-start").disabled = busy || st === "running";
-  $("#btn-stop").disabled = st !== "running";
+  $("#btn-stop").disabled = !online || st !== "running";
   $("#btn-next").disabled = busy || st === "running" || st === "pending";
-  $("#btn-abort").disabled = st !== "running" && st !== "pending";
+  $("#btn-abort").disabled = !online || (st !== "running" && st !== "pending");
   $("#session-subject").disabled = st === "running" || st === "pending";
   $("#session-condition").disabled = st === "running" || st === "pending";
 }
@@ -211,7 +221,10 @@ function setTrial(trial) {
   state.trial = trial;
   renderTrial();
   const changed = previous?.id !== trial.id || previous?.state !== trial.state;
-  if (changed && trial.state === "running") state.onStarted(trial);
+  if (changed && trial.state === "running") {
+    announce(`Trial ${trial.id} started.`);
+    state.onStarted(trial);
+  }
   if (changed && (trial.state === "completed" || trial.state === "aborted") && trial.metrics) state.onFinished(trial);
 }
 
@@ -263,18 +276,20 @@ function wireKeys() {
   });
 }
 
-/** Per health poll (from app.js): follow the server's trial and a running calibration. */
-export async function onHealth(h) {
-  const cal = h.calibration ?? { running: false, progress: 0 };
+/** Per server state (state.js): follow the server's trial and a running calibration. */
+async function followState(server) {
+  const cal = server.calibration ?? { running: false, progress: 0 };
+  if (cal.running && !state.calibrating) announce("Arm calibration running: hold the tool loosely.");
   state.calibrating = cal.running;
   $("#calibration-banner").hidden = !cal.running;
   $("#calibration-progress").value = cal.progress;
   $("#calibration-percent").textContent = `${Math.round(cal.progress * 100)} %`;
+  const ref = server.trial;
   const ours = state.trial;
-  const ref = h.trial;
-  if (ref && (ref.id !== ours?.id || ref.state !== ours?.state)) setTrial(await api(`/api/trials/${ref.id}`));
-  else if (!ref && ours?.state === "running") setTrial(await api(`/api/trials/${ours.id}`));
-  else renderTrial();
+  if (ref && (ref.id !== ours?.id || ref.state !== ours?.state)) {
+    const trial = await api(`/api/trials/${ref.id}`).catch(() => null);
+    if (trial) setTrial(trial);
+  } else renderTrial();
 }
 
 /** Wire the session card; `onStarted(trial|null)` when a trial starts or a new one is prepared, `onFinished(trial)` when one ends. */
@@ -296,6 +311,8 @@ export function initSession({ onStarted, onFinished }) {
   $("#session-condition").value = localStorage.getItem("sinusim.condition") ?? "";
   $("#session-condition").addEventListener("change", (e) => localStorage.setItem("sinusim.condition", e.target.value.trim()));
   wireKeys();
+  onState((server) => followState(server));
+  onConnection(() => renderTrial());
   loadTask();
   loadSubjects().then(subjectChanged);
   setInterval(loadSubjects, SUBJECTS_EVERY_MS);
