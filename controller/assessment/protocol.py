@@ -32,6 +32,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field
 
 from sinusim.controller.models.tissue import TissueParams, fracture_displacement_mm
+from sinusim.controller.schema_ui import ui
 
 MM_PER_M = 1000.0
 #: Before a fracture, the orbit is drawn behind the floor where it breaks at this rate [mm/min]
@@ -79,19 +80,33 @@ class TaskParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid", allow_inf_nan=False)
 
     name: Literal["orbital-floor-fracture-stop"] = Field(
-        "orbital-floor-fracture-stop", description="The task: indent the orbital floor, feel it break, stop.")
-    auto_end: bool = Field(True, description="End the trial by itself after the release, or on the timeout.")
-    timeout_s: float = Field(30.0, gt=1.0, le=600.0, description="A trial ends by itself this long after its start [s].")
+        "orbital-floor-fracture-stop", title="Task", description="The task: indent the orbital floor, feel it break, stop.",
+        json_schema_extra=ui(order=1))
+    auto_end: bool = Field(True, title="End trials by themselves",
+                           description="End the trial by itself after the release, or on the timeout.",
+                           json_schema_extra=ui(order=2))
+    timeout_s: float = Field(30.0, gt=1.0, le=600.0, title="Time limit",
+                             description="A trial ends by itself this long after its start [s].",
+                             json_schema_extra=ui(order=3, unit="s"))
     release_force_n: float = Field(
-        0.5, gt=0.0, le=5.0, description="An operator force at or below this counts as released [N].")
+        0.5, gt=0.0, le=5.0, title="Released below", description="An operator force at or below this counts as released [N].",
+        json_schema_extra=ui(order=4, unit="N"))
     retract_mm: float = Field(
-        1.0, gt=0.0, le=20.0, description="Pulling back this far from the deepest point counts as retracted [mm].")
+        1.0, gt=0.0, le=20.0, title="Retracted after",
+        description="Pulling back this far from the deepest point counts as retracted [mm].",
+        json_schema_extra=ui(order=5, unit="mm"))
     release_hold_s: float = Field(
-        0.5, ge=0.0, le=10.0, description="Released or retracted for this long after the fracture ends the trial [s].")
+        0.5, ge=0.0, le=10.0, title="Held released for",
+        description="Released or retracted for this long after the fracture ends the trial [s].",
+        json_schema_extra=ui(order=6, unit="s"))
     approach_mm: float = Field(
-        0.2, gt=0.0, le=10.0, description="The tool moving this far from where it rested starts the approach [mm].")
+        0.2, gt=0.0, le=10.0, title="Approach after",
+        description="The tool moving this far from where it rested starts the approach [mm].",
+        json_schema_extra=ui(order=10, level="expert", unit="mm"))
     contact_mm: float = Field(
-        0.5, gt=0.0, le=10.0, description="Indentation past the surface after which contact becomes loading [mm].")
+        0.5, gt=0.0, le=10.0, title="Loading after",
+        description="Indentation past the surface after which contact becomes loading [mm].",
+        json_schema_extra=ui(order=11, level="expert", unit="mm"))
 
     @property
     def title(self) -> str:
