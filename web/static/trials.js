@@ -118,12 +118,16 @@ async function fetchPage(filters) {
   return { items: items.slice(view.offset, view.offset + view.limit), total: Math.min(page.total, CLIENT_SORT_LIMIT), realTotal: page.total, note };
 }
 
+let latestRefresh = 0;
+
 export async function refresh() {
   const form = $("#filter-form");
   view.limit = Number(form.limit.value);
   const filters = { subject: form.subject.value.trim(), state: form.state.value, station: form.station.value.trim() };
+  const mine = ++latestRefresh; // a slower, older refresh (e.g. from a state event) must not overwrite a newer one
   try {
     const page = await fetchPage(filters);
+    if (mine !== latestRefresh) return undefined;
     renderHead(); // with the rows, so the marked column always matches their order
     view.total = page.total;
     if (view.offset >= page.total && page.total > 0) {
@@ -137,6 +141,7 @@ export async function refresh() {
     $("#page-prev").disabled = view.offset === 0;
     $("#page-next").disabled = last >= page.total;
   } catch (error) {
+    if (mine !== latestRefresh) return undefined;
     renderHead();
     $("#table-msg").textContent = errorText(error);
   }
