@@ -36,6 +36,14 @@ class ControllerParams(MpcParams):
     )
     arm_source: str = Field("table-3", min_length=1, max_length=200,
                             description="Where `arm` comes from: table-3, or the subject and time of its calibration.")
+    formulation: Literal["offset-free", "paper"] = Field(
+        "offset-free", title="Formulation",
+        description="offset-free (ours, docs/CONTROLLER.md section 9): the observer estimates a constant input "
+                    "disturbance d [N] that corrects the feed-forward, the tail bounds the deviation input by u_max, "
+                    "a failed solve falls back to the closed-form qmm-du-rt move. paper: the paper's formulation "
+                    "(no disturbance state, tail bound u_max - |offset| floored at tail_bound_min_n, fallback to the "
+                    "last tail law), kept for the reproduction of Table 4.",
+    )
 
 
 class ObserverParams(BaseModel):
@@ -45,6 +53,18 @@ class ObserverParams(BaseModel):
 
     decay_rate: float = Field(
         0.9, gt=0.05, le=0.9999, description="Decay rate rho per 5 ms (the paper's Ts) of the closed-loop position observer; the same decay per second at other rates (docs/CONTROLLER.md)."
+    )
+    disturbance_decay_rate: float = Field(
+        0.95, gt=0.05, le=0.9999, title="Decay rate with the disturbance state",
+        description="Requested decay rate rho per 5 ms of the observer augmented with the input disturbance "
+                    "(formulation offset-free), certified by the same LMI; 0.05-0.9999, dimensionless. Where it cannot be "
+                    "certified, the fastest certified rate on a 0.005 grid above it is used (about 0.95 with the paper's "
+                    "set, 0.98 with the derived one: the arm's slow mode is nearly unobservable).",
+    )
+    disturbance_limit_n: float = Field(
+        15.0, ge=0, le=30, title="Disturbance estimate limit",
+        description="The disturbance estimate d_hat is clipped to +/- this [N], 0-20, so that a wrong estimate "
+                    "cannot run the feed-forward away.",
     )
 
 

@@ -21,7 +21,7 @@ import numpy as np
 from sinusim.controller.estimation.observer import ObserverDesign, decay_rate_at, design_observer
 from sinusim.controller.models.plant import model_set
 from sinusim.controller.models.tissue import TissuePhase
-from sinusim.controller.models.tracking import MM_PER_M, TrackingModel, build_tracking_model
+from sinusim.controller.models.tracking import MM_PER_M, EstimatorModel, TrackingModel, build_tracking_model, estimator_model
 from sinusim.controller.models.virtual_env import VirtualEnvironment
 from sinusim.controller.mpc.fast_qmm import design_fast_qmm
 from sinusim.controller.mpc.ipm_qmm import design_ipm_qmm
@@ -42,6 +42,7 @@ class StackDesign:
     tracking: TrackingModel
     observer: ObserverDesign
     controller: Controller
+    estimator: EstimatorModel
 
     @property
     def ts(self) -> float:
@@ -65,24 +66,37 @@ class StackOutput:
     solve_ms: float
     status: str
     cost_bound: float
+    disturbance_n: float = 0.0
 
 
-def design_stack(params: RigParams, *, rate_hz: float = 200.0) -> StackDesign:
+def design_stack(params: RigParams, *, rate_hz: float = 200.0, offline: bool = False) -> StackDesign:
     """Design the observer and controller for ``params`` at ``rate_hz`` (offline; may raise ValueError).
 
     The derived model set uses the arm ``params.controller.arm`` (Table 3,
     or a calibrated trainee's); the observer is certified or this raises.
+    ``offline``: for simulations, no wall-clock solver time limit, so that a
+    result does not depend on the host's load (a real-time loop keeps it).
+    With the offset-free formulation the observer runs on the model with
+    the input disturbance, and the QMM solvers fall back to the closed-form
+    qmm-du-rt move for the current state.
     """
     if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 5000.0):
         raise ValueError(f"rate_hz must be within 1-5000 Hz, got {rate_hz}")
     cp = params.controller
+    offset_free = cp.formulation == "offset-free"
     ms = model_set(cp.model, ts=1.0 / rate_hz, arm=cp.arm)
     tm = build_tracking_model(ms)
-    obs = design_observer(list(tm.A), list(tm.C), rho=decay_rate_at(params.observer.decay_rate, ms.ts))
+    est = estimator_model(tm, disturbance=offset_free)
+    if offset_free:
+        obs = _disturbance_observer(est, params.observer.disturbance_decay_rate, ms.ts)
+    else:
+        obs = design_observer(list(est.A), list(est.C), rho=decay_rate_at(params.observer.decay_rate, ms.ts))
     if cp.name == "pd":
         ctl: Controller = design_pd(tm, u_max_n=cp.u_max_n)
     else:
         mpc = MpcParams(**{k: v for k, v in cp.model_dump().items() if k in MpcParams.model_fields})
+        if offline:
+            mpc = mpc.model_copy(update={"solver_time_limit_s": math.inf})
         if cp.name == "qmm-du-fast":
             ctl = design_fast_qmm(tm, mpc)
         elif cp.name == "qmm-du-ipm":
@@ -91,7 +105,27 @@ def design_stack(params: RigParams, *, rate_hz: float = 200.0) -> StackDesign:
             ctl = design_rt_qmm(tm, mpc)
         else:
             ctl = design_qmm(cp.name, tm, mpc)
-    return StackDesign(params, rate_hz, tm, obs, ctl)
+        if offset_free and cp.name != "qmm-du-rt":
+            ctl.fallback_law = design_rt_qmm(tm, mpc) if ctl.augmented else None
+    return StackDesign(params, rate_hz, tm, obs, ctl, est)
+
+
+#: Step of the decay-rate grid searched above the requested one for the disturbance observer.
+RHO_STEP = 0.005
+
+
+def _disturbance_observer(est: EstimatorModel, rho_per_5ms: float, ts: float) -> ObserverDesign:
+    """The certified observer with the disturbance state at the requested decay rate, or the fastest certified one
+    on a 0.005 grid above it (per 5 ms): the arm's slow, nearly unobservable mode bounds how fast the augmented
+    error can be certified to decay (about 0.95 with the paper's set, 0.98 with the derived one)."""
+    rho = rho_per_5ms
+    while True:
+        try:
+            return design_observer(list(est.A), list(est.C), rho=decay_rate_at(min(rho, 0.9999), ts))
+        except ValueError:
+            if rho >= 0.9999:
+                raise
+            rho = min(rho + RHO_STEP, 0.9999)
 
 
 class ControlStack:
@@ -106,16 +140,25 @@ class ControlStack:
         """Tool at rest at ``start_m`` [m]: reference, estimate and u(k-1) cleared."""
         tm = self.design.tracking
         self.venv.reset(start_m)
-        self.z_hat = np.zeros(tm.n_states)
-        self.z_hat[-1] = start_m * MM_PER_M
+        self.z_hat = np.zeros(self.design.estimator.n_states)
+        self.z_hat[tm.n_states - 1] = start_m * MM_PER_M
         self.delta_prev = 0.0
         self.u_prev_n = 0.0
         self.design.controller.reset()
         self.steps = 0
 
     def swap_design(self, design: StackDesign) -> None:
-        """Use a new design from the next tick on; the estimate and the reference carry over."""
+        """Use a new design from the next tick on; the estimate and the reference carry over.
+
+        The disturbance estimate carries over if both designs have one, starts at 0 if only the new one does.
+        """
         design.controller.reset()
+        n_new, n_old = design.estimator.n_states, self.z_hat.shape[0]
+        if n_new != n_old:
+            z = np.zeros(n_new)
+            k = min(n_new, n_old)
+            z[:k] = self.z_hat[:k]
+            self.z_hat = z
         self.design = design
         self.venv.tool = design.params.virtual_tool
         self.venv.tissue.set_params(design.params.tissue)
@@ -123,31 +166,40 @@ class ControlStack:
     def step(self, position_m: float, force_n: float) -> StackOutput:
         """One tick with the measured position [m] and operator force [N]."""
         d = self.design
-        tm, ts = d.tracking, d.ts
-        u_max = d.params.controller.u_max_n
+        tm, ts, est = d.tracking, d.ts, d.estimator
+        nz = tm.n_states
+        cp = d.params.controller
+        u_max = cp.u_max_n
         f_meas = force_n if math.isfinite(force_n) else 0.0
-        pos = position_m if math.isfinite(position_m) else float(self.z_hat[-1]) / MM_PER_M
+        pos = position_m if math.isfinite(position_m) else float(self.z_hat[nz - 1]) / MM_PER_M
         ve = self.venv.step(f_meas, ts)
         y_mm = float(pos) * MM_PER_M
         region = tm.region_of(y_mm)
         z_s, f_s = tm.target(region, ve.reference_m * MM_PER_M, ve.reference_velocity_m_s * MM_PER_M)
-        innovation = d.observer.L[:, 0] * (y_mm - float((tm.C[region] @ self.z_hat)[0]))
-        # The motor force a zero deviation means: steady-ramp force less the operator's.
-        offset = f_s - f_meas
-        xi = self.z_hat - z_s
+        innovation = d.observer.L[:, 0] * (y_mm - float((est.C[region] @ self.z_hat)[0]))
+        # The motor force a zero deviation means: steady-ramp force less the operator's, less the
+        # estimated disturbance (offset-free: the device then feels F_s + d_hat - d = F_s on average).
+        d_hat = float(self.z_hat[nz]) if est.disturbance else 0.0
+        offset = f_s - f_meas - d_hat
+        xi = self.z_hat[:nz] - z_s
         if d.controller.augmented:
             xi = np.append(xi, self.delta_prev)
-        tail = u_max - abs(offset)
-        res: MpcStep = d.controller.step(xi, region, innovation=innovation, u_offset_n=offset, tail_bound_n=tail)
+        # Tail bound: the paper's u_max - |offset| collapses when the feed-forward is large; the
+        # offset-free formulation bounds the tail's deviation by u_max (docs/CONTROLLER.md 9.3).
+        tail = u_max if cp.formulation == "offset-free" else u_max - abs(offset)
+        res: MpcStep = d.controller.step(xi, region, innovation=innovation[:nz], u_offset_n=offset, tail_bound_n=tail)
         u_req = offset + res.du
         u = min(max(u_req, -u_max), u_max) if math.isfinite(u_req) else 0.0
         self.delta_prev = u - offset
         # Observer, eq (5): the device feels the motor force plus the operator's.
         f_dev = u + f_meas
-        self.z_hat = tm.A[region] @ self.z_hat + tm.B[region][:, 0] * f_dev + innovation
+        self.z_hat = est.A[region] @ self.z_hat + est.B[region][:, 0] * f_dev + innovation
+        if est.disturbance:
+            lim = d.params.observer.disturbance_limit_n
+            self.z_hat[nz] = min(max(self.z_hat[nz], -lim), lim)
         if not np.all(np.isfinite(self.z_hat)):
-            self.z_hat = np.zeros(tm.n_states)
-            self.z_hat[-1] = y_mm
+            self.z_hat = np.zeros(est.n_states)
+            self.z_hat[nz - 1] = y_mm
         self.u_prev_n = u
         self.steps += 1
         return StackOutput(
@@ -164,4 +216,5 @@ class ControlStack:
             solve_ms=res.solve_ms,
             status=res.status,
             cost_bound=res.cost_bound,
+            disturbance_n=d_hat,
         )

@@ -7,7 +7,11 @@ import json
 import math
 import sys
 
+from pathlib import Path
+
+from sinusim.bench.population import format_population, run_population
 from sinusim.bench.run import format_report, run, run_floor
+from sinusim.controller.params import CONTROLLER_NAMES
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -18,6 +22,17 @@ def _run(args: argparse.Namespace) -> int:
     if args.floor is not None and not (math.isfinite(args.floor) and 0.5 <= args.floor <= 600):
         print(f"sinusim bench: --floor must be 0.5-600 s, got {args.floor:g}", file=sys.stderr)
         return 2
+    if args.population is not None:
+        try:
+            pop = run_population(args.population, args.seed, controllers=args.controllers.split(",") if args.controllers else
+                                 CONTROLLER_NAMES, models=args.models.split(","),
+                                 formulation=args.formulation, workers=args.workers,
+                                 cache_dir=Path(args.cache) if args.cache else None, progress=progress)
+        except ValueError as exc:
+            print(f"sinusim bench: {exc}", file=sys.stderr)
+            return 2
+        print(json.dumps(pop) if args.json else format_population(pop))
+        return 0
     res = run_floor(args.floor, progress=progress) if args.floor is not None else run(quick=args.quick, progress=progress)
     print(json.dumps(res) if args.json else format_report(res))
     return 0
@@ -29,5 +44,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--floor", type=float, metavar="SECONDS", default=None,
                    help="Only this machine's timing floor: a clock-reading probe thread, then an empty-tick 1 kHz "
                         "loop, SECONDS each (0.5-600), and whether the 1 kHz loop targets are reachable here.")
+    p.add_argument("--population", type=int, metavar="N", default=None,
+                   help="Population benchmark: every controller on N synthetic operators (seeded), both model sets.")
+    p.add_argument("--seed", type=int, default=0, help="Seed of the population (default 0).")
+    p.add_argument("--controllers", default=None, help="Comma-separated controllers for --population (default: all).")
+    p.add_argument("--models", default="paper,derived", help="Comma-separated model sets for --population.")
+    p.add_argument("--formulation", choices=["offset-free", "paper"], default="offset-free",
+                   help="Controller formulation for --population (docs/CONTROLLER.md section 9).")
+    p.add_argument("--workers", type=int, default=1, help="Worker processes for --population (default 1).")
+    p.add_argument("--cache", default=None, metavar="DIR", help="Store each --population run here and reuse it.")
     p.add_argument("--json", action="store_true", help="Print one JSON object.")
     p.set_defaults(func=_run)

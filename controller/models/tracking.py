@@ -38,6 +38,10 @@ class TrackingModel:
     ramp_state_per_mm_s, ramp_force_per_mm_s : tuple of ndarray / float
         Per region: the steady state and device force [N] per 1 mm/s of
         constant velocity (position entry 0).
+    velocity_row : tuple of ndarray
+        Per region: the row v with v @ z = the model's own velocity output
+        (the hand velocity of eq 34) [mm/s]; in the derived set it is the
+        state v_h, in the paper's set a mix of its states (its C of eq 35-37).
     """
 
     model: ModelSet
@@ -46,6 +50,7 @@ class TrackingModel:
     C: tuple[NDArray[np.float64], ...]
     ramp_state_per_mm_s: tuple[NDArray[np.float64], ...]
     ramp_force_per_mm_s: tuple[float, ...]
+    velocity_row: tuple[NDArray[np.float64], ...]
 
     @property
     def ts(self) -> float:
@@ -97,7 +102,7 @@ def build_tracking_model(model: ModelSet) -> TrackingModel:
         scale[2] = 1.0
     t = np.diag(scale)
     t_inv = np.diag(1.0 / scale)
-    a_list, b_list, c_list, ramp_x, ramp_u = [], [], [], [], []
+    a_list, b_list, c_list, ramp_x, ramp_u, vel = [], [], [], [], [], []
     for c in cont:
         d = zoh(with_position_state(c), model.ts)
         a = t @ d.A @ t_inv
@@ -105,6 +110,7 @@ def build_tracking_model(model: ModelSet) -> TrackingModel:
         a_list.append(a)
         b_list.append(b)
         c_list.append(MM_PER_M * d.C @ t_inv)  # output in mm, like the state
+        vel.append(np.append(MM_PER_M * c.C[0] @ t_inv[:-1, :-1], 0.0))  # velocity output, mm/s
         # Steady ramp of the velocity subsystem: A_c x + B_c u = 0, C_c x = v (SI, continuous).
         k = c.n_states
         m = np.block([[c.A, c.B], [c.C, np.zeros((1, 1))]])
@@ -115,6 +121,46 @@ def build_tracking_model(model: ModelSet) -> TrackingModel:
         z[:k] = scale[:k] * sol[:k]
         ramp_x.append(z)
         ramp_u.append(float(sol[k]))
-    for arr in (*a_list, *b_list, *c_list, *ramp_x):
+    for arr in (*a_list, *b_list, *c_list, *ramp_x, *vel):
         arr.setflags(write=False)
-    return TrackingModel(model, tuple(a_list), tuple(b_list), tuple(c_list), tuple(ramp_x), tuple(ramp_u))
+    return TrackingModel(model, tuple(a_list), tuple(b_list), tuple(c_list), tuple(ramp_x), tuple(ramp_u), tuple(vel))
+
+
+@dataclass(frozen=True)
+class EstimatorModel:
+    """The vertices the observer runs on: the tracking model, optionally with an input disturbance.
+
+    With ``disturbance`` the state is [z; d]: z(k+1) = A z + B (F + d), d(k+1) = d,
+    y = C z, where d [N] is a constant force the model misses (gain error, arm,
+    friction); its estimate corrects the feed-forward (docs/CONTROLLER.md, section 9).
+    """
+
+    A: tuple[NDArray[np.float64], ...]
+    B: tuple[NDArray[np.float64], ...]
+    C: tuple[NDArray[np.float64], ...]
+    disturbance: bool
+
+    @property
+    def n_states(self) -> int:
+        return self.A[0].shape[0]
+
+
+def estimator_model(tm: TrackingModel, *, disturbance: bool) -> EstimatorModel:
+    """The observer's model: ``tm`` itself, or ``tm`` augmented with the input disturbance d."""
+    if not disturbance:
+        return EstimatorModel(tm.A, tm.B, tm.C, False)
+    n = tm.n_states
+    a_list, b_list, c_list = [], [], []
+    for a, b, c in zip(tm.A, tm.B, tm.C):
+        aa = np.zeros((n + 1, n + 1))
+        aa[:n, :n] = a
+        aa[:n, n] = b[:, 0]
+        aa[n, n] = 1.0
+        bb = np.vstack([b, [[0.0]]])
+        cc = np.append(c[0], 0.0)[None, :]
+        for arr in (aa, bb, cc):
+            arr.setflags(write=False)
+        a_list.append(aa)
+        b_list.append(bb)
+        c_list.append(cc)
+    return EstimatorModel(tuple(a_list), tuple(b_list), tuple(c_list), True)

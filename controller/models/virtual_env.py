@@ -20,6 +20,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from sinusim.controller.models.tissue import TissueModel, TissueParams, TissuePhase
 
+#: The travel stop as a stiff spring-damper [N/m] (critically damped with the tool's mass): a velocity
+#: reset to 0 at the stop was a step in r' that no controller can follow (docs/CONTROLLER.md 9.5).
+TRAVEL_STOP_STIFFNESS_N_PER_M = 5000.0
+
 
 class VirtualToolParams(BaseModel):
     """The virtual endoscopic tool rendered by the admittance loop."""
@@ -29,7 +33,7 @@ class VirtualToolParams(BaseModel):
     mass_kg: float = Field(0.5, gt=0.01, le=10, description="Virtual tool mass m_v [kg].")
     damping_n_s_per_m: float = Field(60.0, gt=0.1, le=1000, description="Virtual tool damping b_v [N s/m].")
     substep_s: float = Field(2.5e-4, gt=1e-6, le=1e-3, description="Integration step of the virtual tool [s].")
-    travel_limit_m: float = Field(0.05, gt=0.001, le=0.2, description="The tool stops at +/- this position [m].")
+    travel_limit_m: float = Field(0.05, gt=0.001, le=0.2, description="The tool meets a stiff spring-damper stop at +/- this position [m].")
 
 
 @dataclass(frozen=True)
@@ -76,10 +80,11 @@ class VirtualEnvironment:
                 # advancing (up to F_2) but never pushes it back out of the cut.
                 f_t = min(max(f_in, 0.0), f_t)
             self.tissue_force_n = f_t
+            # Past the travel limit a spring-damper pushes back (implicit in its damper, like b_v).
+            over = abs(self.r) - lim
+            f_stop = -math.copysign(TRAVEL_STOP_STIFFNESS_N_PER_M * over, self.r) if over > 0 else 0.0
+            c_stop = 2.0 * math.sqrt(TRAVEL_STOP_STIFFNESS_N_PER_M * m) if over > 0 else 0.0
             # Implicit in the damper so that large b_v stays stable at any h.
-            self.r_dot = (self.r_dot + h * (f_in - f_t) / m) / (1.0 + h * b / m)
+            self.r_dot = (self.r_dot + h * (f_in - f_t + f_stop) / m) / (1.0 + h * (b + c_stop) / m)
             self.r += h * self.r_dot
-            if abs(self.r) > lim:
-                self.r = math.copysign(lim, self.r)
-                self.r_dot = 0.0
         return VirtualEnvState(self.r, self.r_dot, self.tissue_force_n, self.tissue.phase, fractured_now)

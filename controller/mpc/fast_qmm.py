@@ -83,21 +83,23 @@ class DirectQmmController(QmmController):
             scale = max(float(zeta @ zeta), 1e-8)
             root = math.sqrt(scale)
             du_lo, du_hi = (-p.u_max_n - u_offset_n - base) / root, (p.u_max_n - u_offset_n - base) / root
+            free = (self.A_v[region] @ zeta + self.T @ self._inn) / root
             phi, y, gamma, du = self.solve_lmi(
-                (self.A_v[region] @ zeta + self.T @ self._inn) / root,
+                free,
                 region,
                 stage_sqrt=math.sqrt(max(float(xi @ self._q_orig @ xi), 0.0)) / root,
                 du_lo=du_lo,
                 du_hi=du_hi,
                 tail_bound_n=max(tail_bound_n, p.tail_bound_min_n) / root,
             )
-            # The solver meets the du bounds to its tolerance (a warm-started IPM solve ended 1.7e-6 N
-            # outside, measured); the force bound |u| <= u_max is exact, so the move is clipped to it.
-            du = min(max(du, du_lo), du_hi)
+            # The first move is the minimiser of the first-step bound for the solver's (Phi, gamma), clipped
+            # to its bounds: unique, so every solver returns the same one, and |u| <= u_max is exact.
+            du = self.polish_move(free, self.B_v[region][:, 0], phi, gamma, du_lo, du_hi)
             return self._accept(base, self.psi_of(phi, y), du * root, gamma * scale, t0)
         except Exception as exc:  # noqa: BLE001 - step() must never raise
             self.fallbacks += 1
-            return self._fallback(xi, base if math.isfinite(base) else 0.0, u_offset_n, f"fallback:{exc}"[:80], t0)
+            return self._fallback(xi, base if math.isfinite(base) else 0.0, u_offset_n, f"fallback:{exc}"[:80], t0,
+                                  region=region, innovation=innovation, tail_bound_n=tail_bound_n)
 
 
 class FastQmmController(DirectQmmController):

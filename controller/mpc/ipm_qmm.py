@@ -319,8 +319,8 @@ class IpmQmmController(DirectQmmController):
                 x, status = self._iterate_compiled(lmi, region, f0, d, deadline, st, x0)
             else:
                 x, status = self._iterate_numpy(lmi, region, f0, d, deadline, st, x0)
-            if status in ("max_iter", "time_limit") and max(st.pinf, st.dinf, st.gap) <= 100.0 * self.tol:
-                status = "inaccurate"  # a looser tolerance met at the cap
+            if status in ("max_iter", "time_limit", "numerical") and _almost_solved(st, self.tol):
+                status = "inaccurate"  # a looser tolerance met at the cap or at a breakdown
             if status in ("solved", "inaccurate") or x0 is None or status == "time_limit":
                 break
             x0 = None  # a warm start that failed: once more from the cold start
@@ -531,6 +531,17 @@ class IpmQmmController(DirectQmmController):
         finally:
             self.iterations = st.iterations
         return phi, y, gamma, du
+
+
+#: The reference's acceptance of an inexact point: cvxpy accepts Clarabel's ``AlmostSolved``
+#: (optimal_inaccurate), whose reduced tolerances are these (feasibility, gap); used here when the
+#: iterations stop (cap, wall time or a breakdown near the optimum, seen on plunge states).
+REDUCED_TOL_FEAS = 1e-4
+REDUCED_TOL_GAP = 5e-5
+
+
+def _almost_solved(st: IpmStats, tol: float) -> bool:
+    return max(st.pinf, st.dinf) <= max(100.0 * tol, REDUCED_TOL_FEAS) and st.gap <= max(100.0 * tol, REDUCED_TOL_GAP)
 
 
 def _max_steps(lri: Array, dsz: Array, nb: int) -> tuple[float, float]:

@@ -31,10 +31,15 @@ class PdController:
         self.kd = kd_n_s_per_mm
         self.u_max_n = u_max_n
         self.n = tm.n_states
-        # Gain on the deviation state [v_d, v_h, w, p]: the hand velocity and position.
-        self.gain = np.zeros((1, self.n))
-        self.gain[0, 1] = -kd_n_s_per_mm
-        self.gain[0, -1] = -kp_n_per_mm
+        # Gain on the deviation state per region: the model's own hand velocity (its velocity
+        # output, ``velocity_row``: the state v_h in the derived set, a mix in the paper's) and position.
+        self.gains = []
+        for row in tm.velocity_row:
+            g = -kd_n_s_per_mm * row[None, :].copy()
+            g[0, -1] = -kp_n_per_mm
+            self.gains.append(g)
+        self.gain = self.gains[tm.n_regions // 2]
+        self.fallback_law = None
         self.reset()
 
     def reset(self) -> None:
@@ -45,20 +50,21 @@ class PdController:
              u_offset_n: float, tail_bound_n: float) -> MpcStep:
         t0 = time.perf_counter()
         x = np.where(np.isfinite(xi), xi, 0.0)
-        delta = float((self.gain @ x)[0])
+        gain = self.gains[region] if 0 <= region < len(self.gains) else self.gain
+        delta = float((gain @ x)[0])
         delta = min(max(delta, -self.u_max_n - u_offset_n), self.u_max_n - u_offset_n)
         self.solves += 1
-        return MpcStep(delta, self.gain, float("nan"), "optimal", (time.perf_counter() - t0) * 1e3)
+        return MpcStep(delta, gain, float("nan"), "optimal", (time.perf_counter() - t0) * 1e3)
 
 
 def _step_cost(tm: TrackingModel, kp: float, kd: float, u_max: float, steps: int) -> float:
     region = tm.n_regions // 2
-    a, b = tm.A[region], tm.B[region][:, 0]
+    a, b, vel = tm.A[region], tm.B[region][:, 0], tm.velocity_row[region]
     x = np.zeros(tm.n_states)
     x[-1] = -1.0  # 1 mm below the reference
     cost = 0.0
     for _ in range(steps):
-        u = min(max(-kp * x[-1] - kd * x[1], -u_max), u_max)
+        u = min(max(-kp * x[-1] - kd * float(vel @ x), -u_max), u_max)
         x = a @ x + b * u
         cost += x[-1] ** 2
         if not math.isfinite(cost) or cost > 1e9:

@@ -44,10 +44,12 @@ class MpcParams(BaseModel):
 
     state_weight: float = Field(paper.MPC_STATE_WEIGHT, gt=0, le=1e6, description="Q = q I on the scaled state (Section 4.2).")
     position_weight: float = Field(
-        1000.0,
+        30000.0,
         gt=0,
         le=1e6,
-        description="Weight on the position error [1/mm^2]; our tuning, the paper's 1.5 is too weak here (REPRODUCTION.md D13).",
+        description="Weight on the position error [1/mm^2]; our tuning, chosen on the population benchmark "
+                    "(docs/BENCHMARKS.md; 1000 before, fitted to the three shipped profiles); the paper's 1.5 is too "
+                    "weak here (REPRODUCTION.md D13).",
     )
     input_weight: float = Field(paper.MPC_INPUT_WEIGHT, gt=0, le=1e6, description="R on u or delta-u [1/N^2] (Section 4.2).")
     epsilon: float = Field(paper.MPC_EPSILON, ge=0, le=1, description="Lower bound on Gamma = gamma Phi^-1, eq (13).")
@@ -56,7 +58,8 @@ class MpcParams(BaseModel):
         0.2, gt=0, le=20, description="Smallest input bound used for the tail when the feed-forward uses most of u_max [N]."
     )
     solver_max_iter: int = Field(100, ge=5, le=500, description="Interior-point iteration limit.")
-    solver_tol: float = Field(1e-6, gt=0, le=1e-2, description="Clarabel gap and feasibility tolerance.")
+    solver_tol: float = Field(1e-9, gt=0, le=1e-2, description="Gap and feasibility tolerance of Clarabel and of the IPM; "
+                              "1e-9 so that every solver returns the same first move (docs/CONTROLLER.md 9.4).")
     solver_time_limit_s: float = Field(
         1.0, gt=0, le=10, description="Solver watchdog [s]; a real-time loop also has its own deadline watchdog."
     )
@@ -101,6 +104,9 @@ class QmmController:
     def __init__(self, variant: Variant, tm: TrackingModel, params: MpcParams) -> None:
         self.variant: Variant = variant
         self.params = params
+        #: The law a failed solve falls back to (``step`` of a controller with the same call shape, e.g. the
+        #: closed-form qmm-du-rt move); None: the last feasible tail law, clamped (the paper's formulation).
+        self.fallback_law: QmmController | None = None
         self.tm = tm
         self.augmented = variant == "qmm-du"
         nz = tm.n_states
@@ -267,11 +273,32 @@ class QmmController:
             if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
                 raise ValueError(status)
             psi = self.psi_of(self._Phi.value, self._Y.value)
-            du = float((psi @ xi)[0]) if self._du is None else float(self._du.value) * root
+            if self._du is None:
+                du = float((psi @ xi)[0])
+            else:
+                du = self.polish_move(self._free.value, self._b_now.value, self._Phi.value, float(self._gamma.value),
+                                      float(self._u_lo.value), float(self._u_hi.value)) * root
             return self._accept(base, psi, du, float(self._gamma.value) * scale, t0)
         except Exception as exc:  # noqa: BLE001 - step() must never raise
             self.fallbacks += 1
-            return self._fallback(xi, base, u_offset_n, f"fallback:{exc}"[:80], t0)
+            return self._fallback(xi, base, u_offset_n, f"fallback:{exc}"[:80], t0, region=region, innovation=innovation,
+                                  tail_bound_n=tail_bound_n)
+
+    def polish_move(self, free: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], gamma: float,
+                    lo: float, hi: float) -> float:
+        """The first move (scaled) that minimises the first-step bound for the solver's (Phi, gamma).
+
+        At the optimum, eq (11) reads stage + r du^2 + xi1(du)' P xi1(du) <= gamma with P = gamma Phi^-1 and
+        xi1 = free + b du: a convex scalar quadratic J(du). gamma is flat in du to first order, so an
+        interior-point solver fixes du only to ~sqrt(tol); the minimiser of J on [lo, hi] satisfies eq (11) with
+        the same (Phi, Y, gamma) (J(du*) <= J(du_solver) <= gamma), so it is an optimal first move too, and
+        unique: every solver of the problem returns it to the accuracy of Phi (docs/CONTROLLER.md 9.4).
+        """
+        p = gamma * np.linalg.inv(0.5 * (phi + phi.T))
+        pb = p @ b
+        c2 = float(b @ pb)
+        c1 = float(free @ pb)
+        return min(max(-c1 / (self.r + c2), lo), hi)
 
     def psi_of(self, phi: NDArray[np.float64], y: NDArray[np.float64]) -> NDArray[np.float64]:
         """The feedback law Psi = Y Phi^-1 of a solve, back in xi coordinates."""
@@ -285,7 +312,14 @@ class QmmController:
         self.solves += 1
         return MpcStep(base + du, psi, gamma, "optimal", (time.perf_counter() - t0) * 1e3)
 
-    def _fallback(self, xi: NDArray[np.float64], base: float, u_offset_n: float, why: str, t0: float) -> MpcStep:
+    def _fallback(self, xi: NDArray[np.float64], base: float, u_offset_n: float, why: str, t0: float, *,
+                  region: int = 1, innovation: NDArray[np.float64] | None = None, tail_bound_n: float = 0.0) -> MpcStep:
+        """The move when the solve failed: ``fallback_law``'s for this state if set and finite, else the last
+        feasible tail law, clamped to the first move's bound."""
+        if self.fallback_law is not None and innovation is not None:
+            law = self.fallback_law.step(xi, region, innovation=innovation, u_offset_n=u_offset_n, tail_bound_n=tail_bound_n)
+            if not law.fallback and math.isfinite(law.du):
+                return MpcStep(law.du, self.last_psi, float("nan"), why, (time.perf_counter() - t0) * 1e3)
         x = np.where(np.isfinite(xi), xi, 0.0)
         du = float((self.last_psi @ x)[0])
         delta = base + du if math.isfinite(du) else 0.0

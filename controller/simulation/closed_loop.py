@@ -32,6 +32,10 @@ from sinusim.controller.params import OperatorParams, RigParams
 from sinusim.controller.stack import ControlStack, StackDesign, design_stack
 
 MIN_PLANT_RATE_HZ = 1000.0
+#: The device's end stop, a stiff spring-damper at the travel limit (+/- 50 mm, like the virtual
+#: tool's): stiffness [N/m] and damping [N s/m], critically damped for the ~0.5 kg device.
+END_STOP_STIFFNESS_N_PER_M = 5000.0
+END_STOP_DAMPING_N_S_PER_M = 100.0
 
 
 class TruePlant:
@@ -50,9 +54,10 @@ class TruePlant:
     """
 
     def __init__(self, arm: ArmParams, *, substep_s: float, device: DeviceParams | None = None,
-                 model: str = "derived") -> None:
+                 model: str = "derived", travel_limit_m: float = 0.05) -> None:
         self.device = device if device is not None else DeviceParams()
         self.h = substep_s
+        self.travel_limit_m = travel_limit_m
         if model == "derived":
             cont = [continuous_region_model(a, b, arm) for a, b in zip(self.device.damping_per_s, self.device.gain_per_kg)]
         elif model == "paper":
@@ -87,8 +92,12 @@ class TruePlant:
         return 0 if p < lo else (2 if p > hi else 1)
 
     def substep(self, force_n: float) -> None:
-        """Advance one substep under the total device force ``force_n`` [N]."""
+        """Advance one substep under the total device force ``force_n`` [N] (plus the end stop's)."""
         j = self.region()
+        over = abs(self.x[3]) - self.travel_limit_m
+        if over > 0.0:
+            v = self.velocity_m_s
+            force_n += -math.copysign(END_STOP_STIFFNESS_N_PER_M * over, self.x[3]) - END_STOP_DAMPING_N_S_PER_M * v
         self.x = self._ad[j] @ self.x + self._bd[j] * force_n
 
 
@@ -158,10 +167,11 @@ def simulate(
     ``plant`` chooses the true plant (see ``TruePlant``).
     """
     params = params if params is not None else RigParams()
-    design = design if design is not None else design_stack(params, rate_hz=rate_hz)
+    design = design if design is not None else design_stack(params, rate_hz=rate_hz, offline=True)
     ts = design.ts
     n_sub = max(1, math.ceil(ts * MIN_PLANT_RATE_HZ * 2 - 1e-9))  # >= 2 kHz
-    true_plant = TruePlant(params.operator.arm, substep_s=ts / n_sub, model=plant)
+    true_plant = TruePlant(params.operator.arm, substep_s=ts / n_sub, model=plant,
+                           travel_limit_m=params.virtual_tool.travel_limit_m)
     start = params.operator.start_position_m
     true_plant.reset(start)
     cell = LoadCell(params.operator, seed=seed)

@@ -176,14 +176,14 @@ def calibration_benefit(
     """
     rows: list[BenefitRow] = []
     base = ControllerParams(name=controller, model="derived")  # type: ignore[arg-type]
-    mean_design = design_stack(RigParams(controller=base), rate_hz=rate_hz)
+    mean_design = design_stack(RigParams(controller=base), rate_hz=rate_hz, offline=True)
     for i, ident in enumerate(identified):
         true_arm = ArmParams().scaled(ident.arm_factors)  # type: ignore[arg-type]
         designs = {
             "mean": mean_design,
-            "identified": design_stack(RigParams(controller=base.model_copy(update={"arm": ident.estimate})),
+            "identified": design_stack(RigParams(controller=base.model_copy(update={"arm": ident.estimate})), offline=True,
                                        rate_hz=rate_hz),
-            "true": design_stack(RigParams(controller=base.model_copy(update={"arm": true_arm})), rate_hz=rate_hz),
+            "true": design_stack(RigParams(controller=base.model_copy(update={"arm": true_arm})), rate_hz=rate_hz, offline=True),
         }
         for name in profiles:
             prof = load_profile(name)
