@@ -160,9 +160,9 @@ def run_population(
         raise ValueError(f"unknown formulation {formulation!r}: expected offset-free or paper")
     if cache_dir is not None:
         cache_dir.mkdir(parents=True, exist_ok=True)
-    # Grouped by (controller, model) so that each worker designs few controllers.
+    # Operator by operator, so that a run stopped part-way (its cache kept) has every controller on the same operators.
     jobs = [(n, seed, i, c, m, formulation, float(rate_hz), str(cache_dir) if cache_dir else None)
-            for c in controllers for m in models for i in range(n)]
+            for i in range(n) for c in controllers for m in models]
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
     if workers <= 1:
@@ -173,7 +173,7 @@ def run_population(
                 progress(f"{k}/{len(jobs)} {r['controller']}/{r['model']} op{r['operator']}: {r['rmsd_percent']:.2f} %")
     else:
         with ProcessPoolExecutor(max_workers=workers) as ex:
-            for k, r in enumerate(ex.map(_one, jobs, chunksize=max(1, n // 4)), 1):
+            for k, r in enumerate(ex.map(_one, jobs), 1):
                 rows.append(r)
                 if progress is not None:
                     progress(f"{k}/{len(jobs)} {r['controller']}/{r['model']} op{r['operator']}: {r['rmsd_percent']:.2f} %")

@@ -61,7 +61,7 @@ IPM_COLD = "qmm-du-ipm (cold start)"
 MIN_OF_CONTROLLERS: tuple[str, ...] = ("qmm-du", "qmm-du-ipm", IPM_COLD)
 #: (rate [Hz], controller) pairs of the loop section.
 LOOP_CASES: tuple[tuple[float, str], ...] = (
-    (200.0, "qmm-du-fast"), (200.0, "qmm-du-ipm"), (200.0, "qmm-du-rt"), (1000.0, "qmm-du-rt"))
+    (200.0, "qmm-du-fast"), (200.0, "qmm-du-ipm"), (200.0, "qmm-du-rt"), (1000.0, "qmm-du-rt"), (1000.0, "qmm-du-ipm"))
 #: The 1 kHz loop's targets (issue 4): deadline misses [%] and period error p99 [ms], under load over 30 s.
 LOOP_TARGET_MISS_PERCENT = 0.1
 LOOP_TARGET_P99_MS = 0.2

@@ -88,7 +88,7 @@ def design_stack(params: RigParams, *, rate_hz: float = 200.0, offline: bool = F
     tm = build_tracking_model(ms)
     est = estimator_model(tm, disturbance=offset_free)
     if offset_free:
-        obs = _disturbance_observer(est, params.observer.disturbance_decay_rate, ms.ts)
+        obs = design_disturbance_observer(est, params.observer.disturbance_decay_rate, ms.ts)
     else:
         obs = design_observer(list(est.A), list(est.C), rho=decay_rate_at(params.observer.decay_rate, ms.ts))
     if cp.name == "pd":
@@ -114,7 +114,7 @@ def design_stack(params: RigParams, *, rate_hz: float = 200.0, offline: bool = F
 RHO_STEP = 0.005
 
 
-def _disturbance_observer(est: EstimatorModel, rho_per_5ms: float, ts: float) -> ObserverDesign:
+def design_disturbance_observer(est: EstimatorModel, rho_per_5ms: float, ts: float) -> ObserverDesign:
     """The certified observer with the disturbance state at the requested decay rate, or the fastest certified one
     on a 0.005 grid above it (per 5 ms): the arm's slow, nearly unobservable mode bounds how fast the augmented
     error can be certified to decay (about 0.95 with the paper's set, 0.98 with the derived one)."""

@@ -38,6 +38,12 @@ def split_model(model: str) -> tuple[str, str]:
     return name, plant or "derived"
 
 
+def split_controller(controller: str) -> tuple[str, str]:
+    """``NAME[:paper]``: the controller and its formulation (``:paper``: the paper's, else offset-free)."""
+    name, _, form = controller.partition(":")
+    return name, form or "offset-free"
+
+
 def _run_one(profile: str, controller: str, model: str, rate_hz: float, out: str) -> str:
     """Worker: simulate one run and cache its traces (returns the cache path)."""
     from sinusim.controller.simulation.closed_loop import simulate
@@ -45,7 +51,8 @@ def _run_one(profile: str, controller: str, model: str, rate_hz: float, out: str
 
     prof = load_profile(profile)
     name, plant = split_model(model)
-    params = rig_params_for(profile, controller=controller, model=name)
+    ctl, formulation = split_controller(controller)
+    params = rig_params_for(profile, controller=ctl, model=name, formulation=formulation)
     res = simulate(prof.force_at, prof.duration_s, params=params, rate_hz=rate_hz, plant=plant)
     path = Path(out) / f"{profile}_{controller}_{model}.npz"
     np.savez_compressed(
@@ -248,7 +255,7 @@ def write_report(out: Path, runs: dict[tuple[str, str, str], dict], *, profiles:
     obs = _fig_observer(out)
     metrics = {k: _metrics(v) for k, v in runs.items()}
     for p in profiles:
-        sel = {f"{c} ({m})": runs[(p, c, m)] for c in controllers for m in models if c in ("qmm-du", "pd") or len(controllers) <= 2}
+        sel = {f"{c} ({m})": runs[(p, c, m)] for c in controllers for m in models if c in ("qmm-du", "qmm-du-ipm", "qmm-du-ipm:paper", "pd") or len(controllers) <= 2}
         _fig_tracking(out, p, sel)
         _fig_impedance(out, p, {k: v for k, v in sel.items() if k.startswith("qmm-du")} or sel)
     lines = ["# SinuSim reproduction report", "",

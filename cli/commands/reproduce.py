@@ -20,8 +20,9 @@ def _run(args: argparse.Namespace) -> int:
 
     profiles, controllers, models = _csv(args.profiles), _csv(args.controllers), _csv(args.models)
     for c in controllers:
-        if c not in CONTROLLER_NAMES:
-            raise CliError(f"unknown controller {c!r}: expected one of {', '.join(CONTROLLER_NAMES)}")
+        name, _, form = c.partition(":")
+        if name not in CONTROLLER_NAMES or form not in ("", "paper"):
+            raise CliError(f"unknown controller {c!r}: expected NAME[:paper] with NAME one of {', '.join(CONTROLLER_NAMES)}")
     for m in models:
         name, _, plant = m.partition("@")
         if name not in ("paper", "derived") or plant not in ("", "paper", "derived"):
@@ -49,7 +50,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("reproduce", help="run the paper's Section 4 experiments and write figures and report.md")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--profiles", default=",".join(SHIPPED_PROFILES), help="comma-separated profiles")
-    p.add_argument("--controllers", default="qmm-du,qmm-u,kothare,pd", help="comma-separated controllers")
+    p.add_argument("--controllers", default="qmm-du,qmm-u,kothare,pd",
+                   help="comma-separated controllers, NAME[:paper] (':paper': the paper's formulation, else ours)")
     p.add_argument("--models", default="derived,paper,paper@paper",
                    help="comma-separated MODEL[@PLANT]: the controller's model set and the true plant (default derived)")
     p.add_argument("--rate", type=float, default=200.0, help="control rate [Hz]")

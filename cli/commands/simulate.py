@@ -9,8 +9,9 @@ import sys
 from collections.abc import Callable
 
 from sinusim.cli.commands import CliError
-from sinusim.controller.params import CONTROLLER_NAMES
+from sinusim.controller.params import CONTROLLER_NAMES, ControllerParams
 from sinusim.controller.simulation.closed_loop import metrics_of, simulate
+from sinusim.controller.simulation.operators import draw_operator, operator_profile
 from sinusim.controller.simulation.profiles import ProfileError, load_profile, rig_params_for
 
 
@@ -32,11 +33,21 @@ def _run(args: argparse.Namespace) -> int:
         raise CliError(f"unknown controller {args.controller!r}: expected one of {', '.join(CONTROLLER_NAMES)}")
     if not (math.isfinite(args.rate) and 1 <= args.rate <= 5000):
         raise CliError(f"--rate must be within 1-5000 Hz, got {args.rate}")
-    try:
-        prof = load_profile(args.profile)
-    except ProfileError as exc:
-        raise CliError(str(exc)) from None
-    params = rig_params_for(args.profile, controller=args.controller, model=args.model)
+    if args.operator is not None:
+        # A seeded synthetic operator (its arm, start and push shape) instead of a profile.
+        try:
+            spec = draw_operator(args.operator)
+        except ValueError as exc:
+            raise CliError(str(exc)) from None
+        prof = operator_profile(spec)
+        params = spec.rig_params(controller=ControllerParams(name=args.controller, model=args.model,  # type: ignore[arg-type]
+                                                             formulation=args.formulation))
+    else:
+        try:
+            prof = load_profile(args.profile)
+        except ProfileError as exc:
+            raise CliError(str(exc)) from None
+        params = rig_params_for(args.profile, controller=args.controller, model=args.model, formulation=args.formulation)
     bar = None if args.json else progress_bar(f"{prof.name} {args.controller}")
     try:
         res = simulate(prof.force_at, prof.duration_s, params=params, rate_hz=args.rate, plant=args.plant, progress=bar)
@@ -56,7 +67,11 @@ def _run(args: argparse.Namespace) -> int:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="run one closed-loop simulation and print its metrics")
     p.add_argument("--profile", default="medium", help="shipped profile (slow, medium, fast) or a t,force CSV")
+    p.add_argument("--operator", type=int, default=None, metavar="SEED",
+                   help="a seeded synthetic operator (sinusim.controller.simulation.operators) instead of --profile")
     p.add_argument("--controller", default="qmm-du", help=f"one of {', '.join(CONTROLLER_NAMES)}")
+    p.add_argument("--formulation", choices=["offset-free", "paper"], default="offset-free",
+                   help="offset-free (ours, default) or the paper's formulation (docs/CONTROLLER.md section 9)")
     p.add_argument("--model", choices=["paper", "derived"], default="derived")
     p.add_argument("--rate", type=float, default=200.0, help="control rate [Hz] (default 200)")
     p.add_argument("--plant", choices=["derived", "paper"], default="derived",

@@ -217,12 +217,12 @@ def generate_profile(
     return Profile(name, np.round(np.array(ts_list), 6), np.array(f_list))
 
 
-def rig_params_for(profile: str, *, controller: str, model: str) -> RigParams:
-    """Defaults, with the simulated arm of a shipped profile (Table 3 for a CSV)."""
+def rig_params_for(profile: str, *, controller: str, model: str, formulation: str = "offset-free") -> RigParams:
+    """Defaults, with the simulated arm of a shipped profile (Table 3 for a CSV) and the given formulation."""
     spec = SHIPPED_PROFILES.get(profile)
     arm = ArmParams().scaled(spec.arm_factors) if spec else ArmParams()
     return RigParams(
-        controller=ControllerParams(name=controller, model=model),
+        controller=ControllerParams(name=controller, model=model, formulation=formulation),  # type: ignore[arg-type]
         operator=OperatorParams(arm=arm, profile=profile),
     )
 

@@ -1,0 +1,40 @@
+"""Closed-loop states recorded from a randomised operator, for the solver-agreement tests."""
+
+from __future__ import annotations
+
+from functools import cache
+from typing import Any
+
+import numpy as np
+
+from sinusim.controller.params import ControllerParams, RigParams
+from sinusim.controller.simulation.closed_loop import simulate
+from sinusim.controller.simulation.operators import draw_population, operator_profile
+from sinusim.controller.stack import StackDesign, design_stack
+
+
+@cache
+def recorded_run(controller: str, model: str, formulation: str) -> tuple[StackDesign, tuple[tuple[Any, ...], ...]]:
+    """Every controller call of a closed-loop run of the first operator of population (10, 2) who keeps pushing
+    after the fracture (the plunge, the travel stop, saturated first moves), as (xi, region, kwargs)."""
+    op = next(o for o in draw_population(10, 2) if "keeps-pushing" in o.tags)
+    prof = operator_profile(op)
+    cp = ControllerParams(name=controller, model=model, formulation=formulation)  # type: ignore[arg-type]
+    design = design_stack(RigParams(controller=cp), offline=True)
+    calls: list[tuple[Any, ...]] = []
+    step = design.controller.step
+
+    def spy(xi: np.ndarray, region: int, **kw: Any) -> Any:
+        calls.append((xi.copy(), region, {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in kw.items()}))
+        return step(xi, region, **kw)
+
+    design.controller.step = spy  # type: ignore[method-assign]
+    simulate(prof.force_at, prof.duration_s, params=op.rig_params(controller=cp), design=design, seed=op.seed)
+    design.controller.step = step  # type: ignore[method-assign]
+    return design, tuple(calls)
+
+
+def hard_and_sampled(calls: tuple[tuple[Any, ...], ...], *, every: int, hardest: int) -> list[int]:
+    """Every ``every``-th call plus the ``hardest`` with the largest feed-forward |offset| (the plunge)."""
+    off = np.array([abs(kw["u_offset_n"]) for _, _, kw in calls])
+    return sorted(set(range(0, len(calls), every)) | set(np.argsort(-off)[:hardest].tolist()))

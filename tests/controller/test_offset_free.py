@@ -1,0 +1,150 @@
+"""Offset-free QMM-du (docs/CONTROLLER.md section 9): the certified augmented observer, the tail bound under a
+large feed-forward, the IPM against the reference on recorded closed-loop states, the fallback law."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sinusim.controller.estimation.observer import certify
+from sinusim.controller.models.plant import model_set
+from sinusim.controller.models.tracking import build_tracking_model, estimator_model
+from sinusim.controller.mpc.ipm_qmm import design_ipm_qmm
+from sinusim.controller.mpc.qmm import MpcParams, design_qmm
+from sinusim.controller.mpc.rt_qmm import design_rt_qmm
+from sinusim.controller.stack import design_disturbance_observer
+from tests.controller.recorded_states import hard_and_sampled, recorded_run
+
+TS = 0.005
+#: Offline, as design_stack(offline=True): no wall-clock limit, so the shared host's load cannot fail a solve.
+OFFLINE = MpcParams().model_copy(update={"solver_time_limit_s": math.inf})
+
+
+@pytest.mark.parametrize(("model", "rho_max"), [("paper", 0.955), ("derived", 0.985)])
+def test_augmented_observer_is_certified_and_estimates_the_disturbance(model: str, rho_max: float) -> None:
+    tm = build_tracking_model(model_set(model))
+    est = estimator_model(tm, disturbance=True)
+    obs = design_disturbance_observer(est, 0.95, TS)
+    assert obs.certified and obs.rho <= rho_max
+    # Checked again here with numpy, not by the solver: (A_j - L C_j)' P (A_j - L C_j) <= rho^2 P at every vertex.
+    assert certify(obs.L, obs.P, est.A, est.C, obs.rho)
+    assert not certify(obs.L, obs.P, est.A, est.C, 0.5 * obs.rho)
+    # A constant input disturbance the model misses (2 N) is estimated under arbitrary switching.
+    rng = np.random.default_rng(0)
+    x, xh, d = np.zeros(est.n_states), np.zeros(est.n_states), 2.0
+    x[-1] = d
+    e0 = x - xh
+    v0 = math.sqrt(e0 @ obs.P @ e0)
+    for k in range(600):
+        j = int(rng.integers(0, 3))
+        f = float(rng.normal(0, 1))
+        y = est.C[j] @ x
+        xh = est.A[j] @ xh + est.B[j][:, 0] * f + obs.L @ (y - est.C[j] @ xh)
+        x = est.A[j] @ x + est.B[j][:, 0] * f
+        # The certificate's bound: |e(k)|_P <= rho^k |e(0)|_P.
+        e = x - xh
+        assert math.sqrt(e @ obs.P @ e) <= obs.rho ** (k + 1) * v0 * (1 + 1e-9) + 1e-12
+    assert xh[-1] == pytest.approx(d, abs=1e-3)
+
+
+def test_tail_bound_stays_feasible_under_a_large_feed_forward() -> None:
+    """The offset-free tail (|delta| <= u_max in the tail) stays feasible as the feed-forward nears and passes
+    u_max, where the paper's u_max - |offset| collapses; the first move stays exactly |u| <= u_max."""
+    tm = build_tracking_model(model_set("paper"))
+    p = OFFLINE
+    ref, ipm = design_qmm("qmm-du", tm, p), design_ipm_qmm(tm, p)
+    rng = np.random.default_rng(4)
+    paper_failed = 0
+    for offset in (-14.0, -9.9, -9.5, -8.0, 8.0, 9.5, 9.9, 14.0):
+        xi = np.concatenate([rng.uniform(-20, 20, 3), rng.uniform(-2, 2, 1), [0.0]])
+        kw = {"innovation": rng.normal(0, 0.05, 4), "u_offset_n": offset}
+        for ctl in (ref, ipm):
+            ipm.reset()
+            res = ctl.step(xi, 2, tail_bound_n=p.u_max_n, **kw)  # type: ignore[arg-type]
+            assert res.status == "optimal", (offset, res.status)
+            assert abs(offset + res.du) <= p.u_max_n + 1e-9
+        paper_failed += ref.step(xi, 2, tail_bound_n=p.u_max_n - abs(offset), **kw).fallback  # type: ignore[arg-type]
+    assert paper_failed >= 1  # the collapse the re-reading removes (docs/CONTROLLER.md 9.3)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("formulation", ["offset-free", "paper"])
+def test_ipm_equals_the_reference_on_recorded_closed_loop_states(formulation: str) -> None:
+    """On the states of a recorded closed-loop run (paper model, an operator who plunges into the travel stop):
+    where cvxpy/Clarabel solves, the IPM solves too, with the same cost bound to 1e-4 relative and the same first
+    move to 1e-4 N (or 2e-5 of the move where it exceeds 5 N: the reference's own accuracy at tol 1e-9, measured
+    3.4e-4 N on a 23 N move); where the reference fails, both fall back by the same law."""
+    design, calls = recorded_run("qmm-du-ipm", "paper", formulation)
+    tm, p = design.tracking, design.controller.params
+    ref, ipm = design_qmm("qmm-du", tm, p), design_ipm_qmm(tm, p)
+    if formulation == "offset-free":
+        law = design_rt_qmm(tm, p)
+        ref.fallback_law = ipm.fallback_law = law
+    idx = hard_and_sampled(calls, every=40, hardest=12)
+    solved = fell_back = 0
+    for i in idx:
+        xi, region, kw = calls[i]
+        ipm.reset()
+        a, b = ref.step(xi, region, **kw), ipm.step(xi, region, **kw)
+        if a.fallback:
+            fell_back += 1
+            assert b.fallback and b.du == pytest.approx(a.du, abs=1e-12), i
+            continue
+        solved += 1
+        assert not b.fallback, (i, b.status)
+        assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-4), i
+        assert abs(b.du - a.du) <= max(1e-4, 2e-5 * abs(a.du)), (i, a.du, b.du)
+    assert solved >= 20
+    if formulation == "paper":
+        assert fell_back >= 1  # the collapsed tail makes the hard states infeasible for the reference too
+
+
+def test_failed_solve_falls_back_to_the_closed_form_move(monkeypatch: pytest.MonkeyPatch) -> None:
+    tm = build_tracking_model(model_set("derived"))
+    p = OFFLINE
+    ctl, law = design_qmm("qmm-du", tm, p), design_rt_qmm(tm, p)
+    ctl.fallback_law = law
+    xi = np.array([5.0, 3.0, 0.2, 4.0, 2.0])
+    kw = {"innovation": np.zeros(4), "u_offset_n": 6.0, "tail_bound_n": p.u_max_n}
+    expected = law.step(xi, 1, **kw)
+
+    def boom(*a: object, **k: object) -> None:
+        raise RuntimeError("solver crashed")
+
+    monkeypatch.setattr(ctl._prob, "solve", boom)
+    res = ctl.step(xi, 1, **kw)  # type: ignore[arg-type]
+    assert res.fallback and "solver crashed" in res.status and ctl.fallbacks == 1
+    assert res.du == pytest.approx(expected.du) and abs(6.0 + res.du) <= p.u_max_n + 1e-12
+
+
+def test_pd_uses_the_models_own_velocity_output() -> None:
+    derived = build_tracking_model(model_set("derived"))
+    row = derived.velocity_row[1]
+    assert row[1] == pytest.approx(1.0) and np.count_nonzero(np.abs(row) > 1e-12) == 1  # the state v_h
+    paper_tm = build_tracking_model(model_set("paper"))
+    # The paper's states are not [v_d, v_h, w]: the velocity is C_i x (eq 35-37), scaled.
+    assert np.count_nonzero(np.abs(paper_tm.velocity_row[1][:3]) > 1e-9) >= 2
+    # On the steady ramp at 1 mm/s (the target of section 2) the velocity output is 1 mm/s, in every region.
+    for tm in (derived, paper_tm):
+        for j in range(3):
+            assert float(tm.velocity_row[j] @ tm.ramp_state_per_mm_s[j]) == pytest.approx(1.0, rel=1e-6)
+
+
+def test_the_true_plant_meets_a_spring_damper_travel_stop() -> None:
+    from sinusim.controller.models.plant import ArmParams
+    from sinusim.controller.simulation.closed_loop import TruePlant
+
+    plant = TruePlant(ArmParams(), substep_s=5e-4, travel_limit_m=0.05)
+    plant.reset(0.045)
+    pos, vel = [], []
+    for _ in range(4000):  # 2 s of a 10 N push into the stop
+        plant.substep(10.0)
+        pos.append(plant.position_m)
+        vel.append(plant.velocity_m_s)
+    assert max(pos) > 0.05  # it reaches the stop ...
+    assert max(pos) < 0.056 and abs(pos[-1] - (0.05 + 10.0 / 5000.0)) < 5e-4  # ... and rests on its spring
+    assert abs(vel[-1]) < 1e-3
+    # No velocity reset: the speed changes by a bounded amount per substep.
+    assert max(abs(a - b) for a, b in zip(vel, vel[1:])) < 0.01
