@@ -69,7 +69,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--profile", default="medium", help="shipped profile (slow, medium, fast) or a t,force CSV")
     p.add_argument("--operator", type=int, default=None, metavar="SEED",
                    help="a seeded synthetic operator (sinusim.controller.simulation.operators) instead of --profile")
-    p.add_argument("--controller", default="qmm-du", help=f"one of {', '.join(CONTROLLER_NAMES)}")
+    p.add_argument("--controller", default="qmm-du-ipm",
+                   help=f"one of {', '.join(CONTROLLER_NAMES)} (default qmm-du-ipm: the exact MPC, chosen on the population benchmark)")
     p.add_argument("--formulation", choices=["offset-free", "paper"], default="offset-free",
                    help="offset-free (ours, default) or the paper's formulation (docs/CONTROLLER.md section 9)")
     p.add_argument("--model", choices=["paper", "derived"], default="derived")

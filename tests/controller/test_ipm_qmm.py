@@ -17,7 +17,10 @@ from sinusim.controller.mpc.ipm_qmm import IpmQmmController, design_ipm_qmm
 from sinusim.controller.mpc.qmm import MpcParams, QmmController, design_qmm
 from tests.controller.qmm_inputs import random_step_inputs
 
-PARAMS = MpcParams()
+#: The solver mechanics (compiled vs numpy, warm start, caps) at the tolerance and tuning they were measured at
+#: (1e-6, position weight 1000), offline (no wall-clock limit on a shared host); the shipped 1e-9 and the
+#: equality with the reference on recorded states: tests/controller/test_offset_free.py.
+PARAMS = MpcParams(solver_tol=1e-6, position_weight=1000.0).model_copy(update={"solver_time_limit_s": math.inf})
 
 
 @pytest.fixture(scope="module")
