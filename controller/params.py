@@ -25,8 +25,9 @@ CONTROLLER_NAMES: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm
 class ControllerParams(MpcParams):
     """Which controller runs, on which model set, with the MPC settings."""
 
-    # The rig's default is the 1 kHz law: the same LMIs as qmm-du, and the only
-    # variant whose step fits a 5 ms tick here (docs/BENCHMARKS.md).
+    # The rig's default is the 1 kHz law: the same LMIs as qmm-du, within 0.02 % RMSD of the exact IPM on the
+    # population benchmark with the derived set, never falling back, and the only variant whose step fits a
+    # 1 ms tick here (docs/BENCHMARKS.md, "Population benchmark").
     name: ControllerName = Field("qmm-du-rt", description="Controller: qmm-du (the paper, cvxpy reference), qmm-du-fast (same problem, direct Clarabel), qmm-du-ipm (same problem, dedicated numpy interior-point solver), qmm-du-rt (same LMIs, closed-form first move, 1 kHz), qmm-u, kothare or pd.")
     model: Literal["paper", "derived"] = Field("derived", description="Model set the controller and observer use.")
     arm: ArmParams = Field(

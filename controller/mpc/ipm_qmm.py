@@ -93,6 +93,9 @@ START = 10.0
 #: ``fast`` profile the iterations fell from a median of 12 (p99 13) to 7 (p99 11) for 0.01 and 0.1,
 #: 8 (12) for 1e-3 and 10 (12) for 1; the first move differed from the cold start's by <= 1.4e-4 N.
 WARM_SHIFT = 0.1
+#: Cold starting points S = Z = s I tried in turn when a solve breaks down (a plunge state of a recorded run
+#: ended "numerical" after 16 iterations from 10 and solved from 1).
+COLD_STARTS = (START, 1.0, 100.0)
 
 
 @dataclass
@@ -314,15 +317,19 @@ class IpmQmmController(DirectQmmController):
         compiled = self.compiled and not self.profile
         last = self._warm.pop(lmi.with_eq13, None)
         x0 = last[1] if self.warm_start and last is not None and last[0] == compiled else None
+        starts = list(COLD_STARTS)
+        start = starts.pop(0)
         while True:
             if compiled:
-                x, status = self._iterate_compiled(lmi, region, f0, d, deadline, st, x0)
+                x, status = self._iterate_compiled(lmi, region, f0, d, deadline, st, x0, start)
             else:
-                x, status = self._iterate_numpy(lmi, region, f0, d, deadline, st, x0)
+                x, status = self._iterate_numpy(lmi, region, f0, d, deadline, st, x0, start)
             if status in ("max_iter", "time_limit", "numerical") and _almost_solved(st, self.tol):
                 status = "inaccurate"  # a looser tolerance met at the cap or at a breakdown
-            if status in ("solved", "inaccurate") or x0 is None or status == "time_limit":
+            if status in ("solved", "inaccurate") or status == "time_limit" or (x0 is None and not starts):
                 break
+            if x0 is None:  # a cold start that broke down: from the next starting point
+                start = starts.pop(0)
             x0 = None  # a warm start that failed: once more from the cold start
         st.status = status
         if status not in ("solved", "inaccurate"):
@@ -345,7 +352,7 @@ class IpmQmmController(DirectQmmController):
         return f0, d
 
     def _iterate_compiled(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats,
-                          x0: Array | None) -> tuple[Array, str]:
+                          x0: Array | None, start: float = START) -> tuple[Array, str]:
         """The loop of ``_iterate_numpy`` in ``sinusim.controller.mpc.ipm_kernel`` (compiled, GIL released); (x, status).
 
         Warm (``x0`` given): S and Z are the workspace's, where the last solve left them.
@@ -357,13 +364,13 @@ class IpmQmmController(DirectQmmController):
         x = np.zeros(self.m) if x0 is None else x0.copy()
         code = k.solve(f0.reshape(nb, nn, nn), d.reshape(nb, nn), self._c, lmi.blk, lmi.fptr[region], lmi.fp[region], lmi.fq[region],
                        lmi.fv[region], ws.mats, ws.xh, ws.mc, ws.mm, ws.vecs, ws.e32, ws.first, ws.cand, ws.fvs, ws.fidx, ws.act, x, ws.out, self.max_iter, self.tol,
-                       START if x0 is None else WARM_SHIFT, x0 is not None, k.now() + (deadline - time.perf_counter()))
+                       start if x0 is None else WARM_SHIFT, x0 is not None, k.now() + (deadline - time.perf_counter()))
         st.iterations += int(ws.out[0])
         st.pinf, st.dinf, st.gap = float(ws.out[1]), float(ws.out[2]), float(ws.out[3])
         return x, str(k.STATUS[code])
 
     def _iterate_numpy(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats,
-                       x0: Array | None) -> tuple[Array, str]:
+                       x0: Array | None, start: float = START) -> tuple[Array, str]:
         """The interior-point loop in batched numpy (the reference implementation); (x, status).
 
         Warm (``x0`` given): from x0 and the last [S; Z] of this packing plus ``WARM_SHIFT`` I.
@@ -382,7 +389,7 @@ class IpmQmmController(DirectQmmController):
         norm_f0 = 1.0 + float(np.sqrt(f0 @ f0))
         if x0 is None:
             x = np.zeros(m)
-            sz = np.tile(np.eye(nn) * START, (2 * nb, 1, 1))  # [S; Z] in one stack, for batched calls
+            sz = np.tile(np.eye(nn) * start, (2 * nb, 1, 1))  # [S; Z] in one stack, for batched calls
         else:
             x = x0.copy()
             sz = self._sz_warm[lmi.with_eq13] + WARM_SHIFT * np.eye(nn)

@@ -74,8 +74,8 @@ def test_tail_bound_stays_feasible_under_a_large_feed_forward() -> None:
 def test_ipm_equals_the_reference_on_recorded_closed_loop_states(formulation: str) -> None:
     """On the states of a recorded closed-loop run (paper model, an operator who plunges into the travel stop):
     where cvxpy/Clarabel solves, the IPM solves too, with the same cost bound to 1e-4 relative and the same first
-    move to 1e-4 N (or 2e-5 of the move where it exceeds 5 N: the reference's own accuracy at tol 1e-9, measured
-    3.4e-4 N on a 23 N move); where the reference fails, both fall back by the same law."""
+    move to 1e-4 N, or 5e-5 of the move where that is larger (the reference's own accuracy at tol 1e-9: measured
+    3.4e-4 N on a 23 N move, 3.8e-4 N on a 12 N move); where the reference fails, both fall back by the same law."""
     design, calls = recorded_run("qmm-du-ipm", "paper", formulation)
     tm, p = design.tracking, design.controller.params
     ref, ipm = design_qmm("qmm-du", tm, p), design_ipm_qmm(tm, p)
@@ -86,6 +86,7 @@ def test_ipm_equals_the_reference_on_recorded_closed_loop_states(formulation: st
     solved = fell_back = 0
     for i in idx:
         xi, region, kw = calls[i]
+        ref.reset()  # the same (empty) history for both: the paper's fallback law is the last accepted tail law
         ipm.reset()
         a, b = ref.step(xi, region, **kw), ipm.step(xi, region, **kw)
         if a.fallback:
@@ -95,7 +96,7 @@ def test_ipm_equals_the_reference_on_recorded_closed_loop_states(formulation: st
         solved += 1
         assert not b.fallback, (i, b.status)
         assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-4), i
-        assert abs(b.du - a.du) <= max(1e-4, 2e-5 * abs(a.du)), (i, a.du, b.du)
+        assert abs(b.du - a.du) <= max(1e-4, 5e-5 * abs(a.du)), (i, a.du, b.du)
     assert solved >= 20
     if formulation == "paper":
         assert fell_back >= 1  # the collapsed tail makes the hard states infeasible for the reference too
