@@ -110,22 +110,34 @@ def design_stack(params: RigParams, *, rate_hz: float = 200.0, offline: bool = F
     return StackDesign(params, rate_hz, tm, obs, ctl, est)
 
 
-#: Step of the decay-rate grid searched above the requested one for the disturbance observer.
+#: Step and extent of the decay-rate grid searched above the requested one for the disturbance observer (per 5 ms):
+#: a request far below what can be certified (e.g. 0.06) is an error, not silently replaced.
 RHO_STEP = 0.005
+RHO_SEARCH = 0.05
 
 
 def design_disturbance_observer(est: EstimatorModel, rho_per_5ms: float, ts: float) -> ObserverDesign:
     """The certified observer with the disturbance state at the requested decay rate, or the fastest certified one
-    on a 0.005 grid above it (per 5 ms): the arm's slow, nearly unobservable mode bounds how fast the augmented
+    on a 0.005 grid up to 0.05 above it (per 5 ms; further is an error): the arm's slow, nearly unobservable mode bounds how fast the augmented
     error can be certified to decay (about 0.95 with the paper's set, 0.98 with the derived one)."""
-    rho = rho_per_5ms
-    while True:
+    def design(rho: float) -> ObserverDesign:
+        return design_observer(list(est.A), list(est.C), rho=decay_rate_at(rho, ts))
+
+    try:
+        return design(rho_per_5ms)
+    except ValueError:
+        pass
+    steps = round(RHO_SEARCH / RHO_STEP)
+    grid = [min(rho_per_5ms + k * RHO_STEP, 0.9999) for k in range(1, steps + 1)]
+    best = design(grid[-1])  # raises if even the top of the search cannot be certified
+    lo, hi = 0, len(grid) - 1  # bisection: grid[hi] certified, everything below grid[lo] not
+    while lo < hi:
+        mid = (lo + hi) // 2
         try:
-            return design_observer(list(est.A), list(est.C), rho=decay_rate_at(min(rho, 0.9999), ts))
+            best, hi = design(grid[mid]), mid
         except ValueError:
-            if rho >= 0.9999:
-                raise
-            rho = min(rho + RHO_STEP, 0.9999)
+            lo = mid + 1
+    return best
 
 
 class ControlStack:

@@ -326,7 +326,7 @@ class IpmQmmController(DirectQmmController):
                 x, status = self._iterate_numpy(lmi, region, f0, d, deadline, st, x0, start)
             if status in ("max_iter", "time_limit", "numerical") and _almost_solved(st, self.tol):
                 status = "inaccurate"  # a looser tolerance met at the cap or at a breakdown
-            if status in ("solved", "inaccurate") or status == "time_limit" or (x0 is None and not starts):
+            if status in ("solved", "inaccurate") or status == "time_limit" or (x0 is None and (status != "numerical" or not starts)):
                 break
             if x0 is None:  # a cold start that broke down: from the next starting point
                 start = starts.pop(0)

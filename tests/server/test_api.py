@@ -82,12 +82,12 @@ def test_live_param_change_applies_now_and_is_an_event(client: TestClient) -> No
 
 def test_failed_redesign_keeps_the_old_design_and_reports(fresh_client: TestClient) -> None:
     c = fresh_client
-    r = c.put("/api/params/observer", json={"decay_rate": 0.06}, headers=AUTH)
+    r = c.put("/api/params/observer", json={"disturbance_decay_rate": 0.06}, headers=AUTH)
     assert r.status_code == 200 and r.json()["applied"] == "redesigning"
     assert wait_until(lambda: c.get("/api/health").json()["redesign"]["state"] == "failed", 10.0)
     health = c.get("/api/health").json()
     assert "infeasible" in health["redesign"]["error"] and health["status"] == "degraded"
-    assert c.get("/api/params").json()["observer"]["decay_rate"] == 0.9
+    assert c.get("/api/params").json()["observer"]["disturbance_decay_rate"] == 0.95
     assert c.get("/api/health").json()["controller"]["last_status"] == "optimal"  # still stepping
 
 

@@ -117,9 +117,9 @@ def test_live_change_and_redesign_are_events_of_the_running_trial(runtime: Runti
     assert runtime._stack.design is not old_design and runtime.params.controller.u_max_n == 5.0  # type: ignore[union-attr]
     # the live change made before the redesign survives the swap
     assert runtime._stack.design.params.tissue.surface_position_mm == -4.0  # type: ignore[union-attr]
-    assert runtime.update_group("observer", ObserverParams(decay_rate=0.06)) == "redesigning"
+    assert runtime.update_group("observer", ObserverParams(disturbance_decay_rate=0.06)) == "redesigning"
     assert wait_until(lambda: runtime.redesign.state == "failed", 10.0)
-    assert "infeasible" in runtime.redesign.error and runtime.params.observer.decay_rate == 0.9
+    assert "infeasible" in runtime.redesign.error and runtime.params.observer.disturbance_decay_rate == 0.95
     done = runtime.stop_trial(trial.id)
     details = [(e.kind, e.detail) for e in done.events]
     assert any(k == "params" and d.startswith("tissue:") for k, d in details)
