@@ -60,7 +60,7 @@ class ObserverParams(BaseModel):
         description="Requested decay rate rho per 5 ms of the observer augmented with the input disturbance "
                     "(formulation offset-free), certified by the same LMI; 0.05-0.9999, dimensionless. Where it cannot be "
                     "certified, the fastest certified rate on a 0.005 grid up to 0.05 above it is used (further: the design fails) (about 0.95 with the paper's "
-                    "set, 0.98 with the derived one: the arm's slow mode is nearly unobservable).",
+                    "set, 0.975 with the derived one: the arm's slow mode is nearly unobservable).",
     )
     disturbance_limit_n: float = Field(
         15.0, ge=0, le=30, title="Disturbance estimate limit",

@@ -114,12 +114,14 @@ def design_stack(params: RigParams, *, rate_hz: float = 200.0, offline: bool = F
 #: a request far below what can be certified (e.g. 0.06) is an error, not silently replaced.
 RHO_STEP = 0.005
 RHO_SEARCH = 0.05
+#: The slowest rate searched: nearer 1 the LMI's margin makes it numerically infeasible (0.9999 per 5 ms failed at 1 kHz).
+RHO_TOP = 0.995
 
 
 def design_disturbance_observer(est: EstimatorModel, rho_per_5ms: float, ts: float) -> ObserverDesign:
     """The certified observer with the disturbance state at the requested decay rate, or the fastest certified one
     on a 0.005 grid up to 0.05 above it (per 5 ms; further is an error): the arm's slow, nearly unobservable mode bounds how fast the augmented
-    error can be certified to decay (about 0.95 with the paper's set, 0.98 with the derived one)."""
+    error can be certified to decay (about 0.95 with the paper's set, 0.975 with the derived one)."""
     def design(rho: float) -> ObserverDesign:
         return design_observer(list(est.A), list(est.C), rho=decay_rate_at(rho, ts))
 
@@ -128,7 +130,7 @@ def design_disturbance_observer(est: EstimatorModel, rho_per_5ms: float, ts: flo
     except ValueError:
         pass
     steps = round(RHO_SEARCH / RHO_STEP)
-    grid = [min(rho_per_5ms + k * RHO_STEP, 0.9999) for k in range(1, steps + 1)]
+    grid = [min(rho_per_5ms + k * RHO_STEP, RHO_TOP) for k in range(1, steps + 1)]
     best = design(grid[-1])  # raises if even the top of the search cannot be certified
     lo, hi = 0, len(grid) - 1  # bisection: grid[hi] certified, everything below grid[lo] not
     while lo < hi:
