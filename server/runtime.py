@@ -46,7 +46,6 @@ from sinusim.controller.assessment.metrics import compute_metrics
 from sinusim.controller.estimation.identification import CalibrationData
 from sinusim.controller.models.plant import ArmParams
 from sinusim.controller.params import REDESIGN_GROUPS, RigParams
-from sinusim.controller.simulation.profiles import load_profile
 from sinusim.controller.stack import ControlStack, StackDesign, design_stack
 from sinusim.devices.base import (
     DeviceState,
@@ -64,6 +63,7 @@ from sinusim.devices.factory import (
 from sinusim.devices.sim import SensorDrivenRig, SimRig
 from sinusim.server.calibration import CalibrationFailed, CalibrationRecorder, arm_mismatch
 from sinusim.server.loop import ControlLoop, LoopStats
+from sinusim.server.profiles import ProfileUnavailable, load_operator_profile
 from sinusim.server.runtime_types import (
     ConflictError,
     RedesignStatus,
@@ -398,14 +398,19 @@ class Runtime:
             if running is not None or self._trial is not None:
                 raise ConflictError(f"trial {running if running is not None else self.active_trial_id} is running")
             if trial.state != "pending":
-                raise ConflictError(f"trial {trial_id} is {trial.state}; only a pending trial can start")
+                where = f" on station {trial.station}" if trial.state == "running" else ""
+                raise ConflictError(f"trial {trial_id} is {trial.state}{where}; only a pending trial can start")
+            refusal = self._start_refusal()
+            if refusal:
+                raise ConflictError(f"cannot start a trial: {refusal}")
             params = self._params
             if self.rig is not None:
                 # Slow (plant build, profile file): here, not in the loop thread; the rig locks itself.
                 try:
-                    profile = load_profile(params.operator.profile) if params.operator.mode == "profile" else None
-                except ValueError as exc:
-                    raise ConflictError(f"operator profile {params.operator.profile!r}: {exc}") from exc
+                    profile = (load_operator_profile(params.operator.profile, self.config.data_dir)
+                               if params.operator.mode == "profile" else None)
+                except ProfileUnavailable as exc:
+                    raise ConflictError(f"operator {exc}") from None
                 self.rig.reset()
                 if profile is not None:
                     self.rig.start_operator(profile)
@@ -430,6 +435,13 @@ class Runtime:
             if mismatch:
                 self._event("arm", mismatch, trial=active, t_s=active.t0_s)
             return self.store.get_trial(trial_id)
+
+    def _start_refusal(self) -> str:
+        """Why no trial may start now ('' if one may): a device or force sensor in fault records nothing useful."""
+        for what, status in (("device", self.device_status()), ("force sensor", self.sensor_status())):
+            if status.state in (DeviceState.FAULT, DeviceState.DISCONNECTED):
+                return f"{what} {_status_text(status)}; fix it and try again"
+        return ""
 
     def _restart_from_rest(self) -> None:
         """Loop thread: the stack reset where the tool rests, the watchdog re-armed, the force ramped in again."""
@@ -565,15 +577,17 @@ class Runtime:
         """Design for ``arm`` in this thread (raises ValueError unless certified), then swap it in."""
         with self._params_lock:
             base = self._redesign_target if self._redesign_target is not None else self._params
-            target = base.model_copy(update={
-                "controller": base.controller.model_copy(update={"arm": arm, "arm_source": source})})
+            # Validated, unlike model_copy(update=...): nothing out of its limits reaches the params or the store.
+            controller = type(base.controller).model_validate(
+                {**base.controller.model_dump(), "arm": arm.model_dump(), "arm_source": source})
+            target = base.model_copy(update={"controller": controller})
             self._redesign_gen += 1  # supersedes a background redesign; target carries its changes
             self._redesign_target = None
         t0 = time.perf_counter()
         design = design_stack(target, rate_hz=self.config.rate_hz)
         design_s = time.perf_counter() - t0
         self._call_in_loop(lambda: self._swap(design, design_s))
-        self.redesign = RedesignStatus("idle", 1.0, "")
+        self.redesign = RedesignStatus("done", 1.0, "", f"{target.controller.name} designed in {design_s:.2f} s")
         radii = ", ".join(f"{r:.3f}" for r in design.observer.spectral_radius_per_region)
         return (f"applied: observer certified at rho {design.observer.rho:.4f} per tick (spectral radii {radii}), "
                 f"{target.controller.name} designed in {design_s:.2f} s")
@@ -644,7 +658,8 @@ class Runtime:
             return
         if gen == self._redesign_gen:
             self._redesign_target = None
-            self.redesign = RedesignStatus("idle", 1.0, "")
+            self.redesign = RedesignStatus("done", 1.0, "", f"{target.controller.name} designed in "
+                                                            f"{time.perf_counter() - t0:.2f} s")
 
     def _swap(self, design: StackDesign, design_s: float) -> None:
         stack = self._require_stack()
@@ -656,6 +671,13 @@ class Runtime:
                               f"observer {params.observer.model_dump_json()}")
 
     # -- simulated operator -----------------------------------------------------------
+    @property
+    def push_n(self) -> float | None:
+        """The interactive push target of the simulated operator [N]; ``None`` without one."""
+        if self.rig is None or isinstance(self.rig, SensorDrivenRig):
+            return None
+        return self.rig.push_target_n
+
     def set_push(self, push_n: float) -> None:
         """Interactive push of the simulated operator [N]; ``ConflictError`` without a sim device."""
         if self.rig is None or isinstance(self.rig, SensorDrivenRig):

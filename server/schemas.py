@@ -8,14 +8,16 @@ the models of :mod:`controller.params`, never redefined here.
 
 from __future__ import annotations
 
+import copy
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic_core import PydanticUndefined
 
 from sinusim.controller.estimation.identification import MAX_EXCITATION_N, MULTISINE_PERIOD_S
 from sinusim.controller.models.plant import ArmParams
-from sinusim.controller.params import RigParams
+from sinusim.controller.params import GROUPS, RigParams
 
 TrialState = Literal["pending", "running", "completed", "aborted"]
 TRIAL_STATES: tuple[str, ...] = ("pending", "running", "completed", "aborted")
@@ -128,6 +130,16 @@ class PresetPublic(BaseModel):
     created_at: datetime
 
 
+# -- operator profiles -----------------------------------------------------------------
+class ProfilePublic(BaseModel):
+    """An operator force profile the simulated operator can replay (``operator.profile``)."""
+
+    name: str
+    source: Literal["shipped", "uploaded"]
+    samples: int = Field(description="Rows of the t,force CSV.")
+    duration_s: float = Field(description="Time from the first to the last row [s].")
+
+
 # -- subjects and arm calibration -------------------------------------------------------
 class SubjectBase(_Strict):
     name: str = Field(min_length=1, max_length=200, description="Subject identifier, as in a trial's `subject`.")
@@ -184,6 +196,40 @@ class SubjectsPublic(BaseModel):
 
 
 # -- params ------------------------------------------------------------------------
+#: Fields of a parameter group that only the server sets (an arm calibration or apply): a PUT may leave them out
+#: or send them back unchanged, as GET returned them; any other value is 422.
+SERVER_SET_FIELDS: dict[str, frozenset[str]] = {"controller": frozenset({"arm_source"})}
+
+
+def whole_body(model: type[BaseModel], *, server_set: frozenset[str] = frozenset()) -> type[BaseModel]:
+    """``model`` as a PUT body: every field required, in nested models too; ``server_set`` fields optional.
+
+    A PUT replaces the whole group, so an omitted field is a 422 ``missing``
+    naming it rather than a silent reset to its default.
+    """
+    fields: dict[str, Any] = {}
+    for name, info in model.model_fields.items():
+        annotation = info.annotation
+        if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+            annotation = whole_body(annotation)
+        field = copy.copy(info)
+        if name in server_set:
+            annotation = annotation | None  # type: ignore[operator]
+            field.default, field.default_factory = None, None
+            field.description = f"{info.description or ''} Set by the server: leave it out or send it unchanged."
+            field.json_schema_extra = {"readOnly": True}
+        else:
+            field.default, field.default_factory = PydanticUndefined, None
+        fields[name] = (annotation, field)
+    return create_model(f"{model.__name__}Put", __base__=model, __doc__=model.__doc__, **fields)
+
+
+#: The body model of ``PUT /api/params/{group}``, per group.
+GROUP_PUT_BODIES: dict[str, type[BaseModel]] = {
+    group: whole_body(model, server_set=SERVER_SET_FIELDS.get(group, frozenset())) for group, model in GROUPS.items()
+}
+
+
 class ParamsUpdatePublic(BaseModel):
     """Answer to ``PUT /api/params/{group}``."""
 
@@ -240,9 +286,11 @@ class ControllerHealth(BaseModel):
 
 
 class RedesignHealth(BaseModel):
-    state: Literal["idle", "running", "failed"]
+    state: Literal["idle", "running", "done", "failed"] = Field(
+        description="idle: none since the server started; done: the last one succeeded and is in use.")
     progress: float = Field(ge=0, le=1)
     error: str
+    detail: str = Field("", description="What was designed and how long it took, once done.")
 
 
 class CalibrationHealth(BaseModel):
@@ -278,6 +326,39 @@ class HealthPublic(BaseModel):
     viser_url: str | None
 
 
+# -- the state every page mirrors ------------------------------------------------------
+class TrialSummary(BaseModel):
+    """The trial a page shows: the running one, else the newest."""
+
+    id: int
+    state: TrialState
+    subject: str
+    condition: str
+    sample_count: int
+
+
+class PresetState(BaseModel):
+    name: str = Field(description="The preset last loaded or saved on this server.")
+    modified: bool = Field(description="The parameters applied now differ from it.")
+
+
+class StatePublic(BaseModel):
+    """``GET /api/state`` and each message of ``WS /ws/state``: what every control of the page shows."""
+
+    type: Literal["state"] = "state"
+    boot_id: str = Field(description="Changes when the server restarts.")
+    push_n: float | None = Field(description="Push target of the simulated operator [N]; null without one.")
+    operator_mode: str = Field(description="interactive (the push acts) or profile.")
+    trial: TrialSummary | None
+    phase: str = Field(description="Tissue phase now: no_contact, loading or fractured.")
+    fracture: bool
+    calibration: CalibrationHealth
+    preset: PresetState | None
+    redesign: RedesignHealth
+    params_version: str = Field(description="Changes whenever any applied parameter changes.")
+    safety: str = Field(description="Why the force is held at zero, empty when it is not.")
+
+
 # -- telemetry --------------------------------------------------------------------
 FRAME_FIELDS: tuple[str, ...] = (
     "seq", "t", "force_n", "reference_m", "position_m", "u_n", "region", "phase",
@@ -291,3 +372,29 @@ class TelemetryHello(BaseModel):
     rate_hz: float
     frame_rate_hz: float
     fields: list[str]
+
+
+# -- stations ---------------------------------------------------------------------------
+class StationTrial(BaseModel):
+    id: int
+    state: TrialState
+    subject: str = Field(description="The trainee of that trial.")
+
+
+class StationPublic(BaseModel):
+    """One station (`sinusim serve --station NAME`) of the store."""
+
+    name: str
+    url: str = Field(description="Its live dashboard.")
+    host: str
+    online: bool = Field(description="Its heartbeat (every 2 s) is younger than 10 s and it did not stop.")
+    heartbeat_at: datetime
+    heartbeat_age_s: float = Field(description="Seconds since its last heartbeat [s].")
+    started_at: datetime
+    this: bool = Field(description="The station answering this request.")
+    trial: StationTrial | None = Field(description="Its running trial, else its latest; null if it has none.")
+
+
+class StationsPublic(BaseModel):
+    items: list[StationPublic]
+    station: str = Field(description="The name of the station answering.")

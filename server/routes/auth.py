@@ -7,12 +7,13 @@ from typing import Annotated
 from fastapi import APIRouter, Header, HTTPException, Request, status
 
 from sinusim.server.auth import bearer_token, token_matches
+from sinusim.server.routes.strict import StrictJsonRoute
 
-router = APIRouter(prefix="/api/auth", tags=["auth"])
+router = APIRouter(prefix="/api/auth", tags=["auth"], route_class=StrictJsonRoute)
 
 
 @router.get("/check")
-def check(request: Request, authorization: Annotated[str | None, Header()] = None) -> dict[str, bool]:
+async def check(request: Request, authorization: Annotated[str | None, Header()] = None) -> dict[str, bool]:
     """200 ``{"instructor": true}`` for the right token, 401 otherwise (missing or wrong)."""
     token = bearer_token(authorization)
     if token is None or not token_matches(token, request.app.state.instructor_token):

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Request
 
 from sinusim.devices.base import DeviceState
 from sinusim.server.deps import RuntimeDep, StoreDep
+from sinusim.server.runtime import Runtime
 from sinusim.server.schemas import (
     CalibrationHealth,
     ControllerHealth,
@@ -20,13 +21,19 @@ from sinusim.server.schemas import (
     TrialRef,
     WatchdogPublic,
 )
-from sinusim.server.storage import NotFoundError, RecordError, StorageError
+from sinusim.server.routes.strict import StrictJsonRoute
 
-router = APIRouter(prefix="/api", tags=["health"])
+router = APIRouter(prefix="/api", tags=["health"], route_class=StrictJsonRoute)
+
+
+def redesign_health(runtime: Runtime) -> RedesignHealth:
+    r = runtime.redesign
+    return RedesignHealth(state=r.state, progress=r.progress, error=r.error, detail=r.detail)  # type: ignore[arg-type]
 
 
 @router.get("/health", response_model=HealthPublic)
-def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPublic:
+async def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPublic:
+    """On the event loop, no worker thread: the runtime's memory and the store's status (no database query)."""
     stats = runtime.loop_stats()
     snap = runtime.snapshot()
     dev, sen = runtime.device_status(), runtime.sensor_status()
@@ -46,12 +53,8 @@ def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPubl
         overall = "degraded"
     else:
         overall = "ok"
-    trial = None
-    if (trial_id := runtime.active_trial_id) is not None:
-        try:
-            trial = TrialRef(id=trial_id, state=store.get_trial(trial_id).state)
-        except (NotFoundError, RecordError, StorageError):
-            trial = TrialRef(id=trial_id, state="running")  # the loop records it; the store cannot say more now
+    trial_id = runtime.active_trial_id  # recording now, so its record is running (no database read)
+    trial = TrialRef(id=trial_id, state="running") if trial_id is not None else None
     age_s = snap.sensor_age_s if snap is not None else math.inf
     progress = runtime.calibration_progress
     return HealthPublic(
@@ -70,8 +73,7 @@ def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> HealthPubl
         controller=ControllerHealth(name=params.controller.name, model=params.controller.model, solves=solves,
                                     fallbacks=fallbacks, solve_ms_p99=solve_p99,
                                     last_status=snap.status if snap is not None else ""),
-        redesign=RedesignHealth(state=runtime.redesign.state, progress=runtime.redesign.progress,  # type: ignore[arg-type]
-                                error=runtime.redesign.error),
+        redesign=redesign_health(runtime),
         calibration=CalibrationHealth(running=progress is not None, progress=progress or 0.0),
         storage=storage,
         trial=trial,

@@ -23,7 +23,7 @@ def test_health_shape(client: TestClient) -> None:
     assert set(h) >= {"status", "loop", "device", "sensor", "controller", "redesign", "trial", "viser_url"}
     assert h["loop"]["rate_hz"] == 200 and set(h["loop"]["watchdog"]) == {"tripped", "reason"}
     assert h["device"]["kind"] == "sim" and h["sensor"]["kind"] == "sim"
-    assert h["controller"]["name"] == "pd" and h["redesign"]["state"] in ("idle", "running", "failed")
+    assert h["controller"]["name"] == "pd" and h["redesign"]["state"] in ("idle", "running", "done", "failed")
     assert h["viser_url"] is None
 
 
@@ -167,6 +167,8 @@ def test_export_formats_parse_back(client: TestClient) -> None:
     doc = client.get(f"/api/trials/{trial['id']}/export", params={"format": "json"}).json()
     assert doc["trial"]["id"] == trial["id"] and doc["trial"]["metrics"] == done["metrics"]
     assert doc["trial"]["params"]["controller"]["name"] == "pd" and doc["trial"]["events"]
+    # The samples, as the samples route gives them (#18).
+    assert doc["samples"] == client.get(f"/api/trials/{trial['id']}/samples").json()
     mcap_bytes = client.get(f"/api/trials/{trial['id']}/export", params={"format": "mcap"}).content
     reader = make_reader(io.BytesIO(mcap_bytes))
     topics: dict[str, list] = {}
@@ -178,6 +180,8 @@ def test_export_formats_parse_back(client: TestClient) -> None:
     assert times == sorted(times) and times[0] > 1.6e18  # wall-clock ns
     z = zipfile.ZipFile(io.BytesIO(client.get(f"/api/trials/{trial['id']}/export", params={"format": "zip"}).content))
     assert sorted(z.namelist()) == sorted(f"sinusim_trial_{trial['id']}.{e}" for e in ("csv", "json", "mcap"))
+    assert json.loads(z.read(f"sinusim_trial_{trial['id']}.json")) == doc
+    assert z.read(f"sinusim_trial_{trial['id']}.csv").decode() == r.text
     assert client.get(f"/api/trials/{trial['id']}/export", params={"format": "xls"}).status_code == 422
 
 
