@@ -82,7 +82,7 @@ def test_live_param_change_applies_now_and_is_an_event(client: TestClient) -> No
 
 def test_failed_redesign_keeps_the_old_design_and_reports(fresh_client: TestClient) -> None:
     c = fresh_client
-    r = c.put("/api/params/observer", json={"disturbance_decay_rate": 0.06}, headers=AUTH)
+    r = c.put("/api/params/observer", json={"decay_rate": 0.9, "disturbance_decay_rate": 0.06, "disturbance_limit_n": 15.0}, headers=AUTH)
     assert r.status_code == 200 and r.json()["applied"] == "redesigning"
     assert wait_until(lambda: c.get("/api/health").json()["redesign"]["state"] == "failed", 10.0)
     health = c.get("/api/health").json()
