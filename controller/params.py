@@ -46,7 +46,7 @@ class ControllerParams(MpcParams):
                             description="Where `arm` comes from: table-3, or the subject and time of its calibration.",
                             json_schema_extra=ui(order=4, read_only=True))
     formulation: Literal["offset-free", "paper"] = Field(
-        "offset-free", title="Formulation",
+        "offset-free", title="MPC formulation",
         description="offset-free (ours, docs/CONTROLLER.md section 9): the observer estimates a constant input "
                     "disturbance d [N] that corrects the feed-forward, the tail bounds the deviation input by u_max, "
                     "a failed solve falls back to the closed-form qmm-du-rt move. paper: the paper's formulation "
