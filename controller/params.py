@@ -28,8 +28,9 @@ CONTROLLER_NAMES: tuple[str, ...] = ("qmm-du", "qmm-du-fast", "qmm-du-ipm", "qmm
 class ControllerParams(MpcParams):
     """Which controller runs, on which model set, with the MPC settings."""
 
-    # The rig's default is the 1 kHz law: the same LMIs as qmm-du, and the only
-    # variant whose step fits a 5 ms tick here (docs/BENCHMARKS.md).
+    # The rig's default is the 1 kHz law: the same LMIs as qmm-du, within 0.02 % RMSD of the exact IPM on the
+    # population benchmark with the derived set, never falling back, and the only variant whose step fits a
+    # 1 ms tick here (docs/BENCHMARKS.md, "Population benchmark").
     name: ControllerName = Field("qmm-du-rt", title="Controller", description="Controller: qmm-du (the paper, cvxpy reference), qmm-du-fast (same problem, direct Clarabel), qmm-du-ipm (same problem, dedicated numpy interior-point solver), qmm-du-rt (same LMIs, closed-form first move, 1 kHz), qmm-u, kothare or pd.",
                                  json_schema_extra=ui(order=1))
     model: Literal["paper", "derived"] = Field("derived", title="Model set",
@@ -46,6 +47,15 @@ class ControllerParams(MpcParams):
     arm_source: str = Field("table-3", min_length=1, max_length=200, title="Arm from",
                             description="Where `arm` comes from: table-3, or the subject and time of its calibration.",
                             json_schema_extra=ui(order=4, read_only=True))
+    formulation: Literal["offset-free", "paper"] = Field(
+        "offset-free", title="MPC formulation",
+        description="offset-free (ours, docs/CONTROLLER.md section 9): the observer estimates a constant input "
+                    "disturbance d [N] that corrects the feed-forward, the tail bounds the deviation input by u_max, "
+                    "a failed solve falls back to the closed-form qmm-du-rt move. paper: the paper's formulation "
+                    "(no disturbance state, tail bound u_max - |offset| floored at tail_bound_min_n, fallback to the "
+                    "last tail law), kept for the reproduction of Table 4.",
+        json_schema_extra=ui(order=3, level="expert"),
+    )
 
 
 class ObserverParams(BaseModel):
@@ -57,6 +67,20 @@ class ObserverParams(BaseModel):
         0.9, gt=0.05, le=0.9999, title="Observer decay rate rho",
         description="Decay rate rho per 5 ms (the paper's Ts) of the closed-loop position observer; the same decay per second at other rates (docs/CONTROLLER.md).",
         json_schema_extra=ui(order=1, level="expert"),
+    )
+    disturbance_decay_rate: float = Field(
+        0.95, gt=0.05, le=0.9999, title="Decay rate with the disturbance state",
+        description="Requested decay rate rho per 5 ms of the observer augmented with the input disturbance "
+                    "(formulation offset-free), certified by the same LMI; 0.05-0.9999, dimensionless. Where it cannot be "
+                    "certified, the fastest certified rate on a 0.005 grid up to 0.05 above it is used (further: the design fails) (about 0.95 with the paper's "
+                    "set, 0.975 with the derived one: the arm's slow mode is nearly unobservable).",
+        json_schema_extra=ui(order=2, level="expert"),
+    )
+    disturbance_limit_n: float = Field(
+        15.0, ge=0, le=30, title="Disturbance estimate limit",
+        description="The disturbance estimate d_hat is clipped to +/- this [N], 0-20, so that a wrong estimate "
+                    "cannot run the feed-forward away.",
+        json_schema_extra=ui(order=3, level="expert"),
     )
 
 
