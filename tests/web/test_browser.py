@@ -298,13 +298,15 @@ def test_overlay_presets_and_paper_defaults(wide: tuple[Any, Console], interacti
 
 #: Table 3 scaled by (1.3, 0.7, 1.3, 1.3, 0.7): a trainee 30 % away from the mean arm.
 ARM_30 = {"mass_kg": 1.157, "k1_n_per_m": 16.842, "k2_n_per_m": 55.809, "b1_n_s_per_m": 7.28, "b2_n_s_per_m": 9.828}
-CALIBRATION_S = 20
-#: The largest excitation allowed: the most margin on the 2 % relative-std bound of "converged" in 20 s.
+#: The console's default length. In 20 s the largest relative std came out at 0.8-1.4 % on a fresh server,
+#: but 1.9-2.3 % after this module's other tests, against the 2 % bound of "converged".
+CALIBRATION_S = 30
+#: The largest excitation allowed: the most margin on the 2 % relative-std bound of "converged".
 CALIBRATION_N = 2.0
 #: A converged estimate (relative std <= 2 %) lands within 5 % of ARM_30; Table 3 is at least 23 % away.
 ARM_REL_TOL = 0.05
 #: The calibration blocks for the excitation plus identification and design; the lockstep sim stretches it under load.
-CALIBRATION_TIMEOUT_MS = 90_000
+CALIBRATION_TIMEOUT_MS = 120_000
 
 
 def test_subject_calibration_from_the_card(wide: tuple[Any, Console], interactive: Server, screenshots: Path) -> None:

@@ -332,8 +332,9 @@ def test_trials_table_sorts_paginates_and_overlays_five_trials_aligned(
     page.fill('#filter-form [name="subject"]', "overlay-5")
     page.select_option('#filter-form [name="limit"]', "10")
     page.click("#filter-form button[type=submit]")
+    # The first, unfiltered listing may still be on screen: wait for the filtered one.
+    page.wait_for_function("() => document.querySelector('#table-msg').textContent.startsWith('1–5 of 5')")
     page.wait_for_selector(f'#trial-table tr[data-trial="{five_trials[0]}"]')
-    assert page.text_content("#table-msg").startswith("1–5 of 5")
     headers = page.eval_on_selector_all("#trial-table thead th", "ths => ths.map((t) => t.textContent)")
     for name in ("Peak force [N]", "Fracture force [N]", "Plunge [mm]", "Time to fracture [s]", "Duration [s]"):
         assert any(name in h for h in headers), headers
