@@ -2,8 +2,10 @@
 
 Rows are matched by what identifies them in any store, not by their ids
 (which differ): a subject and a preset by name, a calibration by its
-subject, station and time, a trial by its station and creation time (to the
-microsecond). What the target already has is left alone, so a second run
+subject, station and time, an expert mark by its subject, a proficiency
+setting by its name, a trial by its station and creation time (to the
+microsecond). What the target already has is left alone (a lab's own
+proficiency rules are kept over a station's), so a second run
 copies nothing. Each trial is copied with its events and samples in one
 transaction: an interrupted copy leaves whole trials only. Afterwards every
 trial's samples and events are counted on both sides.
@@ -19,7 +21,17 @@ from sqlalchemy import func, insert, select
 from sinusim.server.schemas import SAMPLE_FIELDS, TrialPublic
 from sinusim.server.storage.errors import RecordError
 from sinusim.server.storage.repository import Store
-from sinusim.server.storage.tables import calibrations, events, metric_values, presets, samples, subjects, trials
+from sinusim.server.storage.tables import (
+    assessment_experts,
+    assessment_settings,
+    calibrations,
+    events,
+    metric_values,
+    presets,
+    samples,
+    subjects,
+    trials,
+)
 from sinusim.server.storage.trials import metric_value_rows
 
 _SAMPLE_BATCH = 5000
@@ -30,9 +42,9 @@ class CopyReport:
     """What a copy did: per kind, rows copied and rows the target had already; and what did not verify."""
 
     copied: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
-        ("subjects", "calibrations", "presets", "trials", "events", "samples"), 0))
+        ("subjects", "calibrations", "experts", "settings", "presets", "trials", "events", "samples"), 0))
     present: dict[str, int] = field(default_factory=lambda: dict.fromkeys(
-        ("subjects", "calibrations", "presets", "trials"), 0))
+        ("subjects", "calibrations", "experts", "settings", "presets", "trials"), 0))
     unreadable: list[str] = field(default_factory=list)
     mismatches: list[str] = field(default_factory=list)
 
@@ -77,6 +89,20 @@ def _copy_trial(src: Store, dst: Store, trial: TrialPublic, station: str, report
     return int(new_id)
 
 
+def _copy_settings(src: Store, dst: Store, report: CopyReport) -> None:
+    """The proficiency rules and the like, by name; the target's own are kept (the lab's rules win)."""
+    with src._read() as conn:  # noqa: SLF001
+        rows = conn.execute(select(assessment_settings)).all()
+    for row in rows:
+        with dst._write() as conn:  # noqa: SLF001
+            if conn.execute(select(assessment_settings.c.name).where(
+                    assessment_settings.c.name == row.name)).first() is not None:
+                report.present["settings"] += 1
+                continue
+            conn.execute(insert(assessment_settings).values(name=row.name, doc=row.doc, updated_at=row.updated_at))
+            report.copied["settings"] += 1
+
+
 def _copy_catalog(src: Store, dst: Store, station: str, report: CopyReport) -> None:
     for preset in src.list_presets():
         with dst._write() as conn:  # noqa: SLF001
@@ -91,6 +117,9 @@ def _copy_catalog(src: Store, dst: Store, station: str, report: CopyReport) -> N
             conn.execute(insert(presets).values(name=preset.name, created_at=preset.created_at,
                                                 params=params.model_dump(mode="json")))
             report.copied["presets"] += 1
+    _copy_settings(src, dst, report)
+    with src._read() as conn:  # noqa: SLF001
+        experts = {int(r.subject_id): r.marked_at for r in conn.execute(select(assessment_experts))}
     for subject in src.list_subjects():
         with dst._write() as conn:  # noqa: SLF001
             dst_id = conn.execute(select(subjects.c.id).where(subjects.c.name == subject.name)).scalar()
@@ -99,6 +128,13 @@ def _copy_catalog(src: Store, dst: Store, station: str, report: CopyReport) -> N
                 report.copied["subjects"] += 1
             else:
                 report.present["subjects"] += 1
+            if subject.id in experts:
+                if conn.execute(select(assessment_experts.c.subject_id).where(
+                        assessment_experts.c.subject_id == dst_id)).first() is None:
+                    conn.execute(insert(assessment_experts).values(subject_id=dst_id, marked_at=experts[subject.id]))
+                    report.copied["experts"] += 1
+                else:
+                    report.present["experts"] += 1
             for cal in src.calibrations(subject.id):
                 cal_station = cal.station or station
                 exists = conn.execute(select(calibrations.c.id).where(

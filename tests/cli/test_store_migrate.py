@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from sinusim.cli.main import main
+from sinusim.controller.assessment.proficiency import ProficiencyRules
 from sinusim.controller.params import RigParams
 from sinusim.server.schemas import EventCreate, SubjectCreate, TrialCreate
 from sinusim.server.storage import open_store, utc_now
@@ -19,6 +20,8 @@ def _history(url: str) -> dict[str, int]:
     store.put_preset("soft", RigParams())
     ann = store.create_subject(SubjectCreate(name="ann"))
     store.set_subject_calibration(ann.id, _calibration())
+    store.set_expert(ann.id, True)
+    store.set_proficiency_rules(ProficiencyRules(mad_factor=3.5, k_consecutive=5))
     ids = []
     for i in range(3):
         trial = store.create_trial(TrialCreate(subject="ann", notes=f"n{i}"), RigParams())
@@ -49,9 +52,11 @@ def test_migrate_copies_once_and_verifies(tmp_path: Path, pg_cluster, capsys: py
     assert {k: first["copied"][k] for k in expected} == expected
     assert first["copied"]["presets"] == 1 and first["copied"]["calibrations"] == 1
     assert first["present"]["subjects"] == 1 and first["copied"]["subjects"] == 0  # matched by name
+    assert first["copied"]["experts"] == 1 and first["copied"]["settings"] == 1
     second = _report(capsys, ["--from", source, "--to", target])
     assert second["verified"] and all(n == 0 for n in second["copied"].values())
     assert second["present"]["trials"] == 3 and second["present"]["calibrations"] == 1
+    assert second["present"]["experts"] == 1 and second["present"]["settings"] == 1
     page = lab.list_trials(station="rig-1", sort="id", order="asc")
     assert page.total == 3 and [t.sample_count for t in page.items] == [100, 200, 300]
     assert [t.notes for t in page.items] == ["n0", "n1", "n2"]
@@ -62,6 +67,19 @@ def test_migrate_copies_once_and_verifies(tmp_path: Path, pg_cluster, capsys: py
     assert lab.list_trials().total == 4  # the lab's own trial is still there, once
     ann = next(s for s in lab.list_subjects() if s.name == "ann")
     assert [c.station for c in lab.calibrations(ann.id)] == ["rig-1"]
+    assert lab.expert_subject_ids() == {ann.id}
+    assert lab.proficiency_rules() == ProficiencyRules(mad_factor=3.5, k_consecutive=5)
+
+
+def test_migrate_keeps_the_labs_own_proficiency_rules(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    source, target = f"sqlite:///{tmp_path}/rig-1.db", f"sqlite:///{tmp_path}/lab.db"
+    _history(source)
+    lab = open_store(target, station="lab")
+    lab.set_proficiency_rules(ProficiencyRules(mad_factor=1.5))
+    report = _report(capsys, ["--from", source, "--to", target])
+    assert report["present"]["settings"] == 1 and report["copied"]["settings"] == 0
+    assert lab.proficiency_rules() == ProficiencyRules(mad_factor=1.5)
+    assert len(lab.expert_subject_ids()) == 1  # the station's expert is marked in the lab too
 
 
 def test_migrate_refuses_a_source_with_a_running_trial(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -23,6 +23,9 @@ from tests.helpers import free_port
 
 REPO = Path(__file__).resolve().parents[2]
 SCREENSHOTS = REPO / "artifacts" / "screenshots"
+#: The screenshots the docs show are refreshed only on request (``SINUSIM_DOCS_SCREENSHOTS=1``), so that an
+#: ordinary test run leaves the tracked files alone; otherwise they go with the other artifacts.
+DOCS_IMG = REPO / "docs" / "img" if os.environ.get("SINUSIM_DOCS_SCREENSHOTS") == "1" else SCREENSHOTS / "docs"
 TOKEN = "browser-test-token"
 CHROMIUM_ARGS = [
     "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-component-update",

@@ -19,12 +19,12 @@ from typing import Any
 import pytest
 
 from sinusim.controller.paper import GRAM_FORCE_N
-from tests.web.conftest import REPO, Server, pixels
+from tests.web.conftest import DOCS_IMG, REPO, Server, pixels
 
 pytestmark = pytest.mark.browser
 
 #: The docs screenshot and its size limit.
-DOCS_SCREENSHOT = REPO / "docs" / "img" / "dashboard-fracture.png"
+DOCS_SCREENSHOT = DOCS_IMG / "dashboard-fracture.png"
 DOCS_SCREENSHOT_MAX_BYTES = 300_000
 #: Arrow-key presses of 0.25 N: a 7 N push, which fractures the default tissue in ~2 s.
 PUSH_PRESSES = 28

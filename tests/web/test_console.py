@@ -16,12 +16,11 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import REPO, Server, ServeProcess, pixels
+from tests.web.conftest import DOCS_IMG, REPO, Server, ServeProcess, pixels
 
 pytestmark = pytest.mark.browser
 
 AXE = REPO / "tests" / "web" / "vendor" / "axe-core" / "axe.min.js"
-DOCS_IMG = REPO / "docs" / "img"
 #: Screenshots kept in docs/img stay below this size.
 DOCS_MAX_BYTES = 400_000
 SCENE_OFF = "localStorage.setItem('sinusim.scene', 'off')"

@@ -17,12 +17,11 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import REPO, Server, decode_png, pixels
+from tests.web.conftest import DOCS_IMG, REPO, Server, decode_png, pixels
 from tests.web.test_browser import Console, canvas_png, no_horizontal_overflow, sign_in
 
 pytestmark = pytest.mark.browser
 
-DOCS_IMG = REPO / "docs" / "img"
 TRAINEE = "trainee-kb"
 EXPERT = "expert-api"
 PUSH_PRESSES = 28  # 7 N in 0.25 N steps: fractures the default floor in ~2 s
@@ -230,6 +229,10 @@ def test_pass_and_fail_against_an_expert_then_curve_and_cohort(browser: Any, rig
         third = keyboard_trial(page, rig, quick_release=True)
         assert page.get_attribute("#verdict", "data-verdict") == "pass", page.text_content("#score")
         assert page.get_attribute("#score [data-metric='reaction_time_s']", "data-passed") == "true"
+        # A pass is on the safety metrics; the skill metrics outside their range are named with it.
+        skill_misses = [m for m in rig.request("GET", f"/api/assessment/trials/{third['id']}")["metrics"] if m["passed"] is False]
+        verdict = page.text_content("#verdict")
+        assert ("to work on" in verdict) == bool(skill_misses), verdict
         assert third["metrics"]["trainee"]["reaction_time_s"] < th["reaction_time_s"]["upper"]
         page.wait_for_function("() => document.querySelector('#proficiency').textContent.includes('1 of 3')")
         page.wait_for_timeout(500)

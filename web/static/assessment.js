@@ -18,6 +18,14 @@ function num(value, unit, digits = 2) {
   return `${value.toFixed(digits)}${unit && unit !== "-" ? ` ${unit}` : ""}`;
 }
 
+/** The value with enough digits (2 to 5) that it never reads the same as a bound it fails or passes against. */
+function valueText(value, spec) {
+  let digits = 2;
+  const bounds = [spec.lower, spec.upper].filter((b) => b != null && Number.isFinite(b) && b !== value);
+  while (digits < 5 && Number.isFinite(value) && bounds.some((b) => value.toFixed(digits) === b.toFixed(digits))) digits += 1;
+  return num(value, spec.unit, digits);
+}
+
 function rangeText(t) {
   if (t.lower == null && t.upper == null) return "no threshold";
   if (t.lower == null) return `≤ ${num(t.upper, t.unit)}`;
@@ -47,8 +55,13 @@ export async function showTrialScore(trial, running = null) {
     ctx.specs = th.items;
     $("#score-trial").textContent = `trial ${trial.id}${trial.subject ? ` · ${trial.subject}` : ""}`;
     $("#verdict").dataset.verdict = judged.verdict;
-    $("#verdict").textContent = VERDICT_TEXT[judged.verdict] + (judged.failed_safety.length
-      ? `: ${judged.failed_safety.map((k) => th.items.find((s) => s.key === k).label.toLowerCase()).join(", ")}` : "");
+    // The verdict is on the safety metrics (⚠); a pass with skill metrics outside their range says so.
+    const skillMisses = judged.metrics.filter((m) => m.passed === false && th.items.find((s) => s.key === m.key)?.category !== "safety");
+    const detail = judged.failed_safety.length
+      ? `: ${judged.failed_safety.map((k) => th.items.find((s) => s.key === k).label.toLowerCase()).join(", ")}`
+      : judged.verdict === "pass" && skillMisses.length
+        ? ` on safety; to work on: ${skillMisses.map((m) => th.items.find((s) => s.key === m.key).label.toLowerCase()).join(", ")}` : "";
+    $("#verdict").textContent = VERDICT_TEXT[judged.verdict] + detail;
     const rows = th.items.map((spec) => {
       const m = judged.metrics.find((x) => x.key === spec.key);
       const row = document.createElement("div");
@@ -59,7 +72,7 @@ export async function showTrialScore(trial, running = null) {
       row.innerHTML = `<dt></dt><dd><span class="value"></span> <span class="chip ${chip === "pass" ? "ok" : chip === "fail" ? "bad" : ""}"></span></dd><dd class="limit"></dd>`;
       row.querySelector("dt").textContent = `${spec.label}${spec.category === "safety" ? " ⚠" : ""}`;
       row.querySelector("dt").title = `${spec.category}: ${spec.why}`;
-      row.querySelector(".value").textContent = num(m.value, spec.unit);
+      row.querySelector(".value").textContent = valueText(m.value, spec);
       row.querySelector(".chip").textContent = chip;
       row.querySelector(".chip").hidden = !chip;
       row.querySelector(".limit").textContent = rangeText(spec);

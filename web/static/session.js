@@ -202,8 +202,9 @@ function renderTrial() {
     info.textContent = t ? `No connection: trial ${t.id} was ${st} when the connection dropped; its state shows again on reconnection.` : "No connection to the rig.";
     info.dataset.state = "unknown";
   } else {
+    // The state arrives on changes only: a running trial's count would be stale, so it shows once the trial ends.
     info.textContent = t
-      ? `Trial ${t.id} · ${t.subject || "no subject"}${t.condition ? ` · ${t.condition}` : ""} · ${st === "pending" ? "ready: press Space to start" : st}${t.sample_count ? ` · ${t.sample_count} samples` : ""}`
+      ? `Trial ${t.id} · ${t.subject || "no subject"}${t.condition ? ` · ${t.condition}` : ""} · ${st === "pending" ? "ready: press Space to start" : st}${t.sample_count && st !== "running" ? ` · ${t.sample_count} samples` : ""}`
       : "No trial yet: press Space to start one.";
     info.dataset.state = st ?? "";
   }
