@@ -11,8 +11,10 @@ a throwaway PostgreSQL cluster (fsync on, as in production).
   measured just before (the baseline of the same run).
 - **Listing**: 10,000 trials of 100 trainees on 4 stations, with metrics;
   the latency of the trial-table page (default sort, sort by a metric key,
-  one station, one trainee) and of the cohort view (every trial's metrics,
-  aggregated per trainee), with the query plan of the default page.
+  one station, one trainee), of the cohort view as the dashboard gets it
+  (every trainee's verdicts, proficiency and metric summaries; its first
+  call after a start apart), of a trial's score card and of a learning
+  curve, with the query plan of the default page.
 """
 
 from __future__ import annotations
@@ -32,7 +34,8 @@ from sqlalchemy import insert, select, text
 from sinusim.bench.postgres import PostgresCluster, postgres_bindir
 from sinusim.bench.timing import stats_ms
 from sinusim.controller.params import RigParams
-from sinusim.server.schemas import TrialCreate, TrialMetrics
+from sinusim.server.assessment import Assessor
+from sinusim.server.schemas import SubjectCreate, TraineeMetricsPublic, TrialCreate, TrialMetrics
 from sinusim.server.storage import SampleWriter, Store, open_store, utc_now
 from sinusim.server.storage.tables import metric_values, trials
 from sinusim.server.storage.trials import metric_value_rows
@@ -101,11 +104,28 @@ def bench_writes(store: Store, *, duration_s: float, batch: int = 1000) -> dict[
     }
 
 
+def _trainee(rng: random.Random) -> TraineeMetricsPublic:
+    """Plausible trainee metrics: 90 % complete trials, the rest without contact or without a fracture."""
+    status = rng.choices(["complete", "no_contact", "no_fracture"], weights=[90, 5, 5])[0]
+    return TraineeMetricsPublic(
+        status=status, released=status == "complete", end_reason="released" if status == "complete" else "timeout",
+        peak_force_n=rng.uniform(5, 8), fracture_force_n=rng.uniform(5, 7), overshoot_n=rng.uniform(0, 0.3),
+        plunge_depth_mm=rng.uniform(0, 40), reaction_time_s=rng.uniform(0.1, 1.5),
+        indentation_rate_mm_s=rng.uniform(0.5, 2), indentation_rate_cv=rng.uniform(0.3, 0.7),
+        time_in_contact_s=rng.uniform(5, 20), time_to_fracture_s=rng.uniform(5, 18), contact_t_s=1.0,
+        fracture_t_s=10.0, release_t_s=11.0, phases=[])
+
+
 def seed_trials(store: Store, *, n_trials: int, n_subjects: int, n_stations: int, seed: int = 0) -> None:
-    """``n_trials`` completed trials with metrics, spread over subjects, stations and 200 days."""
+    """``n_trials`` completed trials with metrics, of ``n_subjects`` subjects (5 experts), on stations, over 200 days."""
     rng = random.Random(seed)
     params = RigParams().model_dump(mode="json")
     start = utc_now() - timedelta(days=200)
+    names = [f"trainee-{i:03d}" for i in range(n_subjects)]
+    for name in names:
+        subject = store.create_subject(SubjectCreate(name=name))
+        if subject.id <= 5:
+            store.set_expert(subject.id, True)
     rows = []
     for i in range(n_trials):
         created = start + timedelta(seconds=i * 200 * 86400 / n_trials)
@@ -113,9 +133,10 @@ def seed_trials(store: Store, *, n_trials: int, n_subjects: int, n_stations: int
             rmsd_percent=rng.uniform(0.2, 3.0), max_abs_u=rng.uniform(1, 10), u_max=10.0, constraint_violations=0,
             fracture_detected=rng.random() < 0.8, fracture_time_s=rng.uniform(1, 5), fracture_force_n=rng.uniform(4, 7),
             plunge_depth_mm=rng.uniform(0, 5), peak_force_n=rng.uniform(3, 9), solve_ms_median=0.05,
-            solve_ms_p99=0.2, fallbacks=0, controller="qmm-du-rt", model="derived", rate_hz=1000.0)
+            solve_ms_p99=0.2, fallbacks=0, controller="qmm-du-rt", model="derived", rate_hz=1000.0,
+            trainee=_trainee(rng))
         rows.append({
-            "subject": f"trainee-{rng.randrange(n_subjects):03d}", "condition": "", "notes": "", "state": "completed",
+            "subject": names[rng.randrange(n_subjects)], "condition": "", "notes": "", "state": "completed",
             "created_at": created, "started_at": created, "ended_at": created + timedelta(seconds=20),
             "params": params, "metrics": metrics.model_dump(mode="json"), "station": f"rig-{i % n_stations}",
             "rate_hz": 1000.0, "duration_s": rng.uniform(5, 40), "sample_count": 20000,
@@ -142,16 +163,12 @@ def _timed(fn: Callable[[], object], repeats: int) -> dict[str, float]:
     return stats_ms(times)
 
 
-#: The metrics of the cohort view's columns (trainees x metrics: last, best, trend).
-COHORT_METRICS = ("peak_force_n", "fracture_force_n", "plunge_depth_mm", "fracture_time_s", "rmsd_percent")
-
-
-def cohort(store: Store, *, n_trials: int) -> int:
-    """The cohort view's query: per trainee, each metric's last, min, max and mean; the trainees."""
-    rows = store.cohort(metrics=COHORT_METRICS)
-    if sum(r.trials for r in rows) != n_trials:
-        raise RuntimeError(f"cohort: {len(rows)} trainees with {sum(r.trials for r in rows)} trials, not {n_trials}")
-    return len(rows)
+def cohort(assessor: Assessor, *, n_trials: int) -> int:
+    """``GET /api/assessment/cohort``: every trainee's verdicts, proficiency and metric summaries."""
+    view = assessor.cohort()
+    if sum(r.trials for r in view.items) > n_trials or not view.items:
+        raise RuntimeError(f"cohort: {len(view.items)} trainees with {sum(r.trials for r in view.items)} trials")
+    return len(view.items)
 
 
 def _plan(store: Store) -> list[str]:
@@ -164,16 +181,26 @@ def _plan(store: Store) -> list[str]:
 
 def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int) -> dict[str, Any]:
     seed_trials(store, n_trials=n_trials, n_subjects=n_subjects, n_stations=4)
+    # The first view after a server start reads and validates every completed trial once.
+    t0 = time.perf_counter()
+    assessor = Assessor(store, store)
+    cohort(assessor, n_trials=n_trials)
+    cold_ms = (time.perf_counter() - t0) * 1e3
+    scored = assessor.completed()
+    some_trial, some_trainee = scored[-1].trial.id, next(s.id for s in store.list_subjects() if s.name == scored[0].trial.subject)
     cases = {
         "page (created_at desc)": lambda: store.list_trials(),
         "page sorted by peak_force_n": lambda: store.list_trials(sort="peak_force_n", order="asc"),
         "page of one station": lambda: store.list_trials(station="rig-2"),
         "page of one trainee": lambda: store.list_trials(subject="trainee-042"),
         f"last page (offset {n_trials - 50})": lambda: store.list_trials(offset=n_trials - 50),
-        f"cohort view (all trials, {n_subjects} trainees)": lambda: cohort(store, n_trials=n_trials),
+        f"cohort view (all trials, {n_subjects} trainees)": lambda: cohort(assessor, n_trials=n_trials),
+        "score card of one trial": lambda: assessor.trial(some_trial),
+        "learning curve of one trainee": lambda: assessor.curve(some_trainee),
     }
     return {"engine": store.url.engine, "trials": n_trials, "trainees": n_subjects,
-            "cases": {name: _timed(fn, repeats) for name, fn in cases.items()}, "plan": _plan(store)}
+            "cases": {name: _timed(fn, repeats) for name, fn in cases.items()},
+            "cohort_first_view_ms": cold_ms, "plan": _plan(store)}
 
 
 def run_store(*, quick: bool, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
@@ -225,6 +252,9 @@ def format_store_report(res: dict[str, Any]) -> str:
         for name, st in listing["cases"].items():
             lines.append(f"| {listing['engine']} | {name} | {st['median_ms']:.1f} | {st['p99_ms']:.1f} | "
                          f"{st['max_ms']:.1f} |")
+    for listing in res["listing"]:
+        lines.append(f"\n{listing['engine']}: the first cohort view after a start (reads every trial once): "
+                     f"{listing['cohort_first_view_ms']:.0f} ms")
     for listing in res["listing"]:
         lines += ["", f"{listing['engine']} plan of the default page:", *(f"    {p}" for p in listing["plan"])]
     if "postgresql" in res:

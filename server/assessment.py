@@ -12,6 +12,9 @@ from __future__ import annotations
 import csv
 import io
 import math
+import threading
+from collections.abc import Collection
+from dataclasses import dataclass
 from typing import Protocol
 
 from sinusim.controller.assessment.proficiency import (
@@ -67,15 +70,48 @@ def ensure_subject(store: Store, name: str) -> SubjectPublic | None:
         return next(s for s in store.list_subjects() if s.name == name)
 
 
-def completed_trials(store: Store, *, subject: str | None = None) -> list[TrialSummary]:
-    """The completed trials (of every station) with trainee metrics, oldest first."""
-    items, _ = store.trial_summaries(subject=subject, state="completed")
-    return [t for t in items if t.metrics is not None and t.metrics.trainee is not None]
-
-
 def _values(trial: TrialSummary) -> dict[str, float | None]:
     trainee = trial.metrics.trainee if trial.metrics is not None else None
     return {m.key: getattr(trainee, m.key) for m in METRICS} if trainee is not None else {}
+
+
+@dataclass(frozen=True)
+class Scored:
+    """A completed trial with trainee metrics: its summary, trainee status and metric values."""
+
+    trial: TrialSummary
+    status: str
+    values: dict[str, float | None]
+
+
+class CompletedTrials:
+    """The completed trials (of every station) with trainee metrics, oldest first, each read from the store once.
+
+    A trial's metrics are written once, when it ends, and parsing 10,000 of them costs seconds, which a
+    score card after every trial cannot wait for. So each call reads only the ids of the completed trials
+    (from an index), forgets the deleted ones, and reads and validates only the new ones. Safe from any thread.
+    """
+
+    def __init__(self, store: Store) -> None:
+        self._store = store
+        self._lock = threading.Lock()
+        self._seen: dict[int, Scored | None] = {}  # None: no trainee metrics, or unreadable
+
+    def __call__(self, *, subjects: Collection[str] | None = None) -> list[Scored]:
+        with self._lock:
+            ids = self._store.trial_ids(state="completed")
+            fresh = [i for i in ids if i not in self._seen]
+            if fresh:
+                items, unreadable = self._store.trial_summaries(state="completed", ids=fresh)
+                for t in items:
+                    trainee = t.metrics.trainee if t.metrics is not None else None
+                    self._seen[t.id] = Scored(t, trainee.status, _values(t)) if trainee is not None else None
+                for i in unreadable:  # reported once by the store, then left out
+                    self._seen[i] = None
+            for gone in self._seen.keys() - set(ids):
+                del self._seen[gone]
+            out = [scored for i in ids if (scored := self._seen.get(i)) is not None]
+        return out if subjects is None else [t for t in out if t.trial.subject in subjects]
 
 
 def _none_if_nan(value: float) -> float | None:
@@ -98,6 +134,10 @@ class Assessor:
     def __init__(self, store: Store, settings: AssessmentSettings) -> None:
         self.store = store
         self.settings = settings
+        self.completed = CompletedTrials(store)
+        self._verdict_lock = threading.Lock()
+        self._verdicts: dict[int, str] = {}
+        self._verdicts_for: object = None  # the thresholds the remembered verdicts were judged against
 
     def experts(self) -> list[ExpertPublic]:
         ids = self.settings.expert_subject_ids()
@@ -108,12 +148,14 @@ class Assessor:
         self.settings.set_expert(subject_id, expert)
         return self.experts()
 
-    def thresholds(self) -> tuple[ProficiencyRules, list[ExpertPublic], dict[str, DerivedThreshold]]:
+    def thresholds(self, completed: list[Scored] | None = None,
+                   ) -> tuple[ProficiencyRules, list[ExpertPublic], dict[str, DerivedThreshold]]:
+        """The rules, the experts and the thresholds derived from their trials (``completed``: already read)."""
         rules = self.settings.proficiency_rules()
         experts = self.experts()
         names = {e.name for e in experts}
-        values = [_values(t) for t in completed_trials(self.store) if t.subject in names
-                  and t.metrics.trainee.status == "complete"]  # type: ignore[union-attr]
+        scored = self.completed(subjects=names) if completed is None else [t for t in completed if t.trial.subject in names]
+        values = [t.values for t in scored if t.status == "complete"]
         return rules, experts, derive_thresholds(values, rules)
 
     def thresholds_public(self) -> ThresholdsPublic:
@@ -137,44 +179,61 @@ class Assessor:
     def trial(self, trial_id: int) -> TrialAssessmentPublic:
         return self.judge(self.store.get_trial(trial_id), self.thresholds()[2])
 
-    def _proficiency(self, judged: list[TrialAssessmentPublic], rules: ProficiencyRules) -> ProficiencyPublic:
-        p = proficiency([j.verdict for j in judged], k_consecutive=rules.k_consecutive)
+    @staticmethod
+    def _proficiency(verdicts: list[str], trial_ids: list[int], rules: ProficiencyRules) -> ProficiencyPublic:
+        p = proficiency(verdicts, k_consecutive=rules.k_consecutive)  # type: ignore[arg-type]
         return ProficiencyPublic(
             k_consecutive=rules.k_consecutive, attempts=p.attempts, passes=p.passes,
             current_streak=p.current_streak, best_streak=p.best_streak, proficient=p.proficient,
-            proficient_at_trial=judged[p.proficient_at].trial_id if p.proficient_at is not None else None,
+            proficient_at_trial=trial_ids[p.proficient_at] if p.proficient_at is not None else None,
         )
 
     def curve(self, subject_id: int) -> CurvePublic:
         subject = self.store.get_subject(subject_id)
         rules, _, th = self.thresholds()
-        judged = [self.judge(t, th) for t in completed_trials(self.store, subject=subject.name)]
+        judged = [self.judge(t.trial, th) for t in self.completed(subjects={subject.name})]
         return CurvePublic(
             subject_id=subject.id, name=subject.name, expert=subject.id in self.settings.expert_subject_ids(),
-            proficiency=self._proficiency(judged, rules), thresholds=[threshold_public(th[m.key]) for m in METRICS],
+            proficiency=self._proficiency([j.verdict for j in judged], [j.trial_id for j in judged], rules),
+            thresholds=[threshold_public(th[m.key]) for m in METRICS],
             trials=judged,
         )
 
+    def _verdicts_of(self, by_subject: dict[str, list[Scored]], th: dict[str, DerivedThreshold]) -> dict[str, list[str]]:
+        """Each trainee's verdicts; a trial's is remembered while the thresholds stay the same."""
+        key = tuple((k, d.threshold) for k, d in th.items())
+        with self._verdict_lock:
+            if key != self._verdicts_for:
+                self._verdicts, self._verdicts_for = {}, key
+            memo = self._verdicts
+            out = {}
+            for name, items in by_subject.items():
+                out[name] = [memo.get(t.trial.id) or memo.setdefault(
+                    t.trial.id, judge_trial(t.status, t.values, th).verdict) for t in items]
+            return out
+
     def cohort(self) -> CohortPublic:
-        rules, _, th = self.thresholds()
+        completed = self.completed()
+        rules, _, th = self.thresholds(completed)
         experts = self.settings.expert_subject_ids()
-        by_subject: dict[str, list[TrialSummary]] = {}
-        for trial in completed_trials(self.store):
-            by_subject.setdefault(trial.subject, []).append(trial)
+        by_subject: dict[str, list[Scored]] = {}
+        for scored in completed:
+            by_subject.setdefault(scored.trial.subject, []).append(scored)
         rows = []
+        verdicts = self._verdicts_of(by_subject, th)
         for subject in self.store.list_subjects():
             trials = by_subject.get(subject.name, [])
-            judged = [self.judge(t, th) for t in trials]
-            scored = [t for t, j in zip(trials, judged) if j.status == "complete"]
+            complete = [t.values for t in trials if t.status == "complete"]
             summaries = {}
             for spec in METRICS:
-                s = summarize_metric(spec.key, [_values(t)[spec.key] for t in scored], th[spec.key].threshold)
+                s = summarize_metric(spec.key, [v[spec.key] for v in complete], th[spec.key].threshold)
                 summaries[spec.key] = MetricSummaryPublic(n=s.n, last=s.last, best=s.best,
                                                           trend_per_trial=s.trend_per_trial, improving=s.improving)
             rows.append(CohortRowPublic(
                 subject_id=subject.id, name=subject.name, expert=subject.id in experts, trials=len(trials),
-                last_trial_at=trials[-1].created_at if trials else None,
-                proficiency=self._proficiency(judged, rules), metrics=summaries,
+                last_trial_at=trials[-1].trial.created_at if trials else None,
+                proficiency=self._proficiency(verdicts.get(subject.name, []), [t.trial.id for t in trials], rules),
+                metrics=summaries,
             ))
         return CohortPublic(metrics=[threshold_public(th[m.key]) for m in METRICS], items=rows)
 

@@ -11,13 +11,13 @@ is a RecordError when read alone, never a failure of the whole list.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any, Literal, get_args
 
 from pydantic import TypeAdapter, ValidationError
-from sqlalchemy import ColumnElement, Connection, Row, and_, case, func, insert, select, true, update
+from sqlalchemy import ColumnElement, Connection, Row, and_, func, insert, select, true, update
 from sqlalchemy import exc as sa_exc
 
 from sinusim.controller.params import RigParams
@@ -39,6 +39,8 @@ log = logging.getLogger("sinusim.server.storage")
 RESTART_EVENT = "server restarted while running"
 _SAMPLE_ROWS: TypeAdapter[list[SampleRow]] = TypeAdapter(list[SampleRow])
 _SAMPLE_COLS = [samples.c[name] for name in SAMPLE_FIELDS]
+#: Ids per ``IN (...)`` query: well under SQLite's and PostgreSQL's bound-parameter limits.
+_ID_CHUNK = 500
 
 # -- sorting -----------------------------------------------------------------------------
 _COLUMN_SORTS: dict[str, ColumnElement[Any]] = {
@@ -93,20 +95,6 @@ class TrialSummary:
     duration_s: float | None
     sample_count: int
     metrics: TrialMetrics | None
-
-
-@dataclass(frozen=True)
-class CohortRow:
-    """One trainee of the cohort view: over their trials, each metric's last value, min, max and mean."""
-
-    subject: str
-    trials: int
-    first_at: datetime
-    last_at: datetime
-    last: dict[str, float | None]
-    minimum: dict[str, float | None]
-    maximum: dict[str, float | None]
-    mean: dict[str, float | None]
 
 
 def _trial_public(row: Row[Any], trial_events: list[EventPublic]) -> TrialPublic:
@@ -201,14 +189,30 @@ class TrialsRepo(StoreBase):
                 log.warning("skipped in a listing: %s", exc)
         return TrialPage(items, total, unreadable)
 
+    def trial_ids(self, *, state: str) -> list[int]:
+        """The ids of every trial in ``state``, oldest first (by creation, then id)."""
+        with self._read() as conn:
+            return list(conn.execute(select(trials.c.id).where(trials.c.state == state)
+                                     .order_by(trials.c.created_at, trials.c.id)).scalars())
+
     def trial_summaries(self, *, subject: str | None = None, station: str | None = None,
-                        state: str | None = None) -> tuple[list[TrialSummary], list[int]]:
-        """Every matching trial, oldest first, without params and events; and the ids whose metrics do not validate."""
+                        state: str | None = None, ids: Collection[int] | None = None,
+                        ) -> tuple[list[TrialSummary], list[int]]:
+        """Every matching trial, oldest first, without params and events; and the ids whose metrics do not validate.
+
+        ``ids`` restricts it to those trials (read in chunks, so any number may be asked for).
+        """
         where = and_(true(), *self._filters(subject=subject, state=state, station=station, since=None, until=None))
         cols = [trials.c.id, trials.c.subject, trials.c.station, trials.c.state, trials.c.created_at,
                 trials.c.duration_s, trials.c.sample_count, trials.c.metrics]
         with self._read() as conn:
-            rows = conn.execute(select(*cols).where(where).order_by(trials.c.created_at, trials.c.id)).all()
+            if ids is None:
+                rows = conn.execute(select(*cols).where(where).order_by(trials.c.created_at, trials.c.id)).all()
+            else:
+                wanted = sorted({int(i) for i in ids if valid_id(i)})
+                rows = [r for k in range(0, len(wanted), _ID_CHUNK) for r in conn.execute(
+                    select(*cols).where(where, trials.c.id.in_(wanted[k:k + _ID_CHUNK])))]
+                rows.sort(key=lambda r: (r.created_at, r.id))
         out, unreadable = [], []
         for r in rows:
             try:
@@ -220,47 +224,6 @@ class TrialsRepo(StoreBase):
             out.append(TrialSummary(r.id, r.subject, r.station, r.state, r.created_at, r.duration_s,
                                     r.sample_count, metrics))
         return out, unreadable
-
-    def cohort(self, *, metrics: Sequence[str], station: str | None = None,
-               state: str | None = "completed") -> list[CohortRow]:
-        """Per trainee, in SQL: trials, first and last time, and each numeric metric's last, min, max and mean.
-
-        Trials without metrics are left out. One query over the narrow ``metric_values`` table.
-        """
-        for name in metrics:
-            if _METRIC_KINDS.get(name) != "number":
-                raise ValueError(f"cohort metrics must be numeric metric keys, got {name!r}")
-        v = metric_values
-        where = [v.c.key.in_(list(metrics))] + [c == x for c, x in ((v.c.state, state), (v.c.station, station))
-                                                if x is not None]
-        groups = (select(v.c.subject, v.c.key, func.count(), func.min(v.c.value), func.max(v.c.value),
-                         func.avg(v.c.value), func.min(v.c.created_at).label("first_at"),
-                         func.max(v.c.created_at).label("last_at"))
-                  .where(*where).group_by(v.c.key, v.c.subject))
-        latest = groups.subquery()
-        # The value at each group's latest time (the covering index finds it).
-        last_values = (select(v.c.subject, v.c.key, func.max(v.c.value))
-                       .join(latest, and_(v.c.key == latest.c.key, v.c.subject == latest.c.subject,
-                                          v.c.created_at == latest.c.last_at))
-                       .where(*where).group_by(v.c.key, v.c.subject))
-        with self._read() as conn:
-            rows = conn.execute(groups.order_by(v.c.subject)).all()
-            last = {(r[0], r[1]): r[2] for r in conn.execute(last_values)}
-        rows = [(*r[:6], last.get((r[0], r[1])), *r[6:]) for r in rows]
-        grouped: dict[str, list[tuple[Any, ...]]] = {}
-        for r in rows:
-            grouped.setdefault(r[0], []).append(r)
-        out = []
-        for subject, stats in grouped.items():
-            by_key = {r[1]: r for r in stats}
-            out.append(CohortRow(
-                subject=subject, trials=max(int(r[2]) for r in stats), first_at=min(r[7] for r in stats),
-                last_at=max(r[8] for r in stats),
-                minimum={m: by_key[m][3] if m in by_key else None for m in metrics},
-                maximum={m: by_key[m][4] if m in by_key else None for m in metrics},
-                mean={m: float(by_key[m][5]) if m in by_key else None for m in metrics},
-                last={m: by_key[m][6] if m in by_key else None for m in metrics}))
-        return out
 
     def running_trial_id(self, station: str | None = None) -> int | None:
         """The trial running on ``station`` (default: this one)."""

@@ -165,3 +165,42 @@ def test_experts_and_rules_are_stored_and_shared_by_the_stations(store_url: str)
     assert rig2.expert_subject_ids() == set()
     with pytest.raises(NotFoundError):
         rig1.set_expert(expert.id, True)
+
+
+def test_completed_trials_reads_each_trial_once_and_follows_other_stations(store_url: str):
+    from sinusim.server.assessment import Assessor
+    from sinusim.server.storage import open_store
+
+    from sinusim.server.schemas import SubjectCreate
+
+    rig1, rig2 = open_store(store_url, station="rig-1"), open_store(store_url, station="rig-2")
+    for name in ("ann", "bob"):
+        rig1.create_subject(SubjectCreate(name=name))
+
+    def completed(store, subject: str, **shape: float) -> int:  # type: ignore[no-untyped-def]
+        trial = store.create_trial(TrialCreate(subject=subject), RigParams())
+        rows = sample_rows(textbook_trial(**shape))
+        store.add_samples(trial.id, 0, rows)
+        store.set_trial_state(trial.id, "completed", metrics=trial_metrics(rows, RigParams(), rate_hz=200.0))
+        return trial.id
+
+    first = [completed(rig1, "ann"), completed(rig1, "bob")]
+    read: list[int] = []
+    summaries = rig1.trial_summaries
+
+    def counting(**kw):  # type: ignore[no-untyped-def]
+        read.extend(kw.get("ids") or [])
+        return summaries(**kw)
+
+    rig1.trial_summaries = counting  # type: ignore[method-assign]
+    assessor = Assessor(rig1, rig1)
+    assert [t.trial.id for t in assessor.completed()] == first
+    assert sorted(read) == sorted(first)
+    other = completed(rig2, "ann", reaction_s=0.9)  # another station's trial of the same store
+    assert [t.trial.id for t in assessor.completed(subjects={"ann"})] == [first[0], other]
+    assert sorted(read) == sorted([*first, other])  # the first two were not read again
+    rig2.delete_trial(first[1])
+    assert [t.trial.id for t in assessor.completed()] == [first[0], other]
+    cohort = {row.name: row for row in assessor.cohort().items}
+    assert cohort["ann"].trials == 2 and cohort["bob"].trials == 0
+    assert len(read) == 3

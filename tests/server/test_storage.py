@@ -129,13 +129,6 @@ def test_trials_filters_sort_pages_and_delete(store: Store, store_url: str) -> N
     assert [t.id for t in store.list_trials(sort="station", order="asc", limit=2).items] == [ids[1], ids[2]]
     with pytest.raises(ValueError, match="sort must be one of"):
         store.list_trials(sort="params")
-    cohort = {row.subject: row for row in store.cohort(metrics=["peak_force_n", "rmsd_percent"])}
-    assert set(cohort) == {"s0", "s1"} and cohort["s0"].trials == 3
-    assert cohort["s0"].last["peak_force_n"] == 6.0 and cohort["s0"].minimum["peak_force_n"] == 6.0  # trial 4
-    assert cohort["s0"].maximum["peak_force_n"] == 10.0 and cohort["s0"].mean["rmsd_percent"] == pytest.approx(1.0)
-    assert [r.trials for r in store.cohort(metrics=["peak_force_n"], station="st-b")] == [1, 1]
-    with pytest.raises(ValueError, match="numeric"):
-        store.cohort(metrics=["controller"])
     summaries, bad = store.trial_summaries(subject="s1")
     assert [s.id for s in summaries] == [ids[1], ids[3], ids[5]] and bad == []
     assert summaries[1].station == "st-b" and summaries[1].metrics.peak_force_n == 7.0

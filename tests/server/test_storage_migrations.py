@@ -179,8 +179,6 @@ def test_0003_backfills_the_metric_values_of_existing_trials(store_url: str) -> 
     engine.dispose()
     store = open_store(store_url, station="rig")
     assert (store.revision_before, store.revision) == ("0002", head_revision())
-    (row,) = store.cohort(metrics=["peak_force_n"], state=None)
-    assert (row.subject, row.trials, row.last["peak_force_n"]) == ("ann", 1, 6.5)
     with store.engine.connect() as conn:
         assert {k: v for k, v in conn.execute(text("SELECT key, value FROM metric_values"))} == {
             "peak_force_n": 6.5, "fracture_detected": 1.0}  # numbers and booleans; text is not a value

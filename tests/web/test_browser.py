@@ -19,13 +19,13 @@ from typing import Any
 import pytest
 
 from sinusim.controller.paper import GRAM_FORCE_N
-from tests.web.conftest import DOCS_IMG, REPO, Server, pixels
+from tests.web.conftest import REPO, SCREENSHOTS, Server, pixels
 
 pytestmark = pytest.mark.browser
 
 #: The docs screenshot and its size limit.
-DOCS_SCREENSHOT = DOCS_IMG / "dashboard-fracture.png"
-DOCS_SCREENSHOT_MAX_BYTES = 300_000
+FRACTURE_SCREENSHOT = SCREENSHOTS / "dashboard-fracture.png"
+FRACTURE_SCREENSHOT_MAX_BYTES = 300_000
 #: Arrow-key presses of 0.25 N: a 7 N push, which fractures the default tissue in ~2 s.
 PUSH_PRESSES = 28
 FRACTURE_TIMEOUT_MS = 30_000
@@ -133,9 +133,9 @@ def test_trial_to_fracture_with_keys_then_export(
             break
         page.wait_for_timeout(500)
     page.evaluate("window.scrollTo(0, 0)")  # the frame screenshots scrolled; the sticky bar belongs on top
-    DOCS_SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(DOCS_SCREENSHOT), full_page=True)
-    assert DOCS_SCREENSHOT.stat().st_size < DOCS_SCREENSHOT_MAX_BYTES
+    FRACTURE_SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(FRACTURE_SCREENSHOT), full_page=True)
+    assert FRACTURE_SCREENSHOT.stat().st_size < FRACTURE_SCREENSHOT_MAX_BYTES
 
     page.click("#btn-stop")
     page.wait_for_selector('#trial-info[data-state="completed"]')

@@ -399,11 +399,9 @@ def test_json_export_holds_the_samples(wide: tuple[Any, Console], rig: Server, f
     doc = json.loads(path.read_text())
     trial = rig.request("GET", f"/api/trials/{five_trials[0]}")
     assert doc["trial"]["id"] == five_trials[0]
-    if "samples" not in doc:
-        pytest.xfail("the JSON export holds no samples on this server: that is the API branch's change (#16/#18), not merged here")
-    samples = doc["samples"]
-    rows = samples["rows"] if isinstance(samples, dict) else samples
+    rows = doc["samples"]["rows"]
     assert len(rows) == trial["sample_count"] > 0
+    assert doc["samples"]["fields"] == rig.request("GET", f"/api/trials/{five_trials[0]}/samples")["fields"]
     assert console.unexpected() == []
 
 
