@@ -181,11 +181,14 @@ def _plan(store: Store) -> list[str]:
 
 def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int) -> dict[str, Any]:
     seed_trials(store, n_trials=n_trials, n_subjects=n_subjects, n_stations=4)
-    # The first view after a server start reads and validates every completed trial once.
-    t0 = time.perf_counter()
+    # After a server start: a score card reads the experts' trials, the first cohort view every trial, once.
     assessor = Assessor(store, store)
+    newest = store.list_trials(state="completed", limit=1).items[0].id
+    t0 = time.perf_counter()
+    assessor.trial(newest)
+    t1 = time.perf_counter()
     cohort(assessor, n_trials=n_trials)
-    cold_ms = (time.perf_counter() - t0) * 1e3
+    cold_card_ms, cold_ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
     scored = assessor.completed()
     some_trial, some_trainee = scored[-1].trial.id, next(s.id for s in store.list_subjects() if s.name == scored[0].trial.subject)
     cases = {
@@ -200,7 +203,7 @@ def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int)
     }
     return {"engine": store.url.engine, "trials": n_trials, "trainees": n_subjects,
             "cases": {name: _timed(fn, repeats) for name, fn in cases.items()},
-            "cohort_first_view_ms": cold_ms, "plan": _plan(store)}
+            "score_card_first_view_ms": cold_card_ms, "cohort_first_view_ms": cold_ms, "plan": _plan(store)}
 
 
 def run_store(*, quick: bool, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
@@ -253,8 +256,9 @@ def format_store_report(res: dict[str, Any]) -> str:
             lines.append(f"| {listing['engine']} | {name} | {st['median_ms']:.1f} | {st['p99_ms']:.1f} | "
                          f"{st['max_ms']:.1f} |")
     for listing in res["listing"]:
-        lines.append(f"\n{listing['engine']}: the first cohort view after a start (reads every trial once): "
-                     f"{listing['cohort_first_view_ms']:.0f} ms")
+        lines.append(f"\n{listing['engine']} after a start: the first score card (reads the experts' trials) "
+                     f"{listing['score_card_first_view_ms']:.0f} ms, then the first cohort view (reads every "
+                     f"trial once) {listing['cohort_first_view_ms']:.0f} ms")
     for listing in res["listing"]:
         lines += ["", f"{listing['engine']} plan of the default page:", *(f"    {p}" for p in listing["plan"])]
     if "postgresql" in res:

@@ -89,7 +89,8 @@ class CompletedTrials:
 
     A trial's metrics are written once, when it ends, and parsing 10,000 of them costs seconds, which a
     score card after every trial cannot wait for. So each call reads only the ids of the completed trials
-    (from an index), forgets the deleted ones, and reads and validates only the new ones. Safe from any thread.
+    (from an index) and reads and validates only the new ones; a call for all subjects also forgets the
+    deleted ones (a deleted trial is never among the ids returned). Safe from any thread.
     """
 
     def __init__(self, store: Store) -> None:
@@ -98,8 +99,10 @@ class CompletedTrials:
         self._seen: dict[int, Scored | None] = {}  # None: no trainee metrics, or unreadable
 
     def __call__(self, *, subjects: Collection[str] | None = None) -> list[Scored]:
+        """Oldest first; ``subjects``: only theirs (and only their trials are read)."""
         with self._lock:
-            ids = self._store.trial_ids(state="completed")
+            ids = [i for i, subject in self._store.trial_ids(state="completed")
+                   if subjects is None or subject in subjects]
             fresh = [i for i in ids if i not in self._seen]
             if fresh:
                 items, unreadable = self._store.trial_summaries(state="completed", ids=fresh)
@@ -108,10 +111,10 @@ class CompletedTrials:
                     self._seen[t.id] = Scored(t, trainee.status, _values(t)) if trainee is not None else None
                 for i in unreadable:  # reported once by the store, then left out
                     self._seen[i] = None
-            for gone in self._seen.keys() - set(ids):
-                del self._seen[gone]
-            out = [scored for i in ids if (scored := self._seen.get(i)) is not None]
-        return out if subjects is None else [t for t in out if t.trial.subject in subjects]
+            if subjects is None:
+                for gone in self._seen.keys() - set(ids):
+                    del self._seen[gone]
+            return [scored for i in ids if (scored := self._seen.get(i)) is not None]
 
 
 def _none_if_nan(value: float) -> float | None:

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 Direction = Literal["lower", "band"]
@@ -234,6 +235,12 @@ class MetricSummary:
     improving: bool | None
 
 
+def _slope(y: NDArray[np.float64]) -> float:
+    """The least-squares slope of ``y`` over 0, 1, 2, ... (closed form: a cohort view takes 900 of these)."""
+    x = np.arange(y.size, dtype=float) - (y.size - 1) / 2
+    return float(x @ (y - y.mean()) / (x @ x))
+
+
 def summarize_metric(key: str, values: Sequence[float | None], threshold: Threshold | None = None,
                      *, trend_window: int = 5) -> MetricSummary:
     """Last, best and the least-squares slope over the last ``trend_window`` values (oldest first).
@@ -260,13 +267,13 @@ def summarize_metric(key: str, values: Sequence[float | None], threshold: Thresh
     tail = arr[-trend_window:]
     if tail.size < 2:
         return MetricSummary(key, int(arr.size), last, best, None, None)
-    slope = float(np.polyfit(np.arange(tail.size, dtype=float), tail, 1)[0])
+    slope = _slope(tail)
     if spec.direction == "lower":
         improving = None if slope == 0 else slope < 0
     else:
         centre = ((threshold.lower + threshold.upper) / 2 if threshold is not None and threshold.lower is not None
                   and threshold.upper is not None else float(np.median(arr)))
         spread = np.abs(tail - centre)
-        s2 = float(np.polyfit(np.arange(tail.size, dtype=float), spread, 1)[0])
+        s2 = _slope(spread)
         improving = None if s2 == 0 else s2 < 0
     return MetricSummary(key, int(arr.size), last, best, slope, improving)

@@ -189,11 +189,12 @@ class TrialsRepo(StoreBase):
                 log.warning("skipped in a listing: %s", exc)
         return TrialPage(items, total, unreadable)
 
-    def trial_ids(self, *, state: str) -> list[int]:
-        """The ids of every trial in ``state``, oldest first (by creation, then id)."""
+    def trial_ids(self, *, state: str) -> list[tuple[int, str]]:
+        """Every trial in ``state`` as (id, subject), oldest first (by creation, then id)."""
         with self._read() as conn:
-            return list(conn.execute(select(trials.c.id).where(trials.c.state == state)
-                                     .order_by(trials.c.created_at, trials.c.id)).scalars())
+            return [(int(i), str(subject)) for i, subject in conn.execute(
+                select(trials.c.id, trials.c.subject).where(trials.c.state == state)
+                .order_by(trials.c.created_at, trials.c.id))]
 
     def trial_summaries(self, *, subject: str | None = None, station: str | None = None,
                         state: str | None = None, ids: Collection[int] | None = None,

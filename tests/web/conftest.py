@@ -65,7 +65,7 @@ class Server:
 class ServeProcess:
     """``sinusim serve`` as a subprocess on fixed ports and a data dir, so that it can be killed and started again."""
 
-    def __init__(self, data_dir: Path, *, controller: str = "pd", extra_args: tuple[str, ...] = ()) -> None:
+    def __init__(self, data_dir: Path, *, controller: str | None = None, extra_args: tuple[str, ...] = ()) -> None:
         self.data_dir = data_dir
         self.port, self.viser_port = free_port(), free_port()
         self.controller = controller
@@ -78,7 +78,8 @@ class ServeProcess:
         env = {**os.environ, "SINUSIM_INSTRUCTOR_TOKEN": TOKEN}
         cmd = [
             sys.executable, "-m", "sinusim.cli", "serve", "--port", str(self.port), "--viser-port", str(self.viser_port),
-            "--controller", self.controller, "--data-dir", str(self.data_dir), *self.extra_args,
+            *(("--controller", self.controller) if self.controller else ()), "--data-dir", str(self.data_dir),
+            *self.extra_args,
         ]
         with self.log.open("ab") as out:
             self.proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT)
@@ -112,7 +113,10 @@ class ServeProcess:
 
 @pytest.fixture(scope="module")
 def serve(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServeProcess]:
-    """The real server on free ports with a temporary data dir, the sim device and the PD controller."""
+    """The real server on free ports with a temporary data dir, the sim device and the default controller.
+
+    The shipped default (qmm-du-rt), not a baseline: the screenshots the docs show are of what users get.
+    """
     process = ServeProcess(tmp_path_factory.mktemp("data"))
     process.start()
     try:

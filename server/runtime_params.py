@@ -1,0 +1,150 @@
+"""Parameter changes and controller re-designs on the running rig (mixed into ``Runtime``).
+
+Parameter changes arrive validated. Live groups (tissue, operator,
+virtual_tool, task) are applied in the loop thread at the next step
+boundary; redesign groups (controller, observer) run ``design_stack`` in a
+background thread and are swapped in at a step boundary only on success,
+the newest request superseding older ones. Each applied change is an
+event of the running trial.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import logging
+import threading
+import time
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any, TypeVar
+
+from pydantic import BaseModel
+
+from sinusim.controller.assessment.protocol import expected_orbit_m
+from sinusim.controller.models.plant import ArmParams
+from sinusim.controller.params import REDESIGN_GROUPS, RigParams
+from sinusim.controller.stack import ControlStack, StackDesign, design_stack
+from sinusim.devices.sim import SimRig
+from sinusim.server.runtime_types import ConflictError, RedesignStatus, RuntimeConfig
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+class RuntimeParams:
+    """The parameter side of ``Runtime``: the state below is owned and initialised by ``Runtime``."""
+
+    config: RuntimeConfig
+    rig: SimRig | None
+    redesign: RedesignStatus
+    _params: RigParams
+    _params_lock: threading.Lock
+    _redesign_pool: concurrent.futures.ThreadPoolExecutor
+    _redesign_gen: int
+    _redesign_target: RigParams | None
+    _orbit_m: float
+
+    if TYPE_CHECKING:  # defined by Runtime (the loop thread's side)
+        def _call_in_loop(self, fn: Callable[[], T], *, timeout_s: float = 2.0) -> T: ...
+
+        def _require_stack(self) -> ControlStack: ...
+
+        def _event(self, kind: str, detail: str) -> None: ...
+
+    def apply_arm(self, arm: ArmParams, *, source: str) -> str:
+        """Design for ``arm`` in this thread (raises ValueError unless certified), then swap it in."""
+        with self._params_lock:
+            base = self._redesign_target if self._redesign_target is not None else self._params
+            # Validated, unlike model_copy(update=...): nothing out of its limits reaches the params or the store.
+            controller = type(base.controller).model_validate(
+                {**base.controller.model_dump(), "arm": arm.model_dump(), "arm_source": source})
+            target = base.model_copy(update={"controller": controller})
+            self._redesign_gen += 1  # supersedes a background redesign; target carries its changes
+            self._redesign_target = None
+        t0 = time.perf_counter()
+        design = design_stack(target, rate_hz=self.config.rate_hz)
+        design_s = time.perf_counter() - t0
+        self._call_in_loop(lambda: self._swap(design, design_s))
+        self.redesign = RedesignStatus("done", 1.0, "", f"{target.controller.name} designed in {design_s:.2f} s")
+        radii = ", ".join(f"{r:.3f}" for r in design.observer.spectral_radius_per_region)
+        return (f"applied: observer certified at rho {design.observer.rho:.4f} per tick (spectral radii {radii}), "
+                f"{target.controller.name} designed in {design_s:.2f} s")
+
+    # -- parameters -------------------------------------------------------------------
+    def update_group(self, group: str, value: BaseModel) -> str:
+        """Apply one validated group: ``"now"`` (at the next step) or ``"redesigning"``."""
+        with self._params_lock:
+            if group in REDESIGN_GROUPS:
+                base = self._redesign_target if self._redesign_target is not None else self._params
+                self._start_redesign(base.model_copy(update={group: value}))
+                return "redesigning"
+            self._call_in_loop(lambda: self._apply_live(group, value))
+            return "now"
+
+    def apply_params(self, params: RigParams) -> str:
+        """Apply every group that differs from the current ones (e.g. a preset)."""
+        redesign = False
+        for group in type(params).model_fields:
+            value = getattr(params, group)
+            target = self._redesign_target if group in REDESIGN_GROUPS and self._redesign_target else self._params
+            if getattr(target, group) != value:
+                redesign = self.update_group(group, value) == "redesigning" or redesign
+        return "redesigning" if redesign else "now"
+
+    def _apply_live(self, group: str, value: Any) -> None:
+        stack = self._require_stack()
+        if group == "tissue":
+            stack.venv.tissue.set_params(value)
+            self._orbit_m = expected_orbit_m(value)
+        elif group == "virtual_tool":
+            stack.venv.tool = value
+        elif group == "operator" and self.rig is not None:
+            self.rig.set_params(value)
+        elif group not in ("operator", "task"):  # the task applies from the next trial start
+            raise ValueError(f"unknown live parameter group {group!r}")
+        self._params = self._params.model_copy(update={group: value})
+        # Keep the design's copy current, so that a later swap_design does not revert this change.
+        stack.design = dataclasses.replace(stack.design, params=self._params)
+        self._event("params", f"{group}: {value.model_dump_json()}")
+
+    def _start_redesign(self, target: RigParams) -> None:
+        self._redesign_gen += 1
+        self._redesign_target = target
+        self.redesign = RedesignStatus("running", 0.0, "")
+        self._redesign_pool.submit(self._redesign, self._redesign_gen, target)
+
+    def _redesign(self, gen: int, target: RigParams) -> None:
+        if gen != self._redesign_gen:
+            return  # superseded by a newer request
+        self.redesign = RedesignStatus("running", 0.1, "")
+        t0 = time.perf_counter()
+        try:
+            design = design_stack(target, rate_hz=self.config.rate_hz)
+        except Exception as exc:  # noqa: BLE001 - any design failure keeps the old design
+            if gen == self._redesign_gen:
+                self._redesign_target = None
+                self.redesign = RedesignStatus("failed", 1.0, f"{type(exc).__name__}: {exc}"[:500])
+                self._event("redesign_failed", f"{exc}; kept controller {self._params.controller.name}")
+                log.warning("redesign failed, old design kept: %s", exc)
+            return
+        if gen != self._redesign_gen:
+            return
+        self.redesign = RedesignStatus("running", 0.9, "")
+        try:
+            self._call_in_loop(lambda: self._swap(design, time.perf_counter() - t0))
+        except (ConflictError, TimeoutError) as exc:
+            self.redesign = RedesignStatus("failed", 1.0, f"swap failed: {exc}")
+            return
+        if gen == self._redesign_gen:
+            self._redesign_target = None
+            self.redesign = RedesignStatus("done", 1.0, "", f"{target.controller.name} designed in "
+                                                            f"{time.perf_counter() - t0:.2f} s")
+
+    def _swap(self, design: StackDesign, design_s: float) -> None:
+        stack = self._require_stack()
+        params = self._params.model_copy(
+            update={"controller": design.params.controller, "observer": design.params.observer})
+        stack.swap_design(dataclasses.replace(design, params=params))
+        self._params = params
+        self._event("params", f"redesigned in {design_s:.2f} s: controller {params.controller.model_dump_json()}, "
+                              f"observer {params.observer.model_dump_json()}")
