@@ -138,9 +138,8 @@ class Assessor:
         self.store = store
         self.settings = settings
         self.completed = CompletedTrials(store)
-        self._verdict_lock = threading.Lock()
-        self._verdicts: dict[int, str] = {}
-        self._verdicts_for: object = None  # the thresholds the remembered verdicts were judged against
+        self._rows_lock = threading.Lock()
+        self._rows: dict[str, tuple[object, CohortRowPublic]] = {}  # the cohort's rows and what they were built from
 
     def experts(self) -> list[ExpertPublic]:
         ids = self.settings.expert_subject_ids()
@@ -202,43 +201,42 @@ class Assessor:
             trials=judged,
         )
 
-    def _verdicts_of(self, by_subject: dict[str, list[Scored]], th: dict[str, DerivedThreshold]) -> dict[str, list[str]]:
-        """Each trainee's verdicts; a trial's is remembered while the thresholds stay the same."""
-        key = tuple((k, d.threshold) for k, d in th.items())
-        with self._verdict_lock:
-            if key != self._verdicts_for:
-                self._verdicts, self._verdicts_for = {}, key
-            memo = self._verdicts
-            out = {}
-            for name, items in by_subject.items():
-                out[name] = [memo.get(t.trial.id) or memo.setdefault(
-                    t.trial.id, judge_trial(t.status, t.values, th).verdict) for t in items]
-            return out
-
     def cohort(self) -> CohortPublic:
+        """Every trainee's row; a row is rebuilt only when its trials, its expert mark or the thresholds changed."""
         completed = self.completed()
         rules, _, th = self.thresholds(completed)
+        th_key = (rules.k_consecutive, tuple((k, d.threshold) for k, d in th.items()))
         experts = self.settings.expert_subject_ids()
         by_subject: dict[str, list[Scored]] = {}
         for scored in completed:
             by_subject.setdefault(scored.trial.subject, []).append(scored)
         rows = []
-        verdicts = self._verdicts_of(by_subject, th)
-        for subject in self.store.list_subjects():
-            trials = by_subject.get(subject.name, [])
-            complete = [t.values for t in trials if t.status == "complete"]
-            summaries = {}
-            for spec in METRICS:
-                s = summarize_metric(spec.key, [v[spec.key] for v in complete], th[spec.key].threshold)
-                summaries[spec.key] = MetricSummaryPublic(n=s.n, last=s.last, best=s.best,
-                                                          trend_per_trial=s.trend_per_trial, improving=s.improving)
-            rows.append(CohortRowPublic(
-                subject_id=subject.id, name=subject.name, expert=subject.id in experts, trials=len(trials),
-                last_trial_at=trials[-1].trial.created_at if trials else None,
-                proficiency=self._proficiency(verdicts.get(subject.name, []), [t.trial.id for t in trials], rules),
-                metrics=summaries,
-            ))
+        with self._rows_lock:
+            memo, self._rows = self._rows, {}
+            for subject in self.store.list_subjects():
+                trials = by_subject.get(subject.name, [])
+                key = (subject.id, subject.id in experts, tuple(t.trial.id for t in trials), th_key)
+                row = memo[subject.name][1] if subject.name in memo and memo[subject.name][0] == key else None
+                if row is None:
+                    row = self._cohort_row(subject, trials, expert=subject.id in experts, th=th, rules=rules)
+                self._rows[subject.name] = (key, row)
+                rows.append(row)
         return CohortPublic(metrics=[threshold_public(th[m.key]) for m in METRICS], items=rows)
+
+    def _cohort_row(self, subject: SubjectPublic, trials: list[Scored], *, expert: bool,
+                    th: dict[str, DerivedThreshold], rules: ProficiencyRules) -> CohortRowPublic:
+        verdicts = [judge_trial(t.status, t.values, th).verdict for t in trials]
+        complete = [t.values for t in trials if t.status == "complete"]
+        summaries = {}
+        for spec in METRICS:
+            s = summarize_metric(spec.key, [v[spec.key] for v in complete], th[spec.key].threshold)
+            summaries[spec.key] = MetricSummaryPublic(n=s.n, last=s.last, best=s.best,
+                                                      trend_per_trial=s.trend_per_trial, improving=s.improving)
+        return CohortRowPublic(
+            subject_id=subject.id, name=subject.name, expert=expert, trials=len(trials),
+            last_trial_at=trials[-1].trial.created_at if trials else None,
+            proficiency=self._proficiency(verdicts, [t.trial.id for t in trials], rules), metrics=summaries,
+        )
 
 
 def cohort_csv(cohort: CohortPublic) -> str:

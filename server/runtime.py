@@ -39,6 +39,7 @@ import numpy as np
 from sinusim.controller.assessment.protocol import TaskProtocol, expected_orbit_m
 from sinusim.controller.estimation.identification import CalibrationData
 from sinusim.controller.params import RigParams
+from sinusim.controller.simulation.profiles import Profile
 from sinusim.controller.stack import ControlStack, design_stack
 from sinusim.devices.base import (
     DeviceState,
@@ -399,22 +400,18 @@ class Runtime(RuntimeParams):
             if refusal:
                 raise ConflictError(f"cannot start a trial: {refusal}")
             params = self._params
-            if self.rig is not None:
-                # Slow (plant build, profile file): here, not in the loop thread; the rig locks itself.
-                try:
-                    profile = (load_operator_profile(params.operator.profile, self.config.data_dir)
-                               if params.operator.mode == "profile" else None)
+            profile = None
+            if self.rig is not None and params.operator.mode == "profile":
+                try:  # reading the file: here, not in the loop thread
+                    profile = load_operator_profile(params.operator.profile, self.config.data_dir)
                 except ProfileUnavailable as exc:
                     raise ConflictError(f"operator {exc}") from None
-                self.rig.reset()
-                if profile is not None:
-                    self.rig.start_operator(profile)
             try:
                 self.store.claim_trial(trial_id)  # the database keeps one running trial per station
             except RunConflictError as exc:
                 raise ConflictError(str(exc)) from exc
             try:
-                active = self._call_in_loop(lambda: self._begin(trial_id))
+                active = self._call_in_loop(lambda: self._begin(trial_id, profile))
             except (ConflictError, TimeoutError):
                 self.store.set_trial_state(trial_id, "pending")
                 raise
@@ -448,7 +445,14 @@ class Runtime(RuntimeParams):
             self._loop.rearm_watchdog()
         self._allowed_n = 0.0
 
-    def _begin(self, trial_id: int) -> _ActiveTrial:
+    def _begin(self, trial_id: int, profile: Profile | None) -> _ActiveTrial:
+        # The simulated tool goes back to rest in the same tick as the stack: reset from another thread,
+        # the old stack would see the tool jump 65 mm for a few ticks, kick it, and the trial would start
+        # with a +-6 N swing (measured).
+        if self.rig is not None:
+            self.rig.reset()  # 0.2 ms
+            if profile is not None:
+                self.rig.start_operator(profile)
         self._restart_from_rest()
         params = self._params
         task = TaskProtocol(params.task, surface_position_m=params.tissue.surface_position_mm / 1e3)
@@ -552,9 +556,6 @@ class Runtime(RuntimeParams):
             if self._trial is not None or self.store.running_trial_id() is not None:
                 raise ConflictError("a trial is running; stop it before calibrating")
             rec = CalibrationRecorder(rate_hz=self.config.rate_hz, duration_s=duration_s, amplitude_n=amplitude_n)
-            if self.rig is not None:  # from rest at the start position, as a trial starts
-                self.rig.reset()
-                self.rig.start_calibration()
             self._call_in_loop(lambda: self._switch_calibration(rec))
             try:
                 # The simulated rig runs in lockstep, so a loaded host stretches the wall time.
@@ -566,9 +567,11 @@ class Runtime(RuntimeParams):
             return rec.data()
 
     def _switch_calibration(self, rec: CalibrationRecorder | None) -> None:
-        """Loop thread: start or end a calibration from rest."""
-        if rec is None and self.rig is not None:
+        """Loop thread: start or end a calibration from rest (the simulated tool and the stack in one tick)."""
+        if self.rig is not None:
             self.rig.reset()
+            if rec is not None:
+                self.rig.start_calibration()
         self._restart_from_rest()
         self._calibration = rec
 

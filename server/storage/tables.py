@@ -66,7 +66,7 @@ metric_values = Table(
     Column("state", Text, nullable=False),
     Column("created_at", UtcDateTime, nullable=False),
     Index("metric_values_key_value", "key", "value"),
-    # Covers the cohort view: by metric, state and trainee, in time order, with the value.
+    # Made by revision 0003 for an SQL cohort aggregate that nothing serves any more; a later revision may drop it.
     Index("metric_values_cohort", "key", "state", "subject", "created_at", "value"),
 )
 

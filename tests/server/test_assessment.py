@@ -204,3 +204,9 @@ def test_completed_trials_reads_each_trial_once_and_follows_other_stations(store
     cohort = {row.name: row for row in assessor.cohort().items}
     assert cohort["ann"].trials == 2 and cohort["bob"].trials == 0
     assert len(read) == 3
+    completed(rig2, "bob")  # the cohort's remembered rows follow a new trial, and an expert mark
+    cohort = {row.name: row for row in assessor.cohort().items}
+    assert cohort["ann"].trials == 2 and cohort["bob"].trials == 1 and not cohort["bob"].expert
+    rig2.set_expert(next(s.id for s in rig2.list_subjects() if s.name == "bob"), True)
+    cohort = {row.name: row for row in assessor.cohort().items}
+    assert cohort["bob"].expert and cohort["ann"].trials == 2

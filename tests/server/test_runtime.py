@@ -163,3 +163,30 @@ def test_a_replayed_profile_completes_its_trial(tmp_path: Path) -> None:
         assert done.sample_count >= 150  # ~1 s at 200 Hz
     finally:
         rt.stop()
+
+
+def test_a_trial_after_a_plunge_starts_from_rest_without_a_kick(tmp_path: Path) -> None:
+    # The simulated tool is put back to rest in the loop tick that resets the stack. Reset from the
+    # request thread, the old stack saw the tool jump from the travel stop to the rest position, and the
+    # next trial began with a +-6 N swing (measured); a first trial starts within 1.5 N.
+    from sinusim.server.schemas import SAMPLE_FIELDS
+
+    params = RigParams()
+    store = open_store(f"sqlite:///{tmp_path}/t.db")
+    rt = Runtime(RuntimeConfig(params=params, data_dir=tmp_path), store)
+    rt.start()
+    try:
+        rt.rig.set_params(params.operator.model_copy(update={"mode": "interactive"}))  # type: ignore[union-attr]
+        rt.set_push(8.0)
+        assert wait_until(lambda: (snap := rt.snapshot()) is not None and snap.position_m > 0.04, 30.0)
+        rt.set_push(0.0)
+        trial = store.create_trial(TrialCreate(subject="kick"), rt.params)
+        rt.start_trial(trial.id)
+        assert wait_until(lambda: store.get_trial(trial.id).sample_count >= 100, 30.0)
+        rt.stop_trial(trial.id)
+        u = [row[SAMPLE_FIELDS.index("u_n")] for row in store.samples(trial.id)[:60]]  # the first 0.3 s
+        position = [row[SAMPLE_FIELDS.index("position_m")] for row in store.samples(trial.id)[:3]]
+        assert position[0] == pytest.approx(params.operator.start_position_m, abs=1e-4)
+        assert max(abs(v) for v in u) < 3.0, u
+    finally:
+        rt.stop()

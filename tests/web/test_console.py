@@ -9,6 +9,7 @@ scene is the subject.
 from __future__ import annotations
 
 import json
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -476,6 +477,9 @@ def test_parameter_panel_for_people(wide: tuple[Any, Console], rig: Server, scre
     page.wait_for_timeout(300)
     page.screenshot(path=str(DOCS_IMG / "instructor-1440.png"), full_page=False)
     assert (DOCS_IMG / "instructor-1440.png").stat().st_size < DOCS_MAX_BYTES
+    # A caught script error must not reach the instructor as a message (a removed element did, once).
+    messages = page.eval_on_selector_all("[id$='-msg']", "els => els.map((e) => `${e.id}: ${e.textContent}`)")
+    assert not [m for m in messages if re.search(r"Cannot read|is not a function|is not defined|undefined|null", m)], messages
     assert console.unexpected() == []
 
 

@@ -221,7 +221,6 @@ async function refreshSubjects() {
     const page = await api("/api/subjects");
     subjects = page.items;
     renderSubjects();
-    $("#subject-names").replaceChildren(...page.items.map((s) => Object.assign(document.createElement("option"), { value: s.name })));
     if (!page.total) subjectMsg("No subjects yet.");
     else if ($("#subject-msg").textContent === "No subjects yet.") subjectMsg("");
   } catch (error) {

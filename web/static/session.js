@@ -134,9 +134,10 @@ async function loadSubjects() {
 
 function renderSubjects() {
   const select = $("#session-subject");
-  const chosen = select.value && select.value !== NEW_SUBJECT ? select.value : localStorage.getItem("sinusim.subject") ?? "";
+  // A refresh (e.g. on reconnection) must not take a trainee out of typing a new subject's name.
+  const chosen = select.value || (localStorage.getItem("sinusim.subject") ?? "");
   const names = state.subjects.map((s) => s.name);
-  if (chosen && !names.includes(chosen)) names.push(chosen); // typed in place: created with its first trial
+  if (chosen && chosen !== NEW_SUBJECT && !names.includes(chosen)) names.push(chosen); // typed in place: created with its first trial
   const options = [["", "— no subject —"], ...names.map((n) => {
     const s = state.subjects.find((x) => x.name === n);
     return [n, s ? `${n} · ${s.calibration ? (s.calibration.converged ? "calibrated" : "calibration not converged") : "not calibrated"}` : `${n} · new`];
@@ -170,6 +171,7 @@ async function addSubject() {
   }
   localStorage.setItem("sinusim.subject", name);
   $("#new-subject-name").value = "";
+  $("#session-subject").value = ""; // out of "new subject": the list re-renders with the stored name chosen
   await loadSubjects();
   $("#session-subject").value = name;
   renderSubjectInfo();
