@@ -179,6 +179,19 @@ def _plan(store: Store) -> list[str]:
         return [" ".join(str(c) for c in row[-1:]) for row in conn.execute(text(prefix + sql))]
 
 
+def _after_new_trial(store: Store, assessor: Assessor, *, subject: str, metrics: TrialMetrics | None,
+                     repeats: int) -> dict[str, float]:
+    """The cohort view right after each of ``repeats`` new completed trials of ``subject`` (added untimed)."""
+    times = []
+    for _ in range(repeats):
+        trial = store.create_trial(TrialCreate(subject=subject), RigParams())
+        store.set_trial_state(trial.id, "completed", metrics=metrics)
+        t0 = time.perf_counter()
+        assessor.cohort()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return stats_ms(times)
+
+
 def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int) -> dict[str, Any]:
     seed_trials(store, n_trials=n_trials, n_subjects=n_subjects, n_stations=4)
     # After a server start: a score card reads the experts' trials, the first cohort view every trial, once.
@@ -201,8 +214,13 @@ def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int)
         "score card of one trial": lambda: assessor.trial(some_trial),
         "learning curve of one trainee": lambda: assessor.curve(some_trainee),
     }
-    return {"engine": store.url.engine, "trials": n_trials, "trainees": n_subjects,
-            "cases": {name: _timed(fn, repeats) for name, fn in cases.items()},
+    timed = {name: _timed(fn, repeats) for name, fn in cases.items()}
+    # Unchanged, the cohort's rows are reused; a new trial rebuilds its trainee's row, an expert's all of them.
+    metrics = store.get_trial(some_trial).metrics
+    for who, subject in (("a trainee", "trainee-042"), ("an expert", "trainee-000")):
+        timed[f"cohort view after each new trial of {who}"] = _after_new_trial(
+            store, assessor, subject=subject, metrics=metrics, repeats=repeats)
+    return {"engine": store.url.engine, "trials": n_trials, "trainees": n_subjects, "cases": timed,
             "score_card_first_view_ms": cold_card_ms, "cohort_first_view_ms": cold_ms, "plan": _plan(store)}
 
 

@@ -90,7 +90,8 @@ class CompletedTrials:
     A trial's metrics are written once, when it ends, and parsing 10,000 of them costs seconds, which a
     score card after every trial cannot wait for. So each call reads only the ids of the completed trials
     (from an index) and reads and validates only the new ones; a call for all subjects also forgets the
-    deleted ones (a deleted trial is never among the ids returned). Safe from any thread.
+    deleted ones. A trial id is never reused (SQLite AUTOINCREMENT, PostgreSQL sequences), so an id
+    identifies its metrics for good. Safe from any thread.
     """
 
     def __init__(self, store: Store) -> None:
