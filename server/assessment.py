@@ -24,6 +24,7 @@ from sinusim.controller.assessment.proficiency import (
     ProficiencyRules,
     derive_thresholds,
     judge_trial,
+    judge_verdicts,
     proficiency,
     summarize_metric,
 )
@@ -226,7 +227,7 @@ class Assessor:
 
     def _cohort_row(self, subject: SubjectPublic, trials: list[Scored], *, expert: bool,
                     th: dict[str, DerivedThreshold], rules: ProficiencyRules) -> CohortRowPublic:
-        verdicts = [judge_trial(t.status, t.values, th).verdict for t in trials]
+        verdicts = judge_verdicts([t.status for t in trials], [t.values for t in trials], th)
         complete = [t.values for t in trials if t.status == "complete"]
         summaries = {}
         for spec in METRICS:

@@ -190,6 +190,44 @@ def judge_trial(status: str, values: Mapping[str, float | None],
     return TrialVerdict("fail" if failed else "pass", per, failed)
 
 
+def judge_verdicts(statuses: Sequence[str], values: Sequence[Mapping[str, float | None]],
+                   thresholds: Mapping[str, DerivedThreshold]) -> list[Verdict]:
+    """``judge_trial(...).verdict`` of many trials at once, vectorised over the safety metrics.
+
+    A cohort view re-judges every trial when the thresholds move (10,000 calls of ``judge_trial``
+    took 150 ms); the verdict depends on the safety metrics only.
+    """
+    safety = [s.key for s in METRICS if s.category == "safety"]
+    limits = [thresholds[k].threshold if k in thresholds else None for k in safety]
+    n = len(statuses)
+    if n == 0:
+        return []
+    passed = np.ones(n, dtype=bool)
+    for key, th in zip(safety, limits):
+        if th is None:
+            continue
+        v = np.array([np.nan if (x := row.get(key)) is None else x for row in values], dtype=float)
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(v)
+            if th.lower is not None:
+                ok &= v >= th.lower
+            if th.upper is not None:
+                ok &= v <= th.upper
+        passed &= ok
+    assessed = all(th is not None for th in limits)
+    out: list[Verdict] = []
+    for status, p in zip(statuses, passed):
+        if status == "no_contact":
+            out.append("skipped")
+        elif status != "complete":
+            out.append("incomplete")
+        elif not assessed:
+            out.append("not_assessed")
+        else:
+            out.append("pass" if p else "fail")
+    return out
+
+
 @dataclass(frozen=True)
 class Proficiency:
     """Where a trainee stands: the streak of passing trials now and whether K in a row were reached."""

@@ -14,6 +14,7 @@ from sinusim.controller.assessment.proficiency import (
     Threshold,
     derive_thresholds,
     judge_trial,
+    judge_verdicts,
     median_mad,
     proficiency,
     summarize_metric,
@@ -106,3 +107,19 @@ def test_every_metric_has_a_documented_definition():
     doc = (Path(__file__).resolve().parents[2] / "docs" / "ASSESSMENT.md").read_text(encoding="utf-8")
     for key in METRIC_KEYS:
         assert f"`{key}`" in doc, key
+
+
+@pytest.mark.parametrize("manual", [{}, {"plunge_depth_mm": Threshold(upper=3.0), "overshoot_n": Threshold(lower=0.01, upper=0.2)}])
+def test_judge_verdicts_equals_judge_trial_on_every_kind_of_trial(manual: dict[str, Threshold]) -> None:
+    import random
+
+    rng = random.Random(7)
+    keys = list(METRIC_KEYS)
+    rows = [{k: rng.choice([None, math.nan, rng.uniform(0, 2), rng.uniform(0, 60)]) for k in keys} for _ in range(400)]
+    statuses = [rng.choice(["complete", "complete", "no_contact", "no_fracture"]) for _ in rows]
+    for source in (experts(**{k: [rng.uniform(0, 2) for _ in range(6)] for k in keys}), []):
+        th = derive_thresholds(source, ProficiencyRules(manual=manual))
+        expected = [judge_trial(st, row, th).verdict for st, row in zip(statuses, rows)]
+        assert judge_verdicts(statuses, rows, th) == expected
+        assert len(set(expected)) >= 3  # the cases are mixed, not one verdict for all
+    assert judge_verdicts([], [], th) == []
