@@ -473,6 +473,8 @@ def test_parameter_panel_for_people(wide: tuple[Any, Console], rig: Server, scre
     assert "in use" in cform.locator(".redesign-status").text_content()
     page.click("#preset-list li[data-preset='lab-default'] button:text('Load')")
     page.wait_for_selector('#preset-list li[data-preset="lab-default"] .chip:text-is("active")', timeout=30_000)
+    page.wait_for_function("() => !document.querySelector('#preset-msg').textContent.includes('being redesigned')",
+                           timeout=30_000)  # the note follows the redesign to its end
     page.click("#param-tab-tissue")
     page.wait_for_timeout(300)
     page.screenshot(path=str(DOCS_IMG / "instructor-1440.png"), full_page=False)

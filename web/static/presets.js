@@ -85,6 +85,12 @@ export function initPresets(ctx) {
   $("#preset-form").addEventListener("submit", save);
   $("#btn-defaults").addEventListener("click", resetDefaults);
   onState((state) => {
+    // A load's "being redesigned" note follows the redesign to its end.
+    const note = $("#preset-msg").textContent;
+    if (note.includes("; the controller is being redesigned") && state.redesign?.state !== "running") {
+      msg(note.replace("; the controller is being redesigned", state.redesign?.state === "failed"
+        ? `; the redesign failed, the old controller stays: ${state.redesign.error ?? ""}` : "; the controller is redesigned and in use"));
+    }
     if (JSON.stringify(state.preset) === JSON.stringify(active)) return;
     const reload = state.preset?.name !== active?.name;
     active = state.preset;
