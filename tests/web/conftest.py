@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import struct
 import subprocess
@@ -60,6 +61,20 @@ class Server:
                 return int(resp.status)
         except urllib.error.HTTPError as exc:
             return int(exc.code)
+
+
+class Console:
+    """Console errors and uncaught exceptions of one page; ``expected`` matches the errors a test provokes."""
+
+    def __init__(self, page: Any, expected: re.Pattern[str]) -> None:
+        self.errors: list[str] = []
+        self.expected = expected
+        page.on("console", lambda msg: self.errors.append(msg.text) if msg.type == "error" else None)
+        page.on("pageerror", lambda exc: self.errors.append(f"pageerror: {exc}"))
+
+    def unexpected(self) -> list[str]:
+        """The errors the test did not provoke."""
+        return [e for e in self.errors if not self.expected.search(e)]
 
 
 class ServeProcess:

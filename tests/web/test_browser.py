@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 
 from sinusim.controller.paper import GRAM_FORCE_N
-from tests.web.conftest import REPO, SCREENSHOTS, Server, pixels
+from tests.web.conftest import SCREENSHOTS, Console, Server, pixels
 
 pytestmark = pytest.mark.browser
 
@@ -34,19 +34,6 @@ EXPECTED_ERROR = re.compile(r"Failed to load resource: the server responded with
 SUBJECT = "trainee-1"
 
 
-class Console:
-    """Console errors and uncaught exceptions of one page."""
-
-    def __init__(self, page: Any) -> None:
-        self.errors: list[str] = []
-        page.on("console", lambda msg: self.errors.append(msg.text) if msg.type == "error" else None)
-        page.on("pageerror", lambda exc: self.errors.append(f"pageerror: {exc}"))
-
-    def unexpected(self) -> list[str]:
-        """The errors the test did not provoke."""
-        return [e for e in self.errors if not EXPECTED_ERROR.search(e)]
-
-
 @pytest.fixture(scope="module")
 def interactive(server: Server) -> Server:
     """The simulated operator in interactive mode, so the page's push acts."""
@@ -59,7 +46,7 @@ def open_page(browser: Any, server: Server, width: int, height: int) -> tuple[An
     """A new context and dashboard page with console capture."""
     context = browser.new_context(viewport={"width": width, "height": height}, accept_downloads=True)
     page = context.new_page()
-    console = Console(page)
+    console = Console(page, EXPECTED_ERROR)
     page.goto(server.base + "/")
     page.wait_for_function("() => document.body.dataset.connection === 'online'")
     return context, page, console

@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import DOCS_IMG, REPO, Server, ServeProcess, pixels
+from tests.web.conftest import DOCS_IMG, REPO, Console, Server, ServeProcess, pixels
 
 pytestmark = pytest.mark.browser
 
@@ -68,17 +68,8 @@ CANVAS_BOXES_JS = """
 """
 
 
-class Console:
-    """Console errors and uncaught exceptions of one page (the expected 4xx and offline errors aside)."""
-
-    def __init__(self, page: Any) -> None:
-        self.errors: list[str] = []
-        page.on("console", lambda msg: self.errors.append(msg.text) if msg.type == "error" else None)
-        page.on("pageerror", lambda exc: self.errors.append(f"pageerror: {exc}"))
-
-    def unexpected(self) -> list[str]:
-        noise = ("Failed to load resource", "ERR_CONNECTION_REFUSED", "WebSocket connection")
-        return [e for e in self.errors if not any(n in e for n in noise)]
+#: The expected 4xx responses and, around a restart, the offline errors.
+EXPECTED_ERROR = re.compile(r"Failed to load resource|ERR_CONNECTION_REFUSED|WebSocket connection")
 
 
 
@@ -97,7 +88,7 @@ def open_page(browser: Any, server: Server, *, width: int = 1440, height: int = 
     if hook:
         context.add_init_script(CANVAS_TEXT_HOOK)
     page = context.new_page()
-    console = Console(page)
+    console = Console(page, EXPECTED_ERROR)
     page.goto(server.base + "/")
     page.wait_for_function("() => document.body.dataset.connection === 'online'")
     page.wait_for_selector("#trial-info:not(:text('Connecting'))")

@@ -17,8 +17,8 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import DOCS_IMG, REPO, Server, decode_png, pixels
-from tests.web.test_browser import Console, canvas_png, no_horizontal_overflow, sign_in
+from tests.web.conftest import DOCS_IMG, Console, Server, decode_png, pixels
+from tests.web.test_browser import EXPECTED_ERROR, canvas_png, no_horizontal_overflow, sign_in
 
 pytestmark = pytest.mark.browser
 
@@ -43,7 +43,7 @@ def open_page(browser: Any, server: Server, width: int, height: int) -> tuple[An
         context.route(f"{viser_url}/**", lambda route: route.fulfill(status=200, body="<p>3-D scene off in this test</p>",
                                                                       content_type="text/html"))
     page = context.new_page()
-    console = Console(page)
+    console = Console(page, EXPECTED_ERROR)
     page.goto(server.base + "/")
     page.wait_for_function("() => document.body.dataset.connection === 'online'")
     return context, page, console
