@@ -18,7 +18,7 @@ Per controller and model set it reports, over the operators:
 
 Runs are spread over worker processes (each designs a controller once and
 reuses it for every operator) and, with ``cache_dir``, each finished run is
-stored as JSON under a key of (seed, operator, controller, model, formulation,
+stored as JSON under a key of (seed, operator, the controller's whole tuning,
 rate), so a long run that is stopped resumes where it was.
 """
 
@@ -69,7 +69,10 @@ def run_metrics(res: SimResult) -> dict[str, float | int]:
 
 
 def _key(seed: int, i: int, controller: str, model: str, formulation: str, rate_hz: float) -> str:
-    return hashlib.sha1(f"{seed}|{i}|{controller}|{model}|{formulation}|{rate_hz:g}|v1".encode()).hexdigest()[:16]
+    # The whole tuning is in the key, so a changed default never reuses a run made with the old one.
+    params = ControllerParams(name=controller, model=model, formulation=formulation)  # type: ignore[arg-type]
+    text = f"{seed}|{i}|{rate_hz:g}|{params.model_dump_json()}|v2"
+    return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
 @cache
