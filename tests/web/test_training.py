@@ -149,6 +149,15 @@ def test_two_keyboard_trials_end_by_themselves(wide: tuple[Any, Console], rig: S
     assert has_colour(review_png, MARKER_RGB) > 30, "no fracture marker on the review plot"
     assert has_colour(review_png, FELT_RGB) > 30, "no felt-force curve on the review plot"
     assert "fracture" in page.text_content("#review-phases")
+    # The live plots hold the whole trial that just ended (not the idle seconds since), beside the score card.
+    page.wait_for_selector(f"#live-plot-held:text('Trial {first['id']}, the whole trial')")
+    span = "() => { const x = document.querySelector('#plot-force').plotView.data[0]; return [x[0], x.at(-1)]; }"
+    start_s, end_s = page.evaluate(span)
+    assert start_s < 0.2 and abs(end_s - first["duration_s"]) < 0.5, (start_s, end_s, first["duration_s"])
+    assert page.is_visible("#plot-live") and page.is_hidden("#live-plot-help")
+    assert page.text_content("#plot-force .readout-x").startswith("end ")
+    page.wait_for_timeout(600)
+    assert page.evaluate(span) == [start_s, end_s], "a held trial must not scroll"
 
     page.keyboard.press("n")  # next trial: same subject and condition, stale state cleared
     page.wait_for_selector('#trial-info[data-state="pending"]')
@@ -158,6 +167,8 @@ def test_two_keyboard_trials_end_by_themselves(wide: tuple[Any, Console], rig: S
     page.click("h1")
     page.keyboard.press("Space")
     page.wait_for_selector('#trial-info[data-state="running"]')
+    page.wait_for_selector("#live-plot-held", state="hidden")  # live again at the start
+    assert page.is_hidden("#plot-live") and page.is_visible("#live-plot-help")
     for _ in range(PUSH_PRESSES):
         page.keyboard.press("ArrowUp")
     page.wait_for_selector("#fracture-cue:not([hidden])", timeout=TRIAL_END_MS)
@@ -172,6 +183,10 @@ def test_two_keyboard_trials_end_by_themselves(wide: tuple[Any, Console], rig: S
     second = rig.request("GET", f"/api/trials/{second_id}")
     assert second["subject"] == TRAINEE and second["condition"] == "day 1" and second_id == first["id"] + 1
     assert any(e["detail"].startswith("task done: re") for e in second["events"])
+    page.wait_for_selector(f"#live-plot-held:text('Trial {second_id}, the whole trial')")
+    page.click("#plot-live")  # back to the live window before the next start
+    page.wait_for_selector("#live-plot-held", state="hidden")
+    page.wait_for_function(f"() => document.querySelector('#plot-force').plotView.data[0].at(-1) > {second['duration_s'] + 1}")
     assert no_horizontal_overflow(page)
     assert console.unexpected() == []
 

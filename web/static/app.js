@@ -16,7 +16,7 @@ import { initReview, openReview } from "./review.js";
 import * as session from "./session.js";
 import { onState, serverState, startState } from "./state.js";
 import { onHealth, startStatus } from "./status.js";
-import { onFrame, onWindow, startTelemetry } from "./telemetry.js";
+import { onFrame, onWindow, startTelemetry, WINDOW_S } from "./telemetry.js";
 import { $, $$, announce } from "./ui.js";
 
 const PUSH_STEP_KEYS_N = 0.25;
@@ -150,11 +150,30 @@ function renderPhase(phase) {
 
 // -- live plots -------------------------------------------------------------------
 
+/** The plot bar's note: the live window, or which ended trial the plots hold. */
+function renderPlotHold(held) {
+  const note = $("#live-plot-held");
+  const key = held ? String(held.trialId) : "";
+  if (note.dataset.trial === key) return;
+  note.dataset.trial = key;
+  $("#live-plot-help").hidden = Boolean(held);
+  $("#plot-live").hidden = !held;
+  note.hidden = !held;
+  if (held) {
+    const end = held.t.at(-1) ?? 0;
+    note.textContent = `Trial ${held.trialId}, the whole trial (0–${end.toFixed(1)} s). The plots go live again at the next start.`;
+  }
+}
+
 function startLivePlots() {
   // The felt (tissue) force, and the fracture instant marked on every plot (issue #17).
-  let win = null;
-  const atFracture = () => ({ x: fractureMark(win?.fractureT) });
-  const atFracturePos = () => ({ x: win?.fracturePos == null ? [] : [{ value: win.fracturePos, label: "fracture", color: "#c53030" }] });
+  // Once a trial ends the plots hold that whole trial (the trainee reads it beside the score
+  // card) until the next trial starts or "Show live" is pressed.
+  let shown = null; // what the plots show: the live window or the held trial
+  let ended = null; // the last trial that ended
+  let dismissed = null; // the ended trial left for the live view
+  const atFracture = () => ({ x: fractureMark(shown?.fractureT) });
+  const atFracturePos = () => ({ x: shown?.fracturePos == null ? [] : [{ value: shown.fracturePos, label: "fracture", color: "#c53030" }] });
   const force = linePlot($("#plot-force"), {
     title: "Force", live: true, xLabel: "t [s]", xUnit: "s", yLabel: "force [N]", yRange: [-2, 8], hooks: markersPlugin(atFracture),
     series: [{ label: "operator force", unit: "N", width: 2 }, { label: "felt (tissue) force", unit: "N", color: "#7c3aed", width: 2.5 },
@@ -169,11 +188,19 @@ function startLivePlots() {
     xRange: [-20, 20], yRange: [0, 8], hooks: markersPlugin(atFracturePos), series: [{ label: "force", unit: "N", color: "#8e44ad" }],
   });
   plotControls($("#live-plot-controls"), [force, disp, fd]);
+  $("#plot-live").addEventListener("click", () => {
+    dismissed = ended;
+  });
   onWindow((w) => {
-    win = w;
-    force.setData([w.t, w.force, w.tissue, w.u]);
-    disp.setData([w.t, w.ref, w.pos]);
-    fd.setData([null, [w.pos, w.force]]);
+    if (w.trialId != null) dismissed = null;
+    ended = w.ended;
+    const held = w.trialId == null && ended && ended !== dismissed ? ended : null;
+    shown = held ?? w.view(WINDOW_S);
+    renderPlotHold(held);
+    force.nowWord = disp.nowWord = held ? "end" : "now";
+    force.setData([shown.t, shown.force, shown.tissue, shown.u]);
+    disp.setData([shown.t, shown.ref, shown.pos]);
+    fd.setData([null, [shown.pos, shown.force]]);
   });
   onFrame((frame) => {
     renderPhase(frame.fracture ? "fractured" : frame.phase);

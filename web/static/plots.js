@@ -9,7 +9,8 @@
 //         xRange: [lo, hi], yRange: [lo, hi], integerX, height, hooks }
 // xRange / yRange are the fixed default ranges: the axis shows at least that span and grows
 // (autoscale) only when the data leave it, so sensor noise at rest is not blown up to full scale.
-// PlotView: { plot, setData(data), pause(), resume(), paused, zoomed, resetZoom(), destroy(), el }.
+// PlotView: { plot, setData(data), pause(), resume(), paused, zoomed, resetZoom(), destroy(), el,
+//   nowWord (the readout's word for the latest x, "now" unless set) }.
 // Each view shows its legend as a readout line: the values under the cursor (mouse, or the
 // arrow keys when the plot has focus), else the latest values; that line is also the plot's
 // text alternative (aria-describedby). Drag to zoom (that pauses a live plot); keys + / - zoom,
@@ -213,7 +214,7 @@ export function linePlot(el, opts) {
     if (!data) return;
     const hover = v.plot.cursor.idx;
     const idx = hover != null && hover >= 0 ? hover : lastFinite(data[0]);
-    r.where.textContent = idx < 0 ? "" : `${hover != null && hover >= 0 ? "at" : "now"} ${r.xLabel.replace(/ \[.*\]$/, "")} ${valueText(data[0][idx], r.xUnit)}:`;
+    r.where.textContent = idx < 0 ? "" : `${hover != null && hover >= 0 ? "at" : v.nowWord ?? "now"} ${r.xLabel.replace(/ \[.*\]$/, "")} ${valueText(data[0][idx], r.xUnit)}:`;
     r.values.forEach((b, i) => (b.textContent = valueText(idx < 0 ? null : data[i + 1][idx], r.series[i].unit)));
   };
   return view;

@@ -2,14 +2,19 @@
 //
 //   onFrame(fn)            fn(frame) for every frame (docs/API.md "Telemetry")
 //   onWindow(fn)           fn(win) at most MAX_FPS times a second while frames arrive;
-//                          win has column arrays t, force, u, tissue, ref, pos (mm), phase, trialId
+//                          win.view(s): column arrays t, force, u, tissue, ref, pos (mm), phase of
+//                          the last s seconds, with trialId, fractureT, fracturePos;
+//                          win.trialId: the running trial (or null); win.ended: the last trial that
+//                          ended, whole (same shape as a view), or null
 //   onTelemetryStatus(fn)  fn("connected" | "reconnecting", framesPerSecond)
 //   startTelemetry()       connect (reconnects by itself)
 //
 // The x of the window is the trial's time while a trial runs, else the server's clock; a new
-// trial or a clock that went back starts a new window.
+// trial or a clock that went back starts a new window. A running trial is kept whole (up to
+// MAX_TRIAL_S), so that once it ends the page can show the whole trial, not the idle seconds since.
 
-const WINDOW_S = 10;
+export const WINDOW_S = 10;
+const MAX_TRIAL_S = 300;
 const MAX_FPS = 30;
 const RETRY_MIN_MS = 250;
 const RETRY_MAX_MS = 2000;
@@ -19,6 +24,7 @@ const COLUMNS = ["t", "force", "u", "tissue", "ref", "pos", "phase"];
 class RollingWindow {
   constructor() {
     this.clear();
+    this.ended = null;
   }
 
   clear() {
@@ -32,6 +38,7 @@ class RollingWindow {
     const t = frame.trial_t ?? frame.t;
     const last = this.t[this.t.length - 1];
     if (frame.trial_id !== this.trialId || (last !== undefined && t < last)) {
+      if (this.trialId != null && this.t.length) this.ended = this.view(Infinity);
       this.clear();
       this.trialId = frame.trial_id;
     }
@@ -49,11 +56,25 @@ class RollingWindow {
     }
   }
 
-  trim() {
-    const cutoff = this.t[this.t.length - 1] - WINDOW_S;
+  /** Index of the first frame of the last `seconds`. */
+  since(seconds) {
+    const cutoff = this.t[this.t.length - 1] - seconds;
     let n = 0;
     while (n < this.t.length && this.t[n] < cutoff) n += 1;
+    return n;
+  }
+
+  trim() {
+    const n = this.since(this.trialId == null ? WINDOW_S : MAX_TRIAL_S);
     if (n) for (const key of COLUMNS) this[key].splice(0, n);
+  }
+
+  /** The last `seconds` as a view of its own (copies, so later frames do not change it). */
+  view(seconds) {
+    const n = this.since(seconds);
+    const out = { trialId: this.trialId, fractureT: this.fractureT, fracturePos: this.fracturePos };
+    for (const key of COLUMNS) out[key] = this[key].slice(n);
+    return out;
   }
 }
 
