@@ -19,7 +19,9 @@ function marks() {
   const trainee = view.trial?.metrics?.trainee;
   const phases = trainee?.phases ?? [];
   const bands = phases
-    .map((p, i) => ({ from: p.t_s, to: phases[i + 1]?.t_s ?? view.duration, label: p.phase, color: BAND_COLORS[p.phase] }))
+    // The fracture marker already names the fracture band's start: one label, not two on top of each other.
+    .map((p, i) => ({ from: p.t_s, to: phases[i + 1]?.t_s ?? view.duration, color: BAND_COLORS[p.phase],
+      label: p.phase === "fracture" && trainee?.fracture_t_s != null ? "" : p.phase }))
     .filter((b) => b.color);
   const cursor = [{ value: view.cursor, color: "#1d2330", width: 1.5, dash: [4, 3] }];
   return { bands, x: [...fractureMark(trainee?.fracture_t_s), ...cursor] };
