@@ -18,7 +18,7 @@ Per controller and model set it reports, over the operators:
 
 Runs are spread over worker processes (each designs a controller once and
 reuses it for every operator) and, with ``cache_dir``, each finished run is
-stored as JSON under a key of (seed, operator, the controller's whole tuning,
+stored as JSON under a key of (seed, operator, the whole design input (controller and observer tuning),
 rate), so a long run that is stopped resumes where it was.
 """
 
@@ -69,9 +69,9 @@ def run_metrics(res: SimResult) -> dict[str, float | int]:
 
 
 def _key(seed: int, i: int, controller: str, model: str, formulation: str, rate_hz: float) -> str:
-    # The whole tuning is in the key, so a changed default never reuses a run made with the old one.
-    params = ControllerParams(name=controller, model=model, formulation=formulation)  # type: ignore[arg-type]
-    text = f"{seed}|{i}|{rate_hz:g}|{params.model_dump_json()}|v2"
+    # The whole design input (controller and observer tuning) is in the key, so a changed default never reuses a
+    # run made with the old one.
+    text = f"{seed}|{i}|{rate_hz:g}|{_rig(controller, model, formulation).model_dump_json()}|v3"
     return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
@@ -85,10 +85,14 @@ def _profile(n: int, seed: int, i: int):  # type: ignore[no-untyped-def]
     return operator_profile(_population(n, seed)[i])
 
 
+def _rig(controller: str, model: str, formulation: str) -> RigParams:
+    cp = ControllerParams(name=controller, model=model, formulation=formulation)  # type: ignore[arg-type]
+    return RigParams(controller=cp)
+
+
 @cache
 def _design(controller: str, model: str, formulation: str, rate_hz: float) -> StackDesign:
-    cp = ControllerParams(name=controller, model=model, formulation=formulation)  # type: ignore[arg-type]
-    return design_stack(RigParams(controller=cp), rate_hz=rate_hz, offline=True)
+    return design_stack(_rig(controller, model, formulation), rate_hz=rate_hz, offline=True)
 
 
 def _one(job: tuple[int, int, int, str, str, str, float, str | None]) -> dict[str, Any]:
