@@ -20,6 +20,9 @@ from tests.controller.recorded_states import hard_and_sampled, recorded_run
 TS = 0.005
 #: Offline, as design_stack(offline=True): no wall-clock limit, so the shared host's load cannot fail a solve.
 OFFLINE = MpcParams().model_copy(update={"solver_time_limit_s": math.inf})
+#: Clarabel's tolerance for the reference in the IPM-equality test: tight enough that its first move is accurate to
+#: ~1e-6 N (it ends "optimal_inaccurate" near 1e-11, which cvxpy and the controller accept).
+REFERENCE_TOL = 1e-12
 
 
 @pytest.mark.parametrize(("model", "rho_max"), [("paper", 0.955), ("derived", 0.985)])
@@ -73,12 +76,15 @@ def test_tail_bound_stays_feasible_under_a_large_feed_forward() -> None:
 @pytest.mark.parametrize("formulation", ["offset-free", "paper"])
 def test_ipm_equals_the_reference_on_recorded_closed_loop_states(formulation: str) -> None:
     """On the states of a recorded closed-loop run (paper model, an operator who plunges into the travel stop):
-    where cvxpy/Clarabel solves, the IPM solves too, with the same cost bound to 1e-4 relative and the same first
-    move to 1e-4 N, or 5e-5 of the move where that is larger (the reference's own accuracy at tol 1e-9: measured
-    3.4e-4 N on a 23 N move, 3.8e-4 N on a 12 N move); where the reference fails, both fall back by the same law."""
+    where cvxpy/Clarabel solves, the IPM (shipped tolerance) solves too, with the same cost bound to 1e-4 relative
+    and the same first move to 1e-4 N; where the reference fails, both fall back by the same law.
+
+    The reference runs at ``REFERENCE_TOL``: at the shipped 1e-9 it is the less accurate side (its move shifts
+    by up to 3.6e-4 N on a 12 N move when tightened, the IPM's by 6e-5 N; docs/BENCHMARKS.md)."""
     design, calls = recorded_run("qmm-du-ipm", "paper", formulation)
     tm, p = design.tracking, design.controller.params
-    ref, ipm = design_qmm("qmm-du", tm, p), design_ipm_qmm(tm, p)
+    ref = design_qmm("qmm-du", tm, p.model_copy(update={"solver_tol": REFERENCE_TOL, "solver_max_iter": 500}))
+    ipm = design_ipm_qmm(tm, p)
     if formulation == "offset-free":
         law = design_rt_qmm(tm, p)
         ref.fallback_law = ipm.fallback_law = law
@@ -96,7 +102,7 @@ def test_ipm_equals_the_reference_on_recorded_closed_loop_states(formulation: st
         solved += 1
         assert not b.fallback, (i, b.status)
         assert b.cost_bound == pytest.approx(a.cost_bound, rel=1e-4), i
-        assert abs(b.du - a.du) <= max(1e-4, 5e-5 * abs(a.du)), (i, a.du, b.du)
+        assert abs(b.du - a.du) <= 1e-4, (i, a.du, b.du)
     assert solved >= 20
     if formulation == "paper":
         assert fell_back >= 1  # the collapsed tail makes the hard states infeasible for the reference too
