@@ -63,8 +63,11 @@ class DirectQmmController(QmmController):
     _q_orig: NDArray[np.float64]
 
     def solve_lmi(self, free: NDArray[np.float64], region: int, *, stage_sqrt: float, du_lo: float, du_hi: float,
-                  tail_bound_n: float) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
-        """(phi, y, gamma, du) for the scaled data, or raise ValueError (see ``FastQmmController``)."""
+                  tail_bound_n: float, move_unit: float = 1.0) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
+        """(phi, y, gamma, du) for the scaled data, or raise ValueError (see ``FastQmmController``).
+
+        ``move_unit``: newtons per scaled unit of du (|T xi|), for a solver whose stopping test is on the move.
+        """
         raise NotImplementedError
 
     def step(self, xi: NDArray[np.float64], region: int, *, innovation: NDArray[np.float64], u_offset_n: float,
@@ -91,6 +94,7 @@ class DirectQmmController(QmmController):
                 du_lo=du_lo,
                 du_hi=du_hi,
                 tail_bound_n=max(tail_bound_n, p.tail_bound_min_n) / root,
+                move_unit=root,
             )
             # The first move is the minimiser of the first-step bound for the solver's (Phi, gamma), clipped
             # to its bounds: unique, so every solver returns the same one, and |u| <= u_max is exact.
@@ -247,8 +251,9 @@ class FastQmmController(DirectQmmController):
         du_lo: float,
         du_hi: float,
         tail_bound_n: float,
+        move_unit: float = 1.0,
     ) -> tuple[NDArray[np.float64], NDArray[np.float64], float, float]:
-        """Solve the problem for given data; raise ValueError unless Clarabel solved it.
+        """Solve the problem for given data; raise ValueError unless Clarabel solved it (``move_unit`` unused).
 
         Parameters
         ----------

@@ -423,9 +423,49 @@ def _max_steps(mats: Array, blk: UArray, e32: NDArray[np.float32], first: UArray
 
 
 @numba.njit(**_JIT)
+def move(x: Array, mv: Array, w: Array) -> float:
+    """The polished first move of x, scaled (``QmmController.polish_move``; NaN unless Phi > 0).
+
+    x = (upper triangle of Phi, Y, gamma, du); mv = (r, lo, hi, N per scaled unit, move tolerance [N], extra
+    iterations, free (n), b (n)); w: (n + 2, n) work. du* = clip(-c1 / (r + c2), lo, hi) with P = gamma Phi^-1, c1 = free'P b,
+    c2 = b'P b; with Phi = L L', c1 = gamma (L^-1 free)'(L^-1 b) and c2 = gamma |L^-1 b|^2.
+    """
+    n = w.shape[1]
+    t = 0
+    for i in range(n):
+        for j in range(i, n):
+            w[i, j] = w[j, i] = x[t]
+            t += 1
+    gamma = x[t + n]
+    for j in range(n):  # L in the lower triangle of w[:n]
+        s = w[j, j]
+        for k in range(j):
+            s -= w[j, k] * w[j, k]
+        if not s > 0.0:
+            return math.nan
+        w[j, j] = math.sqrt(s)
+        for i in range(j + 1, n):
+            s = w[i, j]
+            for k in range(j):
+                s -= w[i, k] * w[j, k]
+            w[i, j] = s / w[j, j]
+    c1 = c2 = 0.0
+    for i in range(n):  # w[n] = L^-1 free, w[n + 1] = L^-1 b
+        sf, sb = mv[6 + i], mv[6 + n + i]
+        for k in range(i):
+            sf -= w[i, k] * w[n, k]
+            sb -= w[i, k] * w[n + 1, k]
+        w[n, i], w[n + 1, i] = sf / w[i, i], sb / w[i, i]
+        c1 += w[n, i] * w[n + 1, i]
+        c2 += w[n + 1, i] * w[n + 1, i]
+    return min(max(-gamma * c1 / (mv[0] + gamma * c2), mv[1]), mv[2])
+
+
+@numba.njit(**_JIT)
 def solve(f0: Array, d: Array, c: Array, blk: UArray, fptr: UArray, fp: UArray, fq: UArray, fv: Array,
           mats: Array, xh: Array, mc: Array, mm: Array, vecs: Array, e32: NDArray[np.float32], first: UArray, cand: Array, fvs: Array, fidx: UArray,
-          act: UArray, x: Array, out: Array, max_iter: int, tol: float, start: float, warm: bool, deadline: float) -> int:
+          act: UArray, x: Array, mv: Array, mw: Array, out: Array, max_iter: int, tol: float, start: float, warm: bool,
+          deadline: float) -> int:
     """Solve min c'x s.t. D (F0 + sum x_i F_i) D >= 0 from S = Z = start I; x in place; a status code.
 
     ``warm``: from the given x and S + start I, Z + start I, with S and Z as the last call on these
@@ -434,6 +474,9 @@ def solve(f0: Array, d: Array, c: Array, blk: UArray, fptr: UArray, fp: UArray, 
     f0 is (nb, N, N), d (nb, N) the diagonal congruence, blk (bin, offset, size) per block, and
     F_i's entries of block j are e in [fptr[j m + i], fptr[j m + i + 1]): (fp[e], fq[e]) -> fv[e].
     ``out`` receives the iterations and the final pinf, dinf, gap; ``deadline`` is on ``now``'s clock.
+    Solved also needs the polished move (``move``, data mv, work mw) to have changed by at most mv[4] N in
+    the last iteration, or the tolerance to have held for mv[5] iterations (the module docstring of
+    ``sinusim.controller.mpc.ipm_qmm``).
     """
     m = np.uint64(x.shape[0])
     nblk = np.uint64(blk.shape[0])
@@ -465,7 +508,12 @@ def solve(f0: Array, d: Array, c: Array, blk: UArray, fptr: UArray, fp: UArray, 
         x[:] = 0.0
     status = MAX_ITER
     ap_prev = ad_prev = 1.0
+    du_prev = math.nan
+    held = 0  # iterations the tolerance has held
     for it in range(max_iter + 1):
+        du = move(x, mv, mw)
+        moved = abs(du - du_prev) * mv[3]
+        du_prev = du
         _f_of(x, blk, fptr, fidx, fvs, rp)
         rr = 0.0
         for j in range(nblk):  # Rp = F0 + F(x) - S
@@ -488,7 +536,8 @@ def solve(f0: Array, d: Array, c: Array, blk: UArray, fptr: UArray, fp: UArray, 
         out[1] = pinf
         out[2] = dinf
         out[3] = gap
-        if pinf <= tol and dinf <= tol and gap <= tol:
+        held = held + 1 if pinf <= tol and dinf <= tol and gap <= tol else 0
+        if held > 0 and (moved <= mv[4] or held > mv[5]):
             status = SOLVED
             break
         if it == max_iter or _monotonic() > deadline:

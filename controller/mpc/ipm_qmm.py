@@ -36,6 +36,10 @@ HKM direction and Mehrotra's predictor-corrector:
   R^-1 dZ R^-T (one batched eigvalsh for both); the predictor, which only
   sets the centring parameter, reuses the last iteration's;
 * per tick, a diagonal congruence brings the state-dependent bounds to 1;
+* solved means the tolerance met and the polished first move (``polish_move``, what ``step`` returns)
+  changed by at most ``MOVE_TOL_N`` in the last iteration, or the tolerance held for ``MOVE_EXTRA_IT``
+  more iterations (where the move is not settling, e.g. eq (13) binding): the move is far more sensitive
+  than gamma (on recorded states it still moved by 1e-4 N at gap 1e-9) and converges linearly at the end;
 * a fixed iteration cap and a wall-time limit; ``step`` never raises and
   falls back (``QmmController._fallback``) if the solve is not accepted;
 * warm start (``warm_start``, on by default): each solve starts from the last
@@ -47,7 +51,7 @@ HKM direction and Mehrotra's predictor-corrector:
 
 The iterations run compiled (``sinusim.controller.mpc.ipm_kernel``, numba, without the
 GIL) when numba imports, else, with a logged warning, in numpy
-(``_iterate_numpy``, the reference implementation of the same loop; also
+(``_iterate_numpy`` in ``sinusim.controller.mpc.ipm_iterations``, the reference implementation of the same loop; also
 used while ``profile`` is set, for its phase timers). Both start from the
 same data (``_scaled``) and end in the same acceptance test (``_ipm``).
 
@@ -69,33 +73,15 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import blas, lapack
 
 from sinusim.controller.models.tracking import TrackingModel
 from sinusim.controller.mpc.fast_qmm import DirectQmmController
+from sinusim.controller.mpc.ipm_iterations import COLD_STARTS, MOVE_EXTRA_IT, MOVE_TOL_N, START, WARM_SHIFT, NumpyIterations
 from sinusim.controller.mpc.qmm import MpcParams
-
-try:  # the raw gufuncs: NaN per failed matrix instead of an exception, and no wrapper overhead
-    from numpy.linalg import _umath_linalg as _ul
-
-    _chol, _eigvalsh = _ul.cholesky_lo, _ul.eigvalsh_lo
-except (ImportError, AttributeError):  # pragma: no cover - other numpy builds
-    _chol, _eigvalsh = np.linalg.cholesky, np.linalg.eigvalsh
 
 Array = NDArray[np.float64]
 UArray = NDArray[np.uint64]
 _log = logging.getLogger(__name__)
-_trtri, _trsv = lapack.dtrtri, blas.dtrsv
-#: Starting point S = Z = START I (infeasible start; the scaled data are of order one). On the
-#: recorded states 1, 2, 5, 10 took a median of 11, 11, 12, 11 and at most 15, 13, 13, 13 iterations.
-START = 10.0
-#: Warm start: the last iterate's S and Z plus this times I. On 400 consecutive 200 Hz ticks of the
-#: ``fast`` profile the iterations fell from a median of 12 (p99 13) to 7 (p99 11) for 0.01 and 0.1,
-#: 8 (12) for 1e-3 and 10 (12) for 1; the first move differed from the cold start's by <= 1.4e-4 N.
-WARM_SHIFT = 0.1
-#: Cold starting points S = Z = s I tried in turn when a solve breaks down (a plunge state of a recorded run
-#: ended "numerical" after 16 iterations from 10 and solved from 1).
-COLD_STARTS = (START, 1.0, 100.0)
 
 
 @dataclass
@@ -148,7 +134,7 @@ class _PackedLmi:
     fv: tuple[Array, ...]  # (nnz,): value
 
 
-class IpmQmmController(DirectQmmController):
+class IpmQmmController(NumpyIterations, DirectQmmController):
     """The qmm-du step solved by a dedicated SDP interior-point method (numba kernel, or numpy).
 
     Build with ``design_ipm_qmm``. Reuses the reference's vertices, balancing
@@ -170,13 +156,16 @@ class IpmQmmController(DirectQmmController):
         Wall time of ``warm_up`` [s]: compiling the kernel, or loading it from numba's cache.
     warm_start : bool
         Start each solve from the last accepted one (see the module docstring).
+    move_tol_n : float
+        The stopping test's bound on the last change of the polished move [N] (``MOVE_TOL_N``; inf: off).
     """
 
     def __init__(
         self, tm: TrackingModel, params: MpcParams, *, max_iter: int = 40, tol: float | None = None, time_limit_s: float | None = None,
-        compiled: bool = True, warm_start: bool = True,
+        compiled: bool = True, warm_start: bool = True, move_tol_n: float = MOVE_TOL_N,
     ) -> None:
         self.warm_start = warm_start
+        self.move_tol_n = move_tol_n
         self._warm: dict[bool, tuple[bool, Array]] = {}  # per packing: (compiled, x) of the last accepted solve
         self._sz_warm: dict[bool, Array] = {}  # per packing: the numpy path's last [S; Z]
         self.max_iter = int(min(max_iter, params.solver_max_iter))
@@ -208,6 +197,8 @@ class IpmQmmController(DirectQmmController):
             for lmi in (self._relaxed, self._full):
                 self._work[lmi.with_eq13] = ws.empty(lmi.nb, lmi.N, self.m, max(len(v) for v in lmi.fv))
         self._theta = np.zeros(self._n_theta)
+        self._mv = np.zeros(6 + 2 * n)  # the move data: r, lo, hi, N per unit, move_tol_n, MOVE_EXTRA_IT, free, b
+        self._mw = np.zeros((n + 2, n))
         self._inn = np.zeros(n)
         self.iterations = 0
         self.stats = IpmStats()
@@ -324,7 +315,9 @@ class IpmQmmController(DirectQmmController):
                 x, status = self._iterate_compiled(lmi, region, f0, d, deadline, st, x0, start)
             else:
                 x, status = self._iterate_numpy(lmi, region, f0, d, deadline, st, x0, start)
-            if status in ("max_iter", "time_limit", "numerical") and _almost_solved(st, self.tol):
+            if status == "numerical" and max(st.pinf, st.dinf, st.gap) <= self.tol:
+                status = "solved"  # the tolerance held; the move could not be refined further
+            elif status in ("max_iter", "time_limit", "numerical") and _almost_solved(st, self.tol):
                 status = "inaccurate"  # a looser tolerance met at the cap or at a breakdown
             if status in ("solved", "inaccurate") or status == "time_limit" or (x0 is None and (status != "numerical" or not starts)):
                 break
@@ -363,128 +356,12 @@ class IpmQmmController(DirectQmmController):
         nb, nn = lmi.nb, lmi.N
         x = np.zeros(self.m) if x0 is None else x0.copy()
         code = k.solve(f0.reshape(nb, nn, nn), d.reshape(nb, nn), self._c, lmi.blk, lmi.fptr[region], lmi.fp[region], lmi.fq[region],
-                       lmi.fv[region], ws.mats, ws.xh, ws.mc, ws.mm, ws.vecs, ws.e32, ws.first, ws.cand, ws.fvs, ws.fidx, ws.act, x, ws.out, self.max_iter, self.tol,
+                       lmi.fv[region], ws.mats, ws.xh, ws.mc, ws.mm, ws.vecs, ws.e32, ws.first, ws.cand, ws.fvs, ws.fidx, ws.act, x, self._mv,
+                       self._mw, ws.out, self.max_iter, self.tol,
                        start if x0 is None else WARM_SHIFT, x0 is not None, k.now() + (deadline - time.perf_counter()))
         st.iterations += int(ws.out[0])
         st.pinf, st.dinf, st.gap = float(ws.out[1]), float(ws.out[2]), float(ws.out[3])
         return x, str(k.STATUS[code])
-
-    def _iterate_numpy(self, lmi: _PackedLmi, region: int, f0: Array, d: Array, deadline: float, st: IpmStats,
-                       x0: Array | None, start: float = START) -> tuple[Array, str]:
-        """The interior-point loop in batched numpy (the reference implementation); (x, status).
-
-        Warm (``x0`` given): from x0 and the last [S; Z] of this packing plus ``WARM_SHIFT`` I.
-        """
-        prof = self.profile
-        ph = st.phase_s
-        m, nb, nn = self.m, lmi.nb, lmi.N
-        n_tot = nb * nn
-        c = self._c
-        fmat, fcat = lmi.fmat[region], lmi.fcat[region]
-        d2 = d.reshape(nb, nn)
-        w = d2[:, :, None] * d2[:, None, :]
-        f0 = f0 * w.ravel()
-        fmat = fmat * w.ravel()
-        fcat = (fcat.reshape(nb, nn, m, nn) * w[:, :, None, :]).reshape(nb, nn, m * nn)
-        norm_f0 = 1.0 + float(np.sqrt(f0 @ f0))
-        if x0 is None:
-            x = np.zeros(m)
-            sz = np.tile(np.eye(nn) * start, (2 * nb, 1, 1))  # [S; Z] in one stack, for batched calls
-        else:
-            x = x0.copy()
-            sz = self._sz_warm[lmi.with_eq13] + WARM_SHIFT * np.eye(nn)
-        self._sz_warm[lmi.with_eq13] = sz  # updated in place: the last iterate, for the next warm start
-        s, z = sz[:nb], sz[nb:]
-        dsz = np.empty_like(sz)  # [dS; dZ]
-        tol = self.tol
-        lri = np.empty((2 * nb, nn, nn))
-        it0 = st.iterations
-        status = "max_iter"
-        ap_prev = ad_prev = 1.0
-        for it in range(self.max_iter + 1):
-            t0 = time.perf_counter() if prof else 0.0
-            zf = z.ravel()
-            rp = f0 + x @ fmat - s.ravel()
-            rd = c - fmat @ zf
-            pobj, dobj = float(c @ x), -float(f0 @ zf)
-            st.pinf = float(np.sqrt(rp @ rp)) / norm_f0
-            st.dinf = float(np.sqrt(rd @ rd)) / 2.0  # / (1 + |c|)
-            st.gap = abs(pobj - dobj) / (1.0 + abs(pobj) + abs(dobj))
-            st.iterations = it0 + it
-            if st.pinf <= tol and st.dinf <= tol and st.gap <= tol:
-                status = "solved"
-                break
-            if it == self.max_iter or time.perf_counter() > deadline:
-                status = "max_iter" if it == self.max_iter else "time_limit"
-                break
-            mu = float(s.ravel() @ zf) / n_tot
-            # S = L L', Z = R R' in one batched call; the triangular inverses by LAPACK trtri.
-            lr = _chol(sz)
-            for k in range(2 * nb):
-                lri[k], info = _trtri(lr[k], lower=1)
-                if info != 0:
-                    break
-            if info != 0 or not np.isfinite(lri).all():
-                status = "numerical"
-                break
-            li, r = lri[:nb], lr[nb:]
-            sinv = li.transpose(0, 2, 1) @ li
-            if prof:
-                t0 = _tick(ph, "factor", t0)
-            # Schur complement M = H H', H_i = L^-1 F_i R.
-            h = (li @ fcat).reshape(nb, nn * m, nn) @ r
-            hm = h.reshape(nb, nn, m, nn).transpose(2, 0, 1, 3).reshape(m, -1)
-            lm = _chol(hm @ hm.T)
-            if not np.isfinite(lm).all():
-                status = "numerical"
-                break
-            if prof:
-                t0 = _tick(ph, "schur", t0)
-            rp3 = rp.reshape(nb, nn, nn)
-            srz = sinv @ rp3 @ z  # S^-1 Rp Z
-            # Predictor (sigma = 0).
-            self._direction(lm, fmat, rp3, sinv, z, -srz, dsz)
-            ds, dz = dsz[:nb], dsz[nb:]
-            # sigma from the affine direction at the last corrector's step lengths: exact
-            # predictor steps cost one more batched eigvalsh per iteration (~35 % of one) and
-            # saved one iteration in 12 on the recorded states (median 11 vs 12, max 13 vs 14).
-            if it > 0:
-                ap, ad = ap_prev, ad_prev
-            else:
-                ap, ad = _max_steps(lri, dsz, nb)
-            mu_aff = float(np.vdot(s + min(ap, 1.0) * ds, z + min(ad, 1.0) * dz)) / n_tot
-            sigma = min(1.0, max(0.0, mu_aff / mu)) ** 3
-            if prof:
-                t0 = _tick(ph, "predictor", t0)
-            # Corrector: centring plus Mehrotra's second-order term; exact step lengths.
-            rc = sigma * mu * sinv - sinv @ ds @ dz
-            dx = self._direction(lm, fmat, rp3, sinv, z, rc - srz, dsz)
-            # Exact step lengths (batched Cholesky tests on a grid of 12 steps measured slower).
-            ap, ad = _max_steps(lri, dsz, nb)
-            frac = 0.9 + 0.09 * min(ap, ad, 1.0)  # fraction to the boundary, as in SDPT3 (0.95 + 0.04, 0.98 took more)
-            ap, ad = min(1.0, frac * ap), min(1.0, frac * ad)
-            ap_prev, ad_prev = ap, ad
-            x += ap * dx
-            s += ap * ds
-            z += ad * dz
-            if prof:
-                t0 = _tick(ph, "corrector", t0)
-        return x, status
-
-    def _direction(self, lm: Array, fmat: Array, rp3: Array, sinv: Array, z: Array, w: Array, out: Array) -> Array:
-        """HKM direction into ``out`` = [dS; dZ]; returns dx.
-
-        M dx = F'w - c, dS = F(dx) + Rp, dZ = sym(w - Z - S^-1 F(dx) Z), where w is the
-        complementarity target (sigma mu S^-1, less the corrector term) minus S^-1 Rp Z.
-        """
-        nb, nn = rp3.shape[0], rp3.shape[1]
-        dx = _trsv(lm, _trsv(lm, fmat @ w.ravel() - self._c, lower=1), lower=1, trans=1)
-        fdx = (dx @ fmat).reshape(nb, nn, nn)
-        np.add(fdx, rp3, out=out[:nb])
-        dz = w - z - sinv @ fdx @ z
-        np.add(dz, dz.transpose(0, 2, 1), out=out[nb:])
-        out[nb:] *= 0.5
-        return dx
 
     def warm_up(self) -> None:
         """Compile the kernel, or load it from numba's on-disk cache, by one solve outside the loop.
@@ -513,7 +390,7 @@ class IpmQmmController(DirectQmmController):
 
     # -- online ---------------------------------------------------------------
     def solve_lmi(
-        self, free: Array, region: int, *, stage_sqrt: float, du_lo: float, du_hi: float, tail_bound_n: float
+        self, free: Array, region: int, *, stage_sqrt: float, du_lo: float, du_hi: float, tail_bound_n: float, move_unit: float = 1.0,
     ) -> tuple[Array, Array, float, float]:
         """Solve for given (scaled) data; arguments and result as ``FastQmmController.solve_lmi``.
 
@@ -522,6 +399,9 @@ class IpmQmmController(DirectQmmController):
         n, th = self.n, self._theta
         th[:n] = free
         th[n], th[n + 1], th[n + 2], th[n + 3] = stage_sqrt, du_lo, du_hi, tail_bound_n**2
+        mv = self._mv
+        mv[:6] = self.r, du_lo, du_hi, move_unit, self.move_tol_n, MOVE_EXTRA_IT
+        mv[6 : 6 + n], mv[6 + n :] = free, self.B_v[region][:, 0]
         st = IpmStats()
         self.stats = st
         deadline = time.perf_counter() + self.time_limit_s
@@ -551,16 +431,6 @@ def _almost_solved(st: IpmStats, tol: float) -> bool:
     return max(st.pinf, st.dinf) <= max(100.0 * tol, REDUCED_TOL_FEAS) and st.gap <= max(100.0 * tol, REDUCED_TOL_GAP)
 
 
-def _max_steps(lri: Array, dsz: Array, nb: int) -> tuple[float, float]:
-    """Largest steps keeping S + a dS and Z + a dZ PSD: 1 / -lambda_min(L^-1 dS L^-T) etc. (inf if none)."""
-    b = lri @ dsz @ lri.transpose(0, 2, 1)
-    # Single precision when it is ample: a step length needs a few digits, and the 1 % kept
-    # from the boundary covers the error (~1e-7 |B|); float32 eigvalsh measured ~40 % faster.
-    lam = _eigvalsh(b.astype(np.float32) if np.abs(b).max() <= 1e3 else b)[:, 0]
-    lp, ld = float(lam[:nb].min()), float(lam[nb:].min())
-    return (math.inf if lp >= 0.0 else -1.0 / lp), (math.inf if ld >= 0.0 else -1.0 / ld)
-
-
 @functools.cache
 def _kernel() -> ModuleType | None:
     """``sinusim.controller.mpc.ipm_kernel``, or None (warned once) where numba cannot be imported."""
@@ -572,24 +442,18 @@ def _kernel() -> ModuleType | None:
     return ipm_kernel
 
 
-def _tick(ph: dict[str, float], name: str, t0: float) -> float:
-    t1 = time.perf_counter()
-    ph[name] = ph.get(name, 0.0) + t1 - t0
-    return t1
-
-
 def design_ipm_qmm(
     tm: TrackingModel, params: MpcParams | None = None, *, max_iter: int = 40, tol: float | None = None, time_limit_s: float | None = None,
-    compiled: bool = True, warm_start: bool = True,
+    compiled: bool = True, warm_start: bool = True, move_tol_n: float = MOVE_TOL_N,
 ) -> IpmQmmController:
     """Build the packed LMI data offline and compile (or load) the kernel; ``tol`` and ``time_limit_s`` default to
     ``params.solver_tol`` and ``params.solver_time_limit_s`` (gap and feasibility tolerance, as the reference's Clarabel).
 
     ``compiled=False``: iterate in numpy (the reference implementation); ``warm_start=False``: every solve
-    from the fixed starting point.
+    from the fixed starting point; ``move_tol_n``: see ``IpmQmmController``.
     """
     ctl = IpmQmmController(tm, params if params is not None else MpcParams(), max_iter=max_iter, tol=tol, time_limit_s=time_limit_s,
-                           compiled=compiled, warm_start=warm_start)
+                           compiled=compiled, warm_start=warm_start, move_tol_n=move_tol_n)
     ctl.warm_up()
     ctl.step(np.zeros(ctl.n), 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=1.0)
     ctl.reset()

@@ -88,12 +88,13 @@ def test_zero_state_solves(trio: tuple[QmmController, FastQmmController, IpmQmmC
 @pytest.mark.parametrize("epsilon", [PARAMS.epsilon, 5.0], ids=["relaxed", "eq13"])
 def test_compiled_agrees_with_numpy(tm: TrackingModel, epsilon: float) -> None:
     """The numba kernel runs the numpy loop's algorithm: the same solve up to rounding, on random
-    feasible states of every region (and, at epsilon = 5, through the second pass with eq (13))."""
+    feasible states of every region (and, at epsilon = 5, through the second pass with eq (13)), under the gap
+    test alone: the move test iterates on to where rounding decides the last iterations (see the next test)."""
     pytest.importorskip("numba")
     from sinusim.controller.mpc import ipm_kernel
 
     p = MpcParams.model_construct(**{**PARAMS.model_dump(), "epsilon": epsilon})
-    jit, ref = design_ipm_qmm(tm, p), design_ipm_qmm(tm, p, compiled=False)
+    jit, ref = design_ipm_qmm(tm, p, move_tol_n=math.inf), design_ipm_qmm(tm, p, compiled=False, move_tol_n=math.inf)
     assert jit.compiled and not ref.compiled
     rng = np.random.default_rng(23)
     n_full = 0
@@ -115,6 +116,24 @@ def test_compiled_agrees_with_numpy(tm: TrackingModel, epsilon: float) -> None:
             assert abs(jit.iterations - ref.iterations) <= 1
     assert (n_full > 0) == (epsilon > 1.0)
     assert len(ipm_kernel.solve.signatures) == 1  # one specialisation: nothing compiled in the loop
+
+
+def test_move_test_settles_the_move(tm: TrackingModel) -> None:
+    """With the move test (the default) both paths stop only once the polished move has settled: at the shipped
+    tolerance they agree to 2 MOVE_TOL_N (each within about MOVE_TOL_N of the limit), and the solve takes at
+    least the iterations of the gap test alone."""
+    pytest.importorskip("numba")
+    p = MpcParams(position_weight=1000.0).model_copy(update={"solver_time_limit_s": math.inf})
+    jit, ref = design_ipm_qmm(tm, p, warm_start=False), design_ipm_qmm(tm, p, compiled=False, warm_start=False)
+    gap_only = design_ipm_qmm(tm, p, warm_start=False, move_tol_n=math.inf)
+    rng = np.random.default_rng(29)
+    for k in range(9):
+        kw = random_step_inputs(rng, tm, u_max_n=p.u_max_n)
+        xi = kw.pop("xi")
+        a, b, c = (ctl.step(xi, k % 3, **kw) for ctl in (ref, jit, gap_only))  # type: ignore[arg-type]
+        assert a.status == b.status == c.status == "optimal", (k, jit.stats, ref.stats)
+        assert abs(b.du - a.du) <= 2 * ipm_qmm.MOVE_TOL_N, (k, jit.stats, ref.stats, b.du - a.du)
+        assert jit.iterations >= gap_only.iterations
 
 
 def test_compiled_iteration_cap_and_zero_state(tm: TrackingModel) -> None:
