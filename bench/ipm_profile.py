@@ -13,7 +13,7 @@ from the same run, fallbacks and iteration counts; the same for the kernel alone
 (no other solver between its calls, as in the loop; also the least of the
 repeats per state); its compile (or cache load) time; the IPMs' agreement with the reference (cost bound,
 relative, floored at 1e-6; first move, absolute [N]; ``--tight``: also
-of all four against the reference solved to 1e-9) and the kernel's with the
+of all four against the reference solved to 1e-12) and the kernel's with the
 numpy path (also the iteration counts); and, from a second pass with the
 numpy IPM's phase timers on, where its time goes per iteration.
 """
@@ -111,8 +111,8 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
     out["agreement_jit_vs_numpy_ipm"] = {**agree(*jit_vs_np), "iterations_diff_min": int(diff.min()), "iterations_diff_max": int(diff.max()),
                                          "iterations_equal_fraction": float(np.mean(diff == 0))}
     if tight:
-        # The same states against the reference at 1e-9 (closer to the exact optimum than either).
-        tp = MpcParams(**{**mpc.model_dump(), "solver_tol": 1e-9, "solver_max_iter": 300})
+        # The same states against the reference at 1e-12 (at the shipped 1e-9 its move is off by up to 6.7e-4 N).
+        tp = MpcParams(**{**mpc.model_dump(), "solver_tol": 1e-12, "solver_max_iter": 500})
         exact = design_qmm("qmm-du", ref.tracking, tp)
         errs: dict[str, tuple[list[float], list[float]]] = {k: ([], []) for k in ctls}
         for s in states:
@@ -122,7 +122,7 @@ def run(n_states: int = 300, repeats: int = 1, *, tight: bool = False, alone_rep
                 if not (e.fallback or r.fallback):
                     errs[name][0].append(abs(r.cost_bound - e.cost_bound) / max(abs(e.cost_bound), 1e-6))
                     errs[name][1].append(abs(r.du - e.du))
-        out["agreement_vs_qmm_du_tol_1e-9"] = {k: agree(*v) for k, v in errs.items()}
+        out["agreement_vs_qmm_du_tol_1e-12"] = {k: agree(*v) for k, v in errs.items()}
     # The kernel alone, state after state, as in the loop (interleaved, the other solvers evict its data from the caches).
     # Each state alone_repeats times: all samples, and the least per state (what the solve itself takes,
     # without the machine's interruptions, which hit every solver of a run alike).
@@ -166,7 +166,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=1)
     ap.add_argument("--out", default=None, help="also write the JSON here")
     ap.add_argument("--alone-repeats", type=int, default=3, help="passes of the kernel alone over the states")
-    ap.add_argument("--tight", action="store_true", help="also compare all four with the reference at tolerance 1e-9")
+    ap.add_argument("--tight", action="store_true", help="also compare all four with the reference at tolerance 1e-12")
     a = ap.parse_args()
     res = run(a.states, a.repeats, tight=a.tight, alone_repeats=a.alone_repeats)
     text = json.dumps(res, indent=2, default=float)

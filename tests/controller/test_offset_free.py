@@ -79,8 +79,8 @@ def test_ipm_equals_the_reference_on_recorded_closed_loop_states(formulation: st
     where cvxpy/Clarabel solves, the IPM (shipped tolerance) solves too, with the same cost bound to 1e-4 relative
     and the same first move to 1e-4 N; where the reference fails, both fall back by the same law.
 
-    The reference runs at ``REFERENCE_TOL``: at the shipped 1e-9 it is the less accurate side (its move shifts
-    by up to 3.6e-4 N on a 12 N move when tightened, the IPM's by 6e-5 N; docs/BENCHMARKS.md)."""
+    The reference runs at ``REFERENCE_TOL``: at the shipped 1e-9 its move is off by up to 6.7e-4 N (against
+    itself tightened), more than the IPM's; docs/BENCHMARKS.md has the whole run, where it is not met."""
     design, calls = recorded_run("qmm-du-ipm", "paper", formulation)
     tm, p = design.tracking, design.controller.params
     ref = design_qmm("qmm-du", tm, p.model_copy(update={"solver_tol": REFERENCE_TOL, "solver_max_iter": 500}))
