@@ -118,6 +118,24 @@ def test_compiled_agrees_with_numpy(tm: TrackingModel, epsilon: float) -> None:
     assert len(ipm_kernel.solve.signatures) == 1  # one specialisation: nothing compiled in the loop
 
 
+def test_kernel_move_is_the_polished_move(tm: TrackingModel) -> None:
+    """The kernel's stopping test watches the move ``step`` returns: ``ipm_kernel.move`` = ``polish_move``."""
+    pytest.importorskip("numba")
+    from sinusim.controller.mpc import ipm_kernel
+
+    ipm = design_ipm_qmm(tm, PARAMS)
+    rng = np.random.default_rng(31)
+    n = ipm.n
+    for k in range(12):
+        kw = random_step_inputs(rng, tm, u_max_n=PARAMS.u_max_n)
+        xi = kw.pop("xi")
+        assert ipm.step(xi, k % 3, **kw).status == "optimal"  # type: ignore[arg-type]
+        x, mv = ipm._warm[False][1], ipm._mv
+        phi, _, gamma, _ = ipm._unpack(x)
+        expected = ipm.polish_move(mv[6 : 6 + n], mv[6 + n :], phi, gamma, mv[1], mv[2])
+        assert ipm_kernel.move(x, mv, ipm._mw) == pytest.approx(expected, rel=1e-12, abs=1e-15)
+
+
 def test_move_test_settles_the_move(tm: TrackingModel) -> None:
     """With the move test (the default) both paths stop only once the polished move has settled: at the shipped
     tolerance they agree to 2 MOVE_TOL_N (each within about MOVE_TOL_N of the limit), and the solve takes at
