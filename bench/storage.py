@@ -37,6 +37,7 @@ from sinusim.controller.params import RigParams
 from sinusim.server.assessment import Assessor
 from sinusim.server.schemas import SubjectCreate, TraineeMetricsPublic, TrialCreate, TrialMetrics
 from sinusim.server.storage import SampleWriter, Store, open_store, utc_now
+from sinusim.server.storage.scores import sync_score
 from sinusim.server.storage.tables import metric_values, trials
 from sinusim.server.storage.trials import metric_value_rows
 
@@ -147,6 +148,8 @@ def seed_trials(store: Store, *, n_trials: int, n_subjects: int, n_stations: int
         values = [v for row in conn.execute(select(trials)) for v in metric_value_rows(row)]
         for k in range(0, len(values), 5000):
             conn.execute(insert(metric_values), values[k:k + 5000])
+        for trial_id in conn.execute(select(trials.c.id)).scalars().all():
+            sync_score(conn, trial_id)
     # What autovacuum (PostgreSQL) keeps up in a running lab: statistics, and the visibility map that lets a
     # count use an index-only scan.
     with store.engine.connect().execution_options(isolation_level="AUTOCOMMIT") as conn:
@@ -202,8 +205,8 @@ def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int)
     t1 = time.perf_counter()
     cohort(assessor, n_trials=n_trials)
     cold_card_ms, cold_ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
-    scored = assessor.completed()
-    some_trial, some_trainee = scored[-1].trial.id, next(s.id for s in store.list_subjects() if s.name == scored[0].trial.subject)
+    oldest = store.list_trials(state="completed", order="asc", limit=1).items[0]
+    some_trial, some_trainee = newest, next(s.id for s in store.list_subjects() if s.name == oldest.subject)
     cases = {
         "page (created_at desc)": lambda: store.list_trials(),
         "page sorted by peak_force_n": lambda: store.list_trials(sort="peak_force_n", order="asc"),

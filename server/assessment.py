@@ -13,18 +13,21 @@ import csv
 import io
 import math
 import threading
-from collections.abc import Collection
+from collections.abc import Mapping
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Protocol
 
 from sinusim.controller.assessment.proficiency import (
+    METRIC_KEYS,
     METRICS,
     SPECS,
     DerivedThreshold,
     ProficiencyRules,
+    Threshold,
     derive_thresholds,
+    judge_matrix,
     judge_trial,
-    judge_verdicts,
     proficiency,
     summarize_metric,
 )
@@ -43,7 +46,8 @@ from sinusim.server.schemas import (
     TrialAssessmentPublic,
     TrialPublic,
 )
-from sinusim.server.storage import DuplicateError, Store, TrialSummary
+from sinusim.server.scores import NO_TRIALS, SubjectTrials, TrialScores
+from sinusim.server.storage import DuplicateError, Store
 
 class AssessmentSettings(Protocol):
     """Where the experts and the rules are kept (the store, shared by every station)."""
@@ -71,52 +75,9 @@ def ensure_subject(store: Store, name: str) -> SubjectPublic | None:
         return next(s for s in store.list_subjects() if s.name == name)
 
 
-def _values(trial: TrialSummary) -> dict[str, float | None]:
+def _values(trial: TrialPublic) -> dict[str, float | None]:
     trainee = trial.metrics.trainee if trial.metrics is not None else None
     return {m.key: getattr(trainee, m.key) for m in METRICS} if trainee is not None else {}
-
-
-@dataclass(frozen=True)
-class Scored:
-    """A completed trial with trainee metrics: its summary, trainee status and metric values."""
-
-    trial: TrialSummary
-    status: str
-    values: dict[str, float | None]
-
-
-class CompletedTrials:
-    """The completed trials (of every station) with trainee metrics, oldest first, each read from the store once.
-
-    A trial's metrics are written once, when it ends, and parsing 10,000 of them costs seconds, which a
-    score card after every trial cannot wait for. So each call reads only the ids of the completed trials
-    (from an index) and reads and validates only the new ones; a call for all subjects also forgets the
-    deleted ones. A trial id is never reused (SQLite AUTOINCREMENT, PostgreSQL sequences), so an id
-    identifies its metrics for good. Safe from any thread.
-    """
-
-    def __init__(self, store: Store) -> None:
-        self._store = store
-        self._lock = threading.Lock()
-        self._seen: dict[int, Scored | None] = {}  # None: no trainee metrics, or unreadable
-
-    def __call__(self, *, subjects: Collection[str] | None = None) -> list[Scored]:
-        """Oldest first; ``subjects``: only theirs (and only their trials are read)."""
-        with self._lock:
-            ids = [i for i, subject in self._store.trial_ids(state="completed")
-                   if subjects is None or subject in subjects]
-            fresh = [i for i in ids if i not in self._seen]
-            if fresh:
-                items, unreadable = self._store.trial_summaries(state="completed", ids=fresh)
-                for t in items:
-                    trainee = t.metrics.trainee if t.metrics is not None else None
-                    self._seen[t.id] = Scored(t, trainee.status, _values(t)) if trainee is not None else None
-                for i in unreadable:  # reported once by the store, then left out
-                    self._seen[i] = None
-            if subjects is None:
-                for gone in self._seen.keys() - set(ids):
-                    del self._seen[gone]
-            return [scored for i in ids if (scored := self._seen.get(i)) is not None]
 
 
 def _none_if_nan(value: float) -> float | None:
@@ -133,14 +94,48 @@ def threshold_public(d: DerivedThreshold) -> ThresholdPublic:
     )
 
 
+def _assessment(trial_id: int, subject: str, created_at: datetime, status: str, values: dict[str, float | None],
+                rmsd_percent: float | None, th: dict[str, DerivedThreshold]) -> TrialAssessmentPublic:
+    v = judge_trial(status, values, th)
+    return TrialAssessmentPublic(
+        trial_id=trial_id, subject=subject, created_at=created_at, status=status,
+        verdict=v.verdict, failed_safety=list(v.failed_safety),
+        metrics=[MetricVerdictPublic(key=k, value=values.get(k), passed=v.metrics[k]) for k in values],
+        rmsd_percent=rmsd_percent,
+    )
+
+
+_SAFETY = tuple(m.key for m in METRICS if m.category == "safety")
+
+
+@dataclass(frozen=True)
+class _View:
+    """What one request judges against: the rules, the subjects, the experts, their trials and the thresholds."""
+
+    rules: ProficiencyRules
+    subjects: list[SubjectPublic]
+    expert_ids: set[int]
+    trials: Mapping[str, SubjectTrials]
+    thresholds: dict[str, DerivedThreshold]
+
+    def experts(self) -> list[ExpertPublic]:
+        return [ExpertPublic(subject_id=s.id, name=s.name) for s in self.subjects if s.id in self.expert_ids]
+
+
 class Assessor:
-    """Judges trials and trainees from the store; one per app, safe from any thread."""
+    """Judges trials and trainees from the store; one per app, safe from any thread.
+
+    The trials come from :class:`TrialScores` (read once per server, then only what changed); the
+    thresholds are derived again only when the experts' trials or the rules changed, and a cohort
+    row is rebuilt only when its trials, its expert mark or the thresholds changed.
+    """
 
     def __init__(self, store: Store, settings: AssessmentSettings) -> None:
         self.store = store
         self.settings = settings
-        self.completed = CompletedTrials(store)
-        self._rows_lock = threading.Lock()
+        self.scores = TrialScores(store)
+        self._lock = threading.Lock()
+        self._thresholds: tuple[object, dict[str, DerivedThreshold]] | None = None  # and what they were derived from
         self._rows: dict[str, tuple[object, CohortRowPublic]] = {}  # the cohort's rows and what they were built from
 
     def experts(self) -> list[ExpertPublic]:
@@ -152,36 +147,35 @@ class Assessor:
         self.settings.set_expert(subject_id, expert)
         return self.experts()
 
-    def thresholds(self, completed: list[Scored] | None = None,
-                   ) -> tuple[ProficiencyRules, list[ExpertPublic], dict[str, DerivedThreshold]]:
-        """The rules, the experts and the thresholds derived from their trials (``completed``: already read)."""
+    def _view(self) -> _View:
         rules = self.settings.proficiency_rules()
-        experts = self.experts()
-        names = {e.name for e in experts}
-        scored = self.completed(subjects=names) if completed is None else [t for t in completed if t.trial.subject in names]
-        values = [t.values for t in scored if t.status == "complete"]
-        return rules, experts, derive_thresholds(values, rules)
+        subjects = self.store.list_subjects()
+        expert_ids = self.settings.expert_subject_ids()
+        trials = self.scores()
+        experts = [trials[s.name] for s in subjects if s.id in expert_ids and s.name in trials]
+        key = (rules, [t.version for t in experts])
+        with self._lock:
+            if self._thresholds is None or self._thresholds[0] != key:
+                values = [dict(zip(METRIC_KEYS, r.values)) for t in experts for r in t.rows if r.status == "complete"]
+                self._thresholds = (key, derive_thresholds(values, rules))
+            th = self._thresholds[1]
+        return _View(rules, subjects, expert_ids, trials, th)
 
     def thresholds_public(self) -> ThresholdsPublic:
-        rules, experts, th = self.thresholds()
-        return ThresholdsPublic(rules=rules, experts=experts, items=[threshold_public(th[m.key]) for m in METRICS])
+        view = self._view()
+        return ThresholdsPublic(rules=view.rules, experts=view.experts(),
+                                items=[threshold_public(view.thresholds[m.key]) for m in METRICS])
 
     @staticmethod
-    def judge(trial: TrialSummary | TrialPublic, th: dict[str, DerivedThreshold]) -> TrialAssessmentPublic:
+    def judge(trial: TrialPublic, th: dict[str, DerivedThreshold]) -> TrialAssessmentPublic:
         trainee = trial.metrics.trainee if trial.metrics is not None else None
         if trainee is None:
             raise ValueError(f"trial {trial.id} has no trainee metrics (it never ran, or ran before this version)")
-        values = _values(trial)
-        v = judge_trial(trainee.status, values, th)
-        return TrialAssessmentPublic(
-            trial_id=trial.id, subject=trial.subject, created_at=trial.created_at, status=trainee.status,
-            verdict=v.verdict, failed_safety=list(v.failed_safety),
-            metrics=[MetricVerdictPublic(key=k, value=values.get(k), passed=v.metrics[k]) for k in values],
-            rmsd_percent=trial.metrics.rmsd_percent if trial.metrics is not None else None,
-        )
+        return _assessment(trial.id, trial.subject, trial.created_at, trainee.status, _values(trial),
+                           trial.metrics.rmsd_percent if trial.metrics is not None else None, th)
 
     def trial(self, trial_id: int) -> TrialAssessmentPublic:
-        return self.judge(self.store.get_trial(trial_id), self.thresholds()[2])
+        return self.judge(self.store.get_trial(trial_id), self._view().thresholds)
 
     @staticmethod
     def _proficiency(verdicts: list[str], trial_ids: list[int], rules: ProficiencyRules) -> ProficiencyPublic:
@@ -194,51 +188,57 @@ class Assessor:
 
     def curve(self, subject_id: int) -> CurvePublic:
         subject = self.store.get_subject(subject_id)
-        rules, _, th = self.thresholds()
-        judged = [self.judge(t.trial, th) for t in self.completed(subjects={subject.name})]
+        view = self._view()
+        th = view.thresholds
+        judged = [_assessment(r.trial_id, r.subject, r.created_at, r.status, dict(zip(METRIC_KEYS, r.values)),
+                              r.rmsd_percent, th) for r in view.trials.get(subject.name, NO_TRIALS).rows]
         return CurvePublic(
-            subject_id=subject.id, name=subject.name, expert=subject.id in self.settings.expert_subject_ids(),
-            proficiency=self._proficiency([j.verdict for j in judged], [j.trial_id for j in judged], rules),
+            subject_id=subject.id, name=subject.name, expert=subject.id in view.expert_ids,
+            proficiency=self._proficiency([j.verdict for j in judged], [j.trial_id for j in judged], view.rules),
             thresholds=[threshold_public(th[m.key]) for m in METRICS],
             trials=judged,
         )
 
     def cohort(self) -> CohortPublic:
         """Every trainee's row; a row is rebuilt only when its trials, its expert mark or the thresholds changed."""
-        completed = self.completed()
-        rules, _, th = self.thresholds(completed)
-        th_key = (rules.k_consecutive, tuple((k, d.threshold) for k, d in th.items()))
-        experts = self.settings.expert_subject_ids()
-        by_subject: dict[str, list[Scored]] = {}
-        for scored in completed:
-            by_subject.setdefault(scored.trial.subject, []).append(scored)
+        view = self._view()
+        th_key = (view.rules.k_consecutive, tuple((k, d.threshold) for k, d in view.thresholds.items()))
         rows = []
-        with self._rows_lock:
+        with self._lock:
             memo, self._rows = self._rows, {}
-            for subject in self.store.list_subjects():
-                trials = by_subject.get(subject.name, [])
-                key = (subject.id, subject.id in experts, tuple(t.trial.id for t in trials), th_key)
+            for subject in view.subjects:
+                trials = view.trials.get(subject.name, NO_TRIALS)
+                expert = subject.id in view.expert_ids
+                key = (subject.id, expert, trials.version, th_key)
                 row = memo[subject.name][1] if subject.name in memo and memo[subject.name][0] == key else None
                 if row is None:
-                    row = self._cohort_row(subject, trials, expert=subject.id in experts, th=th, rules=rules)
+                    row = self._cohort_row(subject, trials, expert=expert, th=view.thresholds, rules=view.rules)
                 self._rows[subject.name] = (key, row)
                 rows.append(row)
-        return CohortPublic(metrics=[threshold_public(th[m.key]) for m in METRICS], items=rows)
+        return CohortPublic(metrics=[threshold_public(view.thresholds[m.key]) for m in METRICS], items=rows)
 
-    def _cohort_row(self, subject: SubjectPublic, trials: list[Scored], *, expert: bool,
+    def _cohort_row(self, subject: SubjectPublic, trials: SubjectTrials, *, expert: bool,
                     th: dict[str, DerivedThreshold], rules: ProficiencyRules) -> CohortRowPublic:
-        verdicts = judge_verdicts([t.status for t in trials], [t.values for t in trials], th)
-        complete = [t.values for t in trials if t.status == "complete"]
+        # The verdicts depend on the safety thresholds only, a lower-is-better summary on no threshold at all:
+        # after an expert's trial moved the thresholds, most of a row is still remembered on its trials.
+        verdicts = trials.derived(("verdicts", tuple(th[k].threshold for k in _SAFETY)),
+                                  lambda: judge_matrix(trials.statuses, trials.values, th))
         summaries = {}
         for spec in METRICS:
-            s = summarize_metric(spec.key, [v[spec.key] for v in complete], th[spec.key].threshold)
-            summaries[spec.key] = MetricSummaryPublic(n=s.n, last=s.last, best=s.best,
-                                                      trend_per_trial=s.trend_per_trial, improving=s.improving)
+            threshold = th[spec.key].threshold if spec.direction == "band" else None
+            summaries[spec.key] = trials.derived(("summary", spec.key, threshold),
+                                                 lambda: _summary(spec.key, trials.complete[spec.key], threshold))
         return CohortRowPublic(
-            subject_id=subject.id, name=subject.name, expert=expert, trials=len(trials),
-            last_trial_at=trials[-1].trial.created_at if trials else None,
-            proficiency=self._proficiency(verdicts, [t.trial.id for t in trials], rules), metrics=summaries,
+            subject_id=subject.id, name=subject.name, expert=expert, trials=len(trials.rows),
+            last_trial_at=trials.rows[-1].created_at if trials.rows else None,
+            proficiency=self._proficiency(verdicts, trials.trial_ids, rules), metrics=summaries,
         )
+
+
+def _summary(key: str, values: list[float | None], threshold: Threshold | None) -> MetricSummaryPublic:
+    s = summarize_metric(key, values, threshold)
+    return MetricSummaryPublic(n=s.n, last=s.last, best=s.best, trend_per_trial=s.trend_per_trial,
+                               improving=s.improving)
 
 
 def cohort_csv(cohort: CohortPublic) -> str:

@@ -190,23 +190,26 @@ def judge_trial(status: str, values: Mapping[str, float | None],
     return TrialVerdict("fail" if failed else "pass", per, failed)
 
 
-def judge_verdicts(statuses: Sequence[str], values: Sequence[Mapping[str, float | None]],
-                   thresholds: Mapping[str, DerivedThreshold]) -> list[Verdict]:
+def judge_matrix(statuses: Sequence[str], values: NDArray[np.float64],
+                 thresholds: Mapping[str, DerivedThreshold]) -> list[Verdict]:
     """``judge_trial(...).verdict`` of many trials at once, vectorised over the safety metrics.
 
+    ``values``: one row per trial, one column per ``METRIC_KEYS`` entry, NaN where a value is missing.
     A cohort view re-judges every trial when the thresholds move (10,000 calls of ``judge_trial``
     took 150 ms); the verdict depends on the safety metrics only.
     """
-    safety = [s.key for s in METRICS if s.category == "safety"]
-    limits = [thresholds[k].threshold if k in thresholds else None for k in safety]
     n = len(statuses)
+    if values.shape != (n, len(METRIC_KEYS)):
+        raise ValueError(f"values must be {n} x {len(METRIC_KEYS)}, got {values.shape}")
     if n == 0:
         return []
+    safety = [s.key for s in METRICS if s.category == "safety"]
+    limits = [thresholds[k].threshold if k in thresholds else None for k in safety]
     passed = np.ones(n, dtype=bool)
     for key, th in zip(safety, limits):
         if th is None:
             continue
-        v = np.array([np.nan if (x := row.get(key)) is None else x for row in values], dtype=float)
+        v = values[:, METRIC_KEYS.index(key)]
         with np.errstate(invalid="ignore"):
             ok = np.isfinite(v)
             if th.lower is not None:

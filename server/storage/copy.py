@@ -32,6 +32,7 @@ from sinusim.server.storage.tables import (
     subjects,
     trials,
 )
+from sinusim.server.storage.scores import sync_score
 from sinusim.server.storage.trials import metric_value_rows
 
 _SAMPLE_BATCH = 5000
@@ -83,6 +84,7 @@ def _copy_trial(src: Store, dst: Store, trial: TrialPublic, station: str, report
         conn.execute(trials.update().where(trials.c.id == new_id).values(sample_count=step))
         if values := metric_value_rows(conn.execute(select(trials).where(trials.c.id == new_id)).one()):
             conn.execute(insert(metric_values), values)
+        sync_score(conn, new_id)
         dst._get_trial(conn, new_id)  # noqa: SLF001 - validated as the API reads it, inside the transaction
     report.copied["events"] += len(trial.events)
     report.copied["samples"] += step

@@ -10,12 +10,13 @@ import socket
 
 from sinusim.server.storage.assessment import AssessmentRepo
 from sinusim.server.storage.catalog import CatalogRepo
+from sinusim.server.storage.scores import ScoresRepo
 from sinusim.server.storage.stations import StationsRepo
 from sinusim.server.storage.trials import TrialsRepo
 
 
-class Store(TrialsRepo, CatalogRepo, StationsRepo, AssessmentRepo):
-    """Trials, events, samples, presets, subjects, calibrations, stations and proficiency settings of one database."""
+class Store(TrialsRepo, ScoresRepo, CatalogRepo, StationsRepo, AssessmentRepo):
+    """Trials and their scores, events, samples, presets, subjects, calibrations, stations and proficiency settings."""
 
 
 def default_station_name() -> str:

@@ -8,8 +8,9 @@ on top of the head (docs/ARCHITECTURE.md, "Adding a table").
 
 from __future__ import annotations
 
-from sqlalchemy import Column, Float, ForeignKey, Index, Integer, MetaData, Table, Text, text
+from sqlalchemy import BigInteger, Column, Float, ForeignKey, Index, Integer, MetaData, Table, Text, text
 
+from sinusim.controller.assessment.proficiency import METRIC_KEYS
 from sinusim.server.schemas import SAMPLE_FIELDS
 from sinusim.server.storage.types import JsonDoc, RowIdType, UtcDateTime
 
@@ -54,8 +55,8 @@ events = Table(
 )
 
 # Each numeric (or boolean, as 0/1) metric of a trial as a row, with the trial's fields the listings filter
-# on: sorting 10,000 trials by a metric, or the cohort view's per-trainee statistics, read this narrow table
-# instead of parsing every trial's metrics JSON. Kept by the repository in the transaction that sets the metrics.
+# on: sorting 10,000 trials by a metric reads this narrow table instead of parsing every trial's metrics JSON.
+# Kept by the repository in the transaction that sets the metrics.
 metric_values = Table(
     "metric_values", metadata,
     Column("trial_id", RowIdType, ForeignKey("trials.id", ondelete="CASCADE"), primary_key=True),
@@ -66,8 +67,31 @@ metric_values = Table(
     Column("state", Text, nullable=False),
     Column("created_at", UtcDateTime, nullable=False),
     Index("metric_values_key_value", "key", "value"),
-    # Made by revision 0003 for an SQL cohort aggregate that nothing serves any more; a later revision may drop it.
-    Index("metric_values_cohort", "key", "state", "subject", "created_at", "value"),
+)
+
+# What proficiency reads of a completed trial with trainee metrics, one narrow row each (no JSON), so a server
+# reads 10,000 of them at its start in milliseconds and then only what changed (docs/ARCHITECTURE.md, "Scores").
+# Kept by the repository in the transaction that completes, changes or deletes the trial, which also bumps
+# ``store_counters['trial_scores']`` and stamps the row with the new count (``version``).
+trial_scores = Table(
+    "trial_scores", metadata,
+    Column("trial_id", RowIdType, ForeignKey("trials.id", ondelete="CASCADE"), primary_key=True),
+    Column("version", BigInteger, nullable=False),
+    Column("subject", Text, nullable=False),
+    # The trial's creation time in microseconds since 1970 UTC: an integer reads 10x faster than a time.
+    Column("created_us", BigInteger, nullable=False),
+    Column("status", Text, nullable=False),
+    Column("rmsd_percent", Float),
+    *(Column(key, Float) for key in METRIC_KEYS),
+    Index("trial_scores_version", "version"),
+)
+
+# Named counters bumped by writers in their transaction (a row lock: concurrent writers take turns, so the
+# numbers are handed out in commit order); a reader compares one number to know whether anything changed.
+store_counters = Table(
+    "store_counters", metadata,
+    Column("name", Text, primary_key=True),
+    Column("n", BigInteger, nullable=False),
 )
 
 _SAMPLE_TYPES = {"region": Integer, "phase": Text, "status": Text}

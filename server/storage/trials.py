@@ -11,7 +11,7 @@ is a RecordError when read alone, never a failure of the whole list.
 from __future__ import annotations
 
 import logging
-from collections.abc import Collection, Iterator, Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any, Literal, get_args
@@ -32,6 +32,7 @@ from sinusim.server.schemas import (
 )
 from sinusim.server.storage.base import StoreBase, utc_now, valid_id, validated
 from sinusim.server.storage.errors import NotFoundError, RecordError, RunConflictError
+from sinusim.server.storage.scores import drop_score, sync_score
 from sinusim.server.storage.tables import calibrations, events, metric_values, samples, trials
 
 log = logging.getLogger("sinusim.server.storage")
@@ -39,8 +40,6 @@ log = logging.getLogger("sinusim.server.storage")
 RESTART_EVENT = "server restarted while running"
 _SAMPLE_ROWS: TypeAdapter[list[SampleRow]] = TypeAdapter(list[SampleRow])
 _SAMPLE_COLS = [samples.c[name] for name in SAMPLE_FIELDS]
-#: Ids per ``IN (...)`` query: well under SQLite's and PostgreSQL's bound-parameter limits.
-_ID_CHUNK = 500
 
 # -- sorting -----------------------------------------------------------------------------
 _COLUMN_SORTS: dict[str, ColumnElement[Any]] = {
@@ -168,15 +167,24 @@ class TrialsRepo(StoreBase):
             key = values.c.value
         else:
             key = trials.c.metrics[sort].as_string()
-        direction = (lambda c: c.asc()) if order == "asc" else (lambda c: c.desc())
-        # NULLS LAST only where a value can be missing: on a NOT NULL column it would keep PostgreSQL off the index.
-        first = direction(key).nulls_last() if sort not in _NOT_NULL_SORTS else direction(key)
-        ordering = [first] + ([direction(trials.c.id)] if sort != "id" else [])
-        # Sort the ids alone, then read the page's rows: sorting whole rows (params included) costs 3x more.
-        page = select(trials.c.id).select_from(source).where(where).order_by(*ordering).offset(offset).limit(limit)
         with self._read() as conn:
             total = int(conn.execute(select(func.count()).select_from(trials).where(where)).scalar_one())
+            # A page in the back half is read from the other end (the order reversed, then the page): an offset
+            # costs a scan of the rows it skips, so the last page of 10,000 cost 5x the first.
+            backwards = offset + limit // 2 > total // 2 and offset < total
+            start, count = (max(0, total - offset - limit), min(limit, total - offset)) if backwards else (offset, limit)
+            ascending = (order == "asc") != backwards
+            direction = (lambda c: c.asc()) if ascending else (lambda c: c.desc())
+            # NULLS LAST only where a value can be missing: on a NOT NULL column it would keep PostgreSQL off the
+            # index. Read backwards, the nulls come first.
+            first = direction(key) if sort in _NOT_NULL_SORTS else (
+                direction(key).nulls_first() if backwards else direction(key).nulls_last())
+            ordering = [first] + ([direction(trials.c.id)] if sort != "id" else [])
+            # Sort the ids alone, then read the page's rows: sorting whole rows (params included) costs 3x more.
+            page = select(trials.c.id).select_from(source).where(where).order_by(*ordering).offset(start).limit(count)
             ids = list(conn.execute(page).scalars())
+            if backwards:
+                ids.reverse()
             by_id = {r.id: r for r in conn.execute(select(trials).where(trials.c.id.in_(ids)))} if ids else {}
             rows = [by_id[i] for i in ids if i in by_id]
             trial_events = self._events_of(conn, ids)
@@ -189,31 +197,14 @@ class TrialsRepo(StoreBase):
                 log.warning("skipped in a listing: %s", exc)
         return TrialPage(items, total, unreadable)
 
-    def trial_ids(self, *, state: str) -> list[tuple[int, str]]:
-        """Every trial in ``state`` as (id, subject), oldest first (by creation, then id)."""
-        with self._read() as conn:
-            return [(int(i), str(subject)) for i, subject in conn.execute(
-                select(trials.c.id, trials.c.subject).where(trials.c.state == state)
-                .order_by(trials.c.created_at, trials.c.id))]
-
     def trial_summaries(self, *, subject: str | None = None, station: str | None = None,
-                        state: str | None = None, ids: Collection[int] | None = None,
-                        ) -> tuple[list[TrialSummary], list[int]]:
-        """Every matching trial, oldest first, without params and events; and the ids whose metrics do not validate.
-
-        ``ids`` restricts it to those trials (read in chunks, so any number may be asked for).
-        """
+                        state: str | None = None) -> tuple[list[TrialSummary], list[int]]:
+        """Every matching trial, oldest first, without params and events; and the ids whose metrics do not validate."""
         where = and_(true(), *self._filters(subject=subject, state=state, station=station, since=None, until=None))
         cols = [trials.c.id, trials.c.subject, trials.c.station, trials.c.state, trials.c.created_at,
                 trials.c.duration_s, trials.c.sample_count, trials.c.metrics]
         with self._read() as conn:
-            if ids is None:
-                rows = conn.execute(select(*cols).where(where).order_by(trials.c.created_at, trials.c.id)).all()
-            else:
-                wanted = sorted({int(i) for i in ids if valid_id(i)})
-                rows = [r for k in range(0, len(wanted), _ID_CHUNK) for r in conn.execute(
-                    select(*cols).where(where, trials.c.id.in_(wanted[k:k + _ID_CHUNK])))]
-                rows.sort(key=lambda r: (r.created_at, r.id))
+            rows = conn.execute(select(*cols).where(where).order_by(trials.c.created_at, trials.c.id)).all()
         out, unreadable = [], []
         for r in rows:
             try:
@@ -320,12 +311,15 @@ class TrialsRepo(StoreBase):
                         conn.execute(insert(metric_values), rows)
                 else:
                     conn.execute(update(metric_values).where(metric_values.c.trial_id == trial_id).values(state=state))
+                sync_score(conn, trial_id)
                 return self._get_trial(conn, trial_id)
         except sa_exc.IntegrityError as exc:
             raise RunConflictError(f"station {self.station} already runs a trial") from exc
 
     def delete_trial(self, trial_id: int) -> None:
         with self._write() as conn:
+            if valid_id(trial_id):
+                drop_score(conn, trial_id)
             if not valid_id(trial_id) or conn.execute(trials.delete().where(trials.c.id == trial_id)).rowcount == 0:
                 raise NotFoundError(f"trial {trial_id} not found")
 

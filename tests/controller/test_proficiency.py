@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import numpy as np
 import pytest
 from pydantic import ValidationError
 
@@ -13,8 +14,8 @@ from sinusim.controller.assessment.proficiency import (
     ProficiencyRules,
     Threshold,
     derive_thresholds,
+    judge_matrix,
     judge_trial,
-    judge_verdicts,
     median_mad,
     proficiency,
     summarize_metric,
@@ -110,7 +111,7 @@ def test_every_metric_has_a_documented_definition():
 
 
 @pytest.mark.parametrize("manual", [{}, {"plunge_depth_mm": Threshold(upper=3.0), "overshoot_n": Threshold(lower=0.01, upper=0.2)}])
-def test_judge_verdicts_equals_judge_trial_on_every_kind_of_trial(manual: dict[str, Threshold]) -> None:
+def test_judge_matrix_equals_judge_trial_on_every_kind_of_trial(manual: dict[str, Threshold]) -> None:
     import random
 
     rng = random.Random(7)
@@ -120,6 +121,9 @@ def test_judge_verdicts_equals_judge_trial_on_every_kind_of_trial(manual: dict[s
     for source in (experts(**{k: [rng.uniform(0, 2) for _ in range(6)] for k in keys}), []):
         th = derive_thresholds(source, ProficiencyRules(manual=manual))
         expected = [judge_trial(st, row, th).verdict for st, row in zip(statuses, rows)]
-        assert judge_verdicts(statuses, rows, th) == expected
+        matrix = np.array([[math.nan if row[k] is None else row[k] for k in keys] for row in rows])
+        assert judge_matrix(statuses, matrix, th) == expected
         assert len(set(expected)) >= 3  # the cases are mixed, not one verdict for all
-    assert judge_verdicts([], [], th) == []
+    assert judge_matrix([], np.empty((0, len(keys))), th) == []
+    with pytest.raises(ValueError, match="values must be"):
+        judge_matrix(["complete"], np.empty((1, 2)), th)

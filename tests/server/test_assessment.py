@@ -167,11 +167,10 @@ def test_experts_and_rules_are_stored_and_shared_by_the_stations(store_url: str)
         rig1.set_expert(expert.id, True)
 
 
-def test_completed_trials_reads_each_trial_once_and_follows_other_stations(store_url: str):
+def test_the_scores_read_only_what_changed_and_follow_other_stations(store_url: str):
     from sinusim.server.assessment import Assessor
-    from sinusim.server.storage import open_store
-
     from sinusim.server.schemas import SubjectCreate
+    from sinusim.server.storage import open_store
 
     rig1, rig2 = open_store(store_url, station="rig-1"), open_store(store_url, station="rig-2")
     for name in ("ann", "bob"):
@@ -186,21 +185,27 @@ def test_completed_trials_reads_each_trial_once_and_follows_other_stations(store
 
     first = [completed(rig1, "ann"), completed(rig1, "bob")]
     read: list[int] = []
-    summaries = rig1.trial_summaries
+    changes = rig1.score_changes
 
-    def counting(**kw):  # type: ignore[no-untyped-def]
-        read.extend(kw.get("ids") or [])
-        return summaries(**kw)
+    def counting(since: int):  # type: ignore[no-untyped-def]
+        got = changes(since)
+        if got is not None:
+            read.extend(r.trial_id for r in got.rows)
+        return got
 
-    rig1.trial_summaries = counting  # type: ignore[method-assign]
+    rig1.score_changes = counting  # type: ignore[method-assign]
     assessor = Assessor(rig1, rig1)
-    assert [t.trial.id for t in assessor.completed()] == first
-    assert sorted(read) == sorted(first)
+
+    def ids(name: str | None = None) -> list[int]:
+        trials = assessor.scores()
+        return [i for subject, t in trials.items() if name in (None, subject) for i in t.trial_ids]
+
+    assert sorted(ids()) == sorted(first) and sorted(read) == sorted(first)
     other = completed(rig2, "ann", reaction_s=0.9)  # another station's trial of the same store
-    assert [t.trial.id for t in assessor.completed(subjects={"ann"})] == [first[0], other]
+    assert ids("ann") == [first[0], other]
     assert sorted(read) == sorted([*first, other])  # the first two were not read again
     rig2.delete_trial(first[1])
-    assert [t.trial.id for t in assessor.completed()] == [first[0], other]
+    assert ids("ann") == [first[0], other] and ids("bob") == []
     cohort = {row.name: row for row in assessor.cohort().items}
     assert cohort["ann"].trials == 2 and cohort["bob"].trials == 0
     assert len(read) == 3
@@ -210,3 +215,5 @@ def test_completed_trials_reads_each_trial_once_and_follows_other_stations(store
     rig2.set_expert(next(s.id for s in rig2.list_subjects() if s.name == "bob"), True)
     cohort = {row.name: row for row in assessor.cohort().items}
     assert cohort["bob"].expert and cohort["ann"].trials == 2
+    rig2.set_trial_state(other, "aborted")  # no longer a completed trial: out of the cohort
+    assert {row.name: row.trials for row in assessor.cohort().items} == {"ann": 1, "bob": 1}
