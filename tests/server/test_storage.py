@@ -139,6 +139,28 @@ def test_trials_filters_sort_pages_and_delete(store: Store, store_url: str) -> N
         store.delete_trial(ids[0])
 
 
+def test_every_page_equals_its_slice_of_the_whole_listing(store: Store) -> None:
+    """Pages in the back half are read in the reverse order: the same rows, in the same order."""
+    for i in range(7):
+        trial = store.create_trial(TrialCreate(subject=f"s{i % 3}"), RigParams())
+        if i != 5:  # one trial without metrics: nulls of every metric sort
+            metrics = TrialMetrics(rmsd_percent=None if i == 2 else float(i % 3), max_abs_u=1.0, u_max=10.0,
+                                   constraint_violations=0, fracture_detected=i % 2 == 0, fracture_time_s=None,
+                                   fracture_force_n=None, plunge_depth_mm=None, peak_force_n=float(i // 2),
+                                   solve_ms_median=None, solve_ms_p99=None, fallbacks=0,
+                                   controller="pd" if i % 2 else "mpc", model="derived", rate_hz=200.0)
+            store.set_trial_state(trial.id, "completed", metrics=metrics)
+    for sort in ("created_at", "id", "subject", "rmsd_percent", "peak_force_n", "controller"):
+        for order in ("asc", "desc"):
+            for subject in (None, "s1"):
+                whole = [t.id for t in store.list_trials(sort=sort, order=order, subject=subject, limit=100).items]
+                for offset in range(len(whole) + 2):
+                    for limit in (1, 2, 3, 50):
+                        page = store.list_trials(sort=sort, order=order, subject=subject, offset=offset, limit=limit)
+                        assert [t.id for t in page.items] == whole[offset:offset + limit], (sort, order, offset, limit)
+                        assert page.total == len(whole)
+
+
 def test_ids_beyond_64_bits_are_not_found(store: Store) -> None:
     for big in (2**63, 2**64 + 5, 0, -1):
         with pytest.raises(NotFoundError):

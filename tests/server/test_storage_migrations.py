@@ -16,6 +16,7 @@ from alembic.autogenerate import compare_metadata
 from alembic.runtime.migration import MigrationContext
 from sqlalchemy import create_engine, text
 
+from sinusim.controller.assessment.proficiency import METRIC_KEYS
 from sinusim.controller.params import RigParams
 from sinusim.server.storage import SchemaTooNewError, open_store
 from sinusim.server.storage.migrate import head_revision
@@ -124,7 +125,7 @@ def test_serve_refuses_a_newer_database_in_one_line(tmp_path: Path) -> None:
 
 
 def test_the_migrations_have_one_head() -> None:
-    assert head_revision() == "0004"
+    assert head_revision() == "0005"
 
 
 def test_the_migrations_make_the_tables_the_code_describes(store_url: str) -> None:
@@ -182,3 +183,44 @@ def test_0003_backfills_the_metric_values_of_existing_trials(store_url: str) -> 
     with store.engine.connect() as conn:
         assert {k: v for k, v in conn.execute(text("SELECT key, value FROM metric_values"))} == {
             "peak_force_n": 6.5, "fracture_detected": 1.0}  # numbers and booleans; text is not a value
+
+
+def test_0005_backfills_the_scores_of_existing_trials(store_url: str) -> None:
+    import random
+
+    from alembic import command
+
+    from sinusim.bench.storage import _trainee
+    from sinusim.server.schemas import TrialMetrics
+    from sinusim.server.storage.engine import make_engine, parse_store_url
+    from sinusim.server.storage.migrate import alembic_config
+
+    trainee = _trainee(random.Random(1)).model_dump(mode="json")
+    rig = {"rmsd_percent": 1.5, "max_abs_u": 5.0, "u_max": 10.0, "constraint_violations": 0,
+           "fracture_detected": True, "fracture_time_s": 2.0, "fracture_force_n": 6.0, "plunge_depth_mm": 1.0,
+           "peak_force_n": 7.0, "solve_ms_median": 0.05, "solve_ms_p99": 0.2, "fallbacks": 0, "controller": "pd",
+           "model": "derived", "rate_hz": 1000.0}
+    engine, _ = make_engine(parse_store_url(store_url))
+    cfg = alembic_config()
+    with engine.begin() as conn:
+        cfg.attributes["connection"] = conn
+        command.upgrade(cfg, "0004")
+        for i, (state, metrics) in enumerate([
+                ("completed", {**rig, "trainee": trainee}), ("completed", rig),  # judged; ran before trainee metrics
+                ("aborted", {**rig, "trainee": trainee}), ("completed", {"peak_force_n": "x"}),  # not completed; bad
+                ("completed", {**rig, "trainee": trainee})]):
+            conn.execute(text("INSERT INTO trials (subject, condition, notes, state, created_at, params, metrics, "
+                              "station) VALUES ('ann', '', '', :s, :t, :p, :m, 'rig')"),
+                         {"s": state, "t": f"2026-10-01T10:00:0{5 - i}.000000+00:00",
+                          "p": RigParams().model_dump_json(), "m": json.dumps(metrics)})
+    engine.dispose()
+    store = open_store(store_url, station="rig")
+    assert (store.revision_before, store.revision) == ("0004", head_revision())
+    changes = store.score_changes(0)
+    assert changes is not None and changes.version == 2 and changes.count == 2
+    assert [(r.trial_id, r.version) for r in changes.rows] == [(5, 1), (1, 2)]  # oldest first
+    want = TrialMetrics.model_validate({**rig, "trainee": trainee}).trainee
+    assert changes.rows[1].status == want.status and changes.rows[1].rmsd_percent == 1.5
+    assert changes.rows[1].values == tuple(getattr(want, k) for k in METRIC_KEYS)
+    assert changes.rows[1].created_at == store.get_trial(1).created_at
+    assert store.score_changes(2) is None
