@@ -217,18 +217,10 @@ def judge_matrix(statuses: Sequence[str], values: NDArray[np.float64],
             if th.upper is not None:
                 ok &= v <= th.upper
         passed &= ok
-    assessed = all(th is not None for th in limits)
-    out: list[Verdict] = []
-    for status, p in zip(statuses, passed):
-        if status == "no_contact":
-            out.append("skipped")
-        elif status != "complete":
-            out.append("incomplete")
-        elif not assessed:
-            out.append("not_assessed")
-        else:
-            out.append("pass" if p else "fail")
-    return out
+    status = np.asarray(statuses)
+    judged = np.where(passed, "pass", "fail") if all(th is not None for th in limits) else "not_assessed"
+    out = np.where(status == "no_contact", "skipped", np.where(status != "complete", "incomplete", judged))
+    return out.tolist()  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)

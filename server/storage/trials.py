@@ -11,13 +11,13 @@ is a RecordError when read alone, never a failure of the whole list.
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any, Literal, get_args
 
 from pydantic import TypeAdapter, ValidationError
-from sqlalchemy import ColumnElement, Connection, Row, and_, func, insert, select, true, update
+from sqlalchemy import ColumnElement, Connection, Row, Select, and_, func, insert, select, true, update
 from sqlalchemy import exc as sa_exc
 
 from sinusim.controller.params import RigParams
@@ -109,6 +109,21 @@ def _event_public(row: Row[Any]) -> EventPublic:
     return validated(EventPublic, {"t": row._mapping["t"], "kind": row.kind, "detail": row.detail}, f"event {row.id}")
 
 
+def _run(conn: Connection, ordered: Callable[[bool], Select[Any]], size: int, offset: int, limit: int) -> list[int]:
+    """The ids at ``offset`` .. ``offset + limit`` of a run of ``size`` rows; ``ordered(reverse)`` selects the run.
+
+    Sorts ids alone (then the caller reads the page's rows: sorting whole rows, params included, cost 3x
+    more). A page in the back half is read from the other end, the order reversed: an offset costs a
+    scan of the rows it skips, so the last page of 10,000 cost 5x the first.
+    """
+    if limit <= 0 or offset >= size:
+        return []
+    if offset + limit // 2 <= size // 2:
+        return list(conn.execute(ordered(False).offset(offset).limit(limit)).scalars())
+    count = min(limit, size - offset)
+    return list(conn.execute(ordered(True).offset(size - offset - count).limit(count)).scalars())[::-1]
+
+
 class TrialsRepo(StoreBase):
     """Trials, events and samples."""
 
@@ -135,16 +150,17 @@ class TrialsRepo(StoreBase):
             return self._get_trial(conn, trial_id)
 
     @staticmethod
-    def _filters(*, subject: str | None, state: str | None, station: str | None,
+    def _filters(table: Any = trials, *, subject: str | None, state: str | None, station: str | None,
                  since: datetime | None, until: datetime | None) -> list[ColumnElement[bool]]:
+        """The filters on ``table``: ``trials``, or ``metric_values``, which carries the same columns."""
         where: list[ColumnElement[bool]] = []
-        for column, value in ((trials.c.subject, subject), (trials.c.state, state), (trials.c.station, station)):
+        for column, value in ((table.c.subject, subject), (table.c.state, state), (table.c.station, station)):
             if value is not None:
                 where.append(column == value)
         if since is not None:
-            where.append(trials.c.created_at >= since)
+            where.append(table.c.created_at >= since)
         if until is not None:
-            where.append(trials.c.created_at < until)
+            where.append(table.c.created_at < until)
         return where
 
     def list_trials(
@@ -157,34 +173,36 @@ class TrialsRepo(StoreBase):
             raise ValueError(f"sort must be one of {', '.join(TRIAL_SORT_KEYS)}, got {sort!r}")
         if order not in ("asc", "desc"):
             raise ValueError(f"order must be asc or desc, got {order!r}")
-        where = and_(true(), *self._filters(subject=subject, state=state, station=station, since=since, until=until))
-        source: Any = trials
-        if sort in _COLUMN_SORTS:
-            key = _COLUMN_SORTS[sort]
-        elif _METRIC_KINDS[sort] == "number":  # the narrow table, not each trial's JSON
-            values = metric_values.alias("v")
-            source = trials.outerjoin(values, and_(values.c.trial_id == trials.c.id, values.c.key == sort))
-            key = values.c.value
-        else:
-            key = trials.c.metrics[sort].as_string()
+        filters = {"subject": subject, "state": state, "station": station, "since": since, "until": until}
+        where = and_(true(), *self._filters(**filters))
+
+        def direction(column: ColumnElement[Any], reverse: bool) -> ColumnElement[Any]:
+            return column.asc() if (order == "asc") != reverse else column.desc()
+
+        def nulls_last(column: ColumnElement[Any], reverse: bool) -> ColumnElement[Any]:
+            return direction(column, reverse).nulls_first() if reverse else direction(column, reverse).nulls_last()
+
         with self._read() as conn:
             total = int(conn.execute(select(func.count()).select_from(trials).where(where)).scalar_one())
-            # A page in the back half is read from the other end (the order reversed, then the page): an offset
-            # costs a scan of the rows it skips, so the last page of 10,000 cost 5x the first.
-            backwards = offset + limit // 2 > total // 2 and offset < total
-            start, count = (max(0, total - offset - limit), min(limit, total - offset)) if backwards else (offset, limit)
-            ascending = (order == "asc") != backwards
-            direction = (lambda c: c.asc()) if ascending else (lambda c: c.desc())
-            # NULLS LAST only where a value can be missing: on a NOT NULL column it would keep PostgreSQL off the
-            # index. Read backwards, the nulls come first.
-            first = direction(key) if sort in _NOT_NULL_SORTS else (
-                direction(key).nulls_first() if backwards else direction(key).nulls_last())
-            ordering = [first] + ([direction(trials.c.id)] if sort != "id" else [])
-            # Sort the ids alone, then read the page's rows: sorting whole rows (params included) costs 3x more.
-            page = select(trials.c.id).select_from(source).where(where).order_by(*ordering).offset(start).limit(count)
-            ids = list(conn.execute(page).scalars())
-            if backwards:
-                ids.reverse()
+            if sort in _METRIC_KINDS and _METRIC_KINDS[sort] == "number":
+                # Two runs: the trials with the value, from the narrow table alone (its index walked in order,
+                # filtered on its own copies of the trials' columns), then those without it, by id.
+                v = metric_values
+                has = and_(v.c.key == sort, *self._filters(v, **filters))
+                valued = int(conn.execute(select(func.count()).select_from(v).where(has)).scalar_one())
+                lacking = and_(where, ~select(v.c.trial_id).where(v.c.trial_id == trials.c.id,
+                                                                  v.c.key == sort).exists())
+                ids = _run(conn, lambda rev: select(v.c.trial_id).where(has).order_by(
+                    direction(v.c.value, rev), direction(v.c.trial_id, rev)), valued, offset, limit)
+                ids += _run(conn, lambda rev: select(trials.c.id).where(lacking).order_by(direction(trials.c.id, rev)),
+                            total - valued, max(0, offset - valued), limit - len(ids))
+            else:
+                key = _COLUMN_SORTS[sort] if sort in _COLUMN_SORTS else trials.c.metrics[sort].as_string()
+                # NULLS LAST only where a value can be missing: on a NOT NULL column it would keep PostgreSQL off
+                # the index.
+                first = direction if sort in _NOT_NULL_SORTS else nulls_last
+                ids = _run(conn, lambda rev: select(trials.c.id).where(where).order_by(
+                    first(key, rev), *([direction(trials.c.id, rev)] if sort != "id" else [])), total, offset, limit)
             by_id = {r.id: r for r in conn.execute(select(trials).where(trials.c.id.in_(ids)))} if ids else {}
             rows = [by_id[i] for i in ids if i in by_id]
             trial_events = self._events_of(conn, ids)
@@ -377,6 +395,6 @@ class TrialsRepo(StoreBase):
         """Give this station the trials, events and calibrations of a database from before stations; how many trials."""
         with self._write() as conn:
             n = conn.execute(update(trials).where(trials.c.station == "").values(station=self.station)).rowcount
-            for table in (events, calibrations):
+            for table in (events, calibrations, metric_values):  # metric_values: a listing filters on its copy
                 conn.execute(update(table).where(table.c.station == "").values(station=self.station))
         return int(n)

@@ -150,15 +150,17 @@ def test_every_page_equals_its_slice_of_the_whole_listing(store: Store) -> None:
                                    solve_ms_median=None, solve_ms_p99=None, fallbacks=0,
                                    controller="pd" if i % 2 else "mpc", model="derived", rate_hz=200.0)
             store.set_trial_state(trial.id, "completed", metrics=metrics)
-    for sort in ("created_at", "id", "subject", "rmsd_percent", "peak_force_n", "controller"):
+    store.create_trial(TrialCreate(subject="s1"), RigParams())  # pending, without metrics
+    for sort in ("created_at", "id", "subject", "rmsd_percent", "peak_force_n", "fracture_detected", "controller"):
         for order in ("asc", "desc"):
-            for subject in (None, "s1"):
-                whole = [t.id for t in store.list_trials(sort=sort, order=order, subject=subject, limit=100).items]
+            for where in ({}, {"subject": "s1"}, {"state": "completed"}):
+                whole = [t.id for t in store.list_trials(sort=sort, order=order, limit=100, **where).items]
                 for offset in range(len(whole) + 2):
                     for limit in (1, 2, 3, 50):
-                        page = store.list_trials(sort=sort, order=order, subject=subject, offset=offset, limit=limit)
+                        page = store.list_trials(sort=sort, order=order, offset=offset, limit=limit, **where)
                         assert [t.id for t in page.items] == whole[offset:offset + limit], (sort, order, offset, limit)
                         assert page.total == len(whole)
+    assert [t.id for t in store.list_trials(sort="peak_force_n", order="desc", limit=100).items][-2:] == [8, 6]  # nulls
 
 
 def test_ids_beyond_64_bits_are_not_found(store: Store) -> None:
