@@ -11,10 +11,11 @@ a throwaway PostgreSQL cluster (fsync on, as in production).
   measured just before (the baseline of the same run).
 - **Listing**: 10,000 trials of 100 trainees on 4 stations, with metrics;
   the latency of the trial-table page (default sort, sort by a metric key,
-  one station, one trainee), of the cohort view as the dashboard gets it
-  (every trainee's verdicts, proficiency and metric summaries; its first
-  call after a start apart), of a trial's score card and of a learning
-  curve, with the query plan of the default page.
+  one station, one trainee, the last page), of the cohort view as the
+  dashboard gets it (every trainee's verdicts, proficiency and metric
+  summaries), unchanged and right after a trainee's or an expert's new
+  trial, of a trial's score card and of a learning curve; the first cohort
+  view and score card after a start apart; the query plan of the default page.
 """
 
 from __future__ import annotations
@@ -197,14 +198,21 @@ def _after_new_trial(store: Store, assessor: Assessor, *, subject: str, metrics:
 
 def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int) -> dict[str, Any]:
     seed_trials(store, n_trials=n_trials, n_subjects=n_subjects, n_stations=4)
-    # After a server start: a score card reads the experts' trials, the first cohort view every trial, once.
-    assessor = Assessor(store, store)
+    # After a server start, each first: a score card or a cohort view reads every trial's score row, once.
     newest = store.list_trials(state="completed", limit=1).items[0].id
     t0 = time.perf_counter()
-    assessor.trial(newest)
+    Assessor(store, store).trial(newest)
+    cold_card_ms = (time.perf_counter() - t0) * 1e3
+    t0 = time.perf_counter()
+    cohort(Assessor(store, store), n_trials=n_trials)
+    cold_ms = (time.perf_counter() - t0) * 1e3
+    # What a server does at its start: the warm-up, during which a first view waits; then a first view.
+    assessor = Assessor(store, store)
+    t0 = time.perf_counter()
+    assessor.warm_up().join()
     t1 = time.perf_counter()
     cohort(assessor, n_trials=n_trials)
-    cold_card_ms, cold_ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
+    warm_up_ms, after_warm_up_ms = (t1 - t0) * 1e3, (time.perf_counter() - t1) * 1e3
     oldest = store.list_trials(state="completed", order="asc", limit=1).items[0]
     some_trial, some_trainee = newest, next(s.id for s in store.list_subjects() if s.name == oldest.subject)
     cases = {
@@ -224,7 +232,8 @@ def bench_listing(store: Store, *, n_trials: int, n_subjects: int, repeats: int)
         timed[f"cohort view after each new trial of {who}"] = _after_new_trial(
             store, assessor, subject=subject, metrics=metrics, repeats=repeats)
     return {"engine": store.url.engine, "trials": n_trials, "trainees": n_subjects, "cases": timed,
-            "score_card_first_view_ms": cold_card_ms, "cohort_first_view_ms": cold_ms, "plan": _plan(store)}
+            "score_card_first_view_ms": cold_card_ms, "cohort_first_view_ms": cold_ms, "warm_up_ms": warm_up_ms,
+            "cohort_after_warm_up_ms": after_warm_up_ms, "plan": _plan(store)}
 
 
 def run_store(*, quick: bool, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
@@ -277,9 +286,11 @@ def format_store_report(res: dict[str, Any]) -> str:
             lines.append(f"| {listing['engine']} | {name} | {st['median_ms']:.1f} | {st['p99_ms']:.1f} | "
                          f"{st['max_ms']:.1f} |")
     for listing in res["listing"]:
-        lines.append(f"\n{listing['engine']} after a start: the first score card (reads the experts' trials) "
-                     f"{listing['score_card_first_view_ms']:.0f} ms, then the first cohort view (reads every "
-                     f"trial once) {listing['cohort_first_view_ms']:.0f} ms")
+        lines.append(f"\n{listing['engine']} after a start: without the warm-up, the first request reads every "
+                     f"trial's score row: a score card {listing['score_card_first_view_ms']:.0f} ms, the cohort view "
+                     f"{listing['cohort_first_view_ms']:.0f} ms; the server's warm-up takes "
+                     f"{listing['warm_up_ms']:.0f} ms (a view asked meanwhile waits for it), the first cohort view "
+                     f"after it {listing['cohort_after_warm_up_ms']:.1f} ms")
     for listing in res["listing"]:
         lines += ["", f"{listing['engine']} plan of the default page:", *(f"    {p}" for p in listing["plan"])]
     if "postgresql" in res:

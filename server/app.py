@@ -277,6 +277,7 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
         scene, viser_url = _start_scene(start_scene, runtime, replayer, settings.viser_port)
         app.state.settings, app.state.store, app.state.runtime = settings, store, runtime
         app.state.assessor, app.state.replay = Assessor(store, store), replayer
+        app.state.assessor.warm_up()
         app.state.instructor_token, app.state.telemetry, app.state.viser_url = token, hub, viser_url
         try:
             yield

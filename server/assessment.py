@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import io
+import logging
 import math
 import threading
 from collections.abc import Mapping
@@ -25,11 +26,11 @@ from sinusim.controller.assessment.proficiency import (
     DerivedThreshold,
     ProficiencyRules,
     Threshold,
-    derive_thresholds,
     judge_matrix,
     judge_trial,
     proficiency,
     summarize_metric,
+    thresholds_of_columns,
 )
 from sinusim.server.schemas import (
     CohortPublic,
@@ -47,7 +48,10 @@ from sinusim.server.schemas import (
     TrialPublic,
 )
 from sinusim.server.scores import NO_TRIALS, SubjectTrials, TrialScores
-from sinusim.server.storage import DuplicateError, Store
+from sinusim.server.storage import DuplicateError, StorageError, Store
+
+log = logging.getLogger("sinusim.server.assessment")
+
 
 class AssessmentSettings(Protocol):
     """Where the experts and the rules are kept (the store, shared by every station)."""
@@ -138,6 +142,20 @@ class Assessor:
         self._thresholds: tuple[object, dict[str, DerivedThreshold]] | None = None  # and what they were derived from
         self._rows: dict[str, tuple[object, CohortRowPublic]] = {}  # the cohort's rows and what they were built from
 
+    def warm_up(self) -> threading.Thread:
+        """Read every trial's scores and build the cohort in the background (at a server's start: 10,000 trials
+        take 100-200 ms), so the first view finds them ready; a view asked meanwhile waits for that work."""
+
+        def run() -> None:
+            try:
+                self.cohort()
+            except StorageError as exc:  # the store logged the incident; the first view will try again
+                log.warning("assessment warm-up skipped: %s", exc)
+
+        thread = threading.Thread(target=run, name="assessment-warm-up", daemon=True)
+        thread.start()
+        return thread
+
     def experts(self) -> list[ExpertPublic]:
         ids = self.settings.expert_subject_ids()
         return [ExpertPublic(subject_id=s.id, name=s.name) for s in self.store.list_subjects() if s.id in ids]
@@ -156,8 +174,8 @@ class Assessor:
         key = (rules, [t.version for t in experts])
         with self._lock:
             if self._thresholds is None or self._thresholds[0] != key:
-                values = [dict(zip(METRIC_KEYS, r.values)) for t in experts for r in t.rows if r.status == "complete"]
-                self._thresholds = (key, derive_thresholds(values, rules))
+                columns = {k: [v for t in experts for v in t.complete[k]] for k in METRIC_KEYS}
+                self._thresholds = (key, thresholds_of_columns(columns, rules))
             th = self._thresholds[1]
         return _View(rules, subjects, expert_ids, trials, th)
 

@@ -35,10 +35,10 @@ class SubjectTrials:
         self.rows = sorted(rows, key=lambda r: (r.created_us, r.trial_id))
         self.version = next(_versions)
         self.trial_ids = [r.trial_id for r in self.rows]
-        self.statuses = [r.status for r in self.rows]
+        self.statuses = np.array([r.status for r in self.rows], dtype=str)
         #: One row per trial, one column per METRIC_KEYS entry, NaN where a value is missing (numpy makes None NaN).
         self.values = np.array([r.values for r in self.rows], dtype=float).reshape(len(self.rows), len(METRIC_KEYS))
-        complete = self.values[np.array([s == "complete" for s in self.statuses], dtype=bool)]
+        complete = self.values[self.statuses == "complete"]
         #: The complete trials' values per metric key, what the summaries read (they skip NaN as they skip None).
         self.complete = {key: complete[:, i].tolist() for i, key in enumerate(METRIC_KEYS)}
         self._derived: dict[object, object] = {}

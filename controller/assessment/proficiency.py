@@ -141,9 +141,15 @@ def median_mad(values: Sequence[float | None]) -> tuple[float, float]:
 
 def derive_thresholds(expert_trials: Sequence[Mapping[str, float | None]], rules: ProficiencyRules) -> dict[str, DerivedThreshold]:
     """A threshold per metric from the experts' complete trials (each a mapping metric key -> value)."""
+    return thresholds_of_columns({s.key: [trial.get(s.key) for trial in expert_trials] for s in METRICS}, rules)
+
+
+def thresholds_of_columns(columns: Mapping[str, Sequence[float | None]],
+                          rules: ProficiencyRules) -> dict[str, DerivedThreshold]:
+    """:func:`derive_thresholds` of the experts' complete trials given as one sequence of values per metric key."""
     out: dict[str, DerivedThreshold] = {}
     for spec in METRICS:
-        values = [trial.get(spec.key) for trial in expert_trials]
+        values = columns.get(spec.key, ())
         n = int(_finite(values).size)
         med, mad = median_mad(values)
         margin = max(rules.mad_factor * mad, spec.min_margin) if n else math.nan
@@ -190,7 +196,7 @@ def judge_trial(status: str, values: Mapping[str, float | None],
     return TrialVerdict("fail" if failed else "pass", per, failed)
 
 
-def judge_matrix(statuses: Sequence[str], values: NDArray[np.float64],
+def judge_matrix(statuses: Sequence[str] | NDArray[np.str_], values: NDArray[np.float64],
                  thresholds: Mapping[str, DerivedThreshold]) -> list[Verdict]:
     """``judge_trial(...).verdict`` of many trials at once, vectorised over the safety metrics.
 

@@ -33,9 +33,10 @@ _HEAD = [trial_scores.c.trial_id, trial_scores.c.version, trial_scores.c.subject
 
 
 class ScoreRow(NamedTuple):
-    """One completed trial with trainee metrics as proficiency sees it; ``values`` in ``METRIC_KEYS`` order.
+    """One completed trial with trainee metrics as proficiency sees it: its ``trial_scores`` row, flat.
 
-    A named tuple: 10,000 are made at a server's start, and a frozen dataclass costs 4x more to make.
+    A flat named tuple: 10,000 are made at a server's start, and each object more per row (a frozen
+    dataclass, a nested tuple of values) cost time there and in the garbage collector.
     """
 
     trial_id: int
@@ -44,11 +45,30 @@ class ScoreRow(NamedTuple):
     created_us: int  # the trial's creation time, microseconds since 1970 UTC
     status: str
     rmsd_percent: float | None
-    values: tuple[float | None, ...]
+    # The judged metrics, in METRIC_KEYS order (checked below).
+    plunge_depth_mm: float | None
+    reaction_time_s: float | None
+    overshoot_n: float | None
+    peak_force_n: float | None
+    fracture_force_n: float | None
+    indentation_rate_mm_s: float | None
+    indentation_rate_cv: float | None
+    time_in_contact_s: float | None
+    time_to_fracture_s: float | None
+
+    @property
+    def values(self) -> tuple[float | None, ...]:
+        """The judged metrics in ``METRIC_KEYS`` order."""
+        return self[_FIRST_VALUE:]  # type: ignore[return-value]
 
     @property
     def created_at(self) -> datetime:
         return EPOCH + timedelta(microseconds=self.created_us)
+
+
+_FIRST_VALUE = ScoreRow._fields.index("rmsd_percent") + 1
+if ScoreRow._fields[_FIRST_VALUE:] != METRIC_KEYS:
+    raise RuntimeError(f"ScoreRow's metric fields {ScoreRow._fields[_FIRST_VALUE:]} differ from {METRIC_KEYS}")
 
 
 @dataclass(frozen=True)
@@ -110,11 +130,10 @@ class ScoresRepo(StoreBase):
             if version == since:
                 return None
             # Only up to the counter read above: a row committed meanwhile is read next time, with its number.
-            # Unpacked as tuples, fetched at once: a Row's attributes by name, or a fetch per row, cost 3 us each.
-            rows = [ScoreRow(trial_id, stamp, subject, created_us, status, rmsd, tuple(values))
-                    for trial_id, stamp, subject, created_us, status, rmsd, *values in conn.execute(
-                        select(*_HEAD, *_VALUE_COLS).where(trial_scores.c.version > since,
-                                                          trial_scores.c.version <= version)).all()]
+            # Fetched at once and made straight from each row: a fetch per row, or a Row's attributes by name,
+            # cost 3 us each.
+            rows = [ScoreRow._make(r) for r in conn.execute(select(*_HEAD, *_VALUE_COLS).where(
+                trial_scores.c.version > since, trial_scores.c.version <= version)).all()]
             count = int(conn.execute(select(func.count()).select_from(trial_scores)).scalar_one())
         return ScoreChanges(version, rows, count)
 

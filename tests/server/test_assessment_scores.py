@@ -136,3 +136,21 @@ def test_the_views_from_the_scores_equal_the_reference_on_a_mixed_store(store_ur
     rig2.delete_subject(subjects["bob"].id)  # the subject goes; its trials keep their name, out of the cohort
     _assert_equal(assessor, rig1)
     _assert_equal(Assessor(rig2, rig2), rig2)  # a server started now reads the same
+
+
+def test_the_warm_up_reads_the_scores_before_the_first_view(store_url: str) -> None:
+    store = open_store(store_url, station="rig-1")
+    store.create_subject(SubjectCreate(name="ann"))
+    _trial(store, "ann", _metrics(random.Random(1)))
+    assessor = Assessor(store, store)
+    assessor.warm_up().join()
+    asked: list[int] = []
+    changes = store.score_changes
+
+    def counting(since: int):  # type: ignore[no-untyped-def]
+        asked.append(since)
+        return changes(since)
+
+    store.score_changes = counting  # type: ignore[method-assign]
+    assert [row.trials for row in assessor.cohort().items] == [1]
+    assert asked == [1]  # only whether anything changed since the warm-up's read
