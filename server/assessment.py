@@ -239,17 +239,19 @@ class Assessor:
                     th: dict[str, DerivedThreshold], rules: ProficiencyRules) -> CohortRowPublic:
         # The verdicts depend on the safety thresholds only, a lower-is-better summary on no threshold at all:
         # after an expert's trial moved the thresholds, most of a row is still remembered on its trials.
-        verdicts = trials.derived(("verdicts", tuple(th[k].threshold for k in _SAFETY)),
+        verdicts = trials.derived("verdicts", tuple(th[k].threshold for k in _SAFETY),
                                   lambda: judge_matrix(trials.statuses, trials.values, th))
+        standing = trials.derived("proficiency", (rules.k_consecutive, verdicts),  # moved thresholds, same verdicts
+                                  lambda: self._proficiency(verdicts, trials.trial_ids, rules))
         summaries = {}
         for spec in METRICS:
             threshold = th[spec.key].threshold if spec.direction == "band" else None
-            summaries[spec.key] = trials.derived(("summary", spec.key, threshold),
+            summaries[spec.key] = trials.derived(spec.key, threshold,
                                                  lambda: _summary(spec.key, trials.complete[spec.key], threshold))
         return CohortRowPublic(
             subject_id=subject.id, name=subject.name, expert=expert, trials=len(trials.rows),
-            last_trial_at=trials.rows[-1].created_at if trials.rows else None,
-            proficiency=self._proficiency(verdicts, trials.trial_ids, rules), metrics=summaries,
+            last_trial_at=trials.rows[-1].created_at if trials.rows else None, proficiency=standing,
+            metrics=summaries,
         )
 
 

@@ -41,13 +41,20 @@ class SubjectTrials:
         complete = self.values[self.statuses == "complete"]
         #: The complete trials' values per metric key, what the summaries read (they skip NaN as they skip None).
         self.complete = {key: complete[:, i].tolist() for i, key in enumerate(METRIC_KEYS)}
-        self._derived: dict[object, object] = {}
+        self._derived: dict[object, tuple[object, object]] = {}  # kind -> (key, value)
 
-    def derived(self, key: object, make: Callable[[], T]) -> T:
-        """``make()``, computed once per ``key`` for these trials (a race computes it twice, alike)."""
-        if key not in self._derived:
-            self._derived[key] = make()
-        return self._derived[key]  # type: ignore[return-value]
+    def derived(self, kind: object, key: object, make: Callable[[], T]) -> T:
+        """``make()`` for these trials, remembered per ``kind`` while ``key`` (what else it depends on) stays.
+
+        One value per kind: a trainee who stopped training keeps their trials for good, and the thresholds
+        move with every expert's trial. A race computes a value twice, alike.
+        """
+        known = self._derived.get(kind)
+        if known is not None and known[0] == key:
+            return known[1]  # type: ignore[return-value]
+        value = make()
+        self._derived[kind] = (key, value)
+        return value
 
 
 NO_TRIALS = SubjectTrials([])

@@ -212,17 +212,16 @@ def judge_matrix(statuses: Sequence[str] | NDArray[np.str_], values: NDArray[np.
     safety = [s.key for s in METRICS if s.category == "safety"]
     limits = [thresholds[k].threshold if k in thresholds else None for k in safety]
     passed = np.ones(n, dtype=bool)
-    for key, th in zip(safety, limits):
-        if th is None:
-            continue
-        v = values[:, METRIC_KEYS.index(key)]
-        with np.errstate(invalid="ignore"):
-            ok = np.isfinite(v)
+    with np.errstate(invalid="ignore"):
+        for key, th in zip(safety, limits):
+            if th is None:
+                continue
+            v = values[:, METRIC_KEYS.index(key)]
+            passed &= np.isfinite(v)
             if th.lower is not None:
-                ok &= v >= th.lower
+                passed &= v >= th.lower
             if th.upper is not None:
-                ok &= v <= th.upper
-        passed &= ok
+                passed &= v <= th.upper
     status = np.asarray(statuses)
     judged = np.where(passed, "pass", "fail") if all(th is not None for th in limits) else "not_assessed"
     out = np.where(status == "no_contact", "skipped", np.where(status != "complete", "incomplete", judged))
