@@ -141,9 +141,15 @@ def median_mad(values: Sequence[float | None]) -> tuple[float, float]:
 
 def derive_thresholds(expert_trials: Sequence[Mapping[str, float | None]], rules: ProficiencyRules) -> dict[str, DerivedThreshold]:
     """A threshold per metric from the experts' complete trials (each a mapping metric key -> value)."""
+    return thresholds_of_columns({s.key: [trial.get(s.key) for trial in expert_trials] for s in METRICS}, rules)
+
+
+def thresholds_of_columns(columns: Mapping[str, Sequence[float | None]],
+                          rules: ProficiencyRules) -> dict[str, DerivedThreshold]:
+    """:func:`derive_thresholds` of the experts' complete trials given as one sequence of values per metric key."""
     out: dict[str, DerivedThreshold] = {}
     for spec in METRICS:
-        values = [trial.get(spec.key) for trial in expert_trials]
+        values = columns.get(spec.key, ())
         n = int(_finite(values).size)
         med, mad = median_mad(values)
         margin = max(rules.mad_factor * mad, spec.min_margin) if n else math.nan
@@ -190,42 +196,36 @@ def judge_trial(status: str, values: Mapping[str, float | None],
     return TrialVerdict("fail" if failed else "pass", per, failed)
 
 
-def judge_verdicts(statuses: Sequence[str], values: Sequence[Mapping[str, float | None]],
-                   thresholds: Mapping[str, DerivedThreshold]) -> list[Verdict]:
+def judge_matrix(statuses: Sequence[str] | NDArray[np.str_], values: NDArray[np.float64],
+                 thresholds: Mapping[str, DerivedThreshold]) -> list[Verdict]:
     """``judge_trial(...).verdict`` of many trials at once, vectorised over the safety metrics.
 
+    ``values``: one row per trial, one column per ``METRIC_KEYS`` entry, NaN where a value is missing.
     A cohort view re-judges every trial when the thresholds move (10,000 calls of ``judge_trial``
     took 150 ms); the verdict depends on the safety metrics only.
     """
-    safety = [s.key for s in METRICS if s.category == "safety"]
-    limits = [thresholds[k].threshold if k in thresholds else None for k in safety]
     n = len(statuses)
+    if values.shape != (n, len(METRIC_KEYS)):
+        raise ValueError(f"values must be {n} x {len(METRIC_KEYS)}, got {values.shape}")
     if n == 0:
         return []
+    safety = [s.key for s in METRICS if s.category == "safety"]
+    limits = [thresholds[k].threshold if k in thresholds else None for k in safety]
     passed = np.ones(n, dtype=bool)
-    for key, th in zip(safety, limits):
-        if th is None:
-            continue
-        v = np.array([np.nan if (x := row.get(key)) is None else x for row in values], dtype=float)
-        with np.errstate(invalid="ignore"):
-            ok = np.isfinite(v)
+    with np.errstate(invalid="ignore"):
+        for key, th in zip(safety, limits):
+            if th is None:
+                continue
+            v = values[:, METRIC_KEYS.index(key)]
+            passed &= np.isfinite(v)
             if th.lower is not None:
-                ok &= v >= th.lower
+                passed &= v >= th.lower
             if th.upper is not None:
-                ok &= v <= th.upper
-        passed &= ok
-    assessed = all(th is not None for th in limits)
-    out: list[Verdict] = []
-    for status, p in zip(statuses, passed):
-        if status == "no_contact":
-            out.append("skipped")
-        elif status != "complete":
-            out.append("incomplete")
-        elif not assessed:
-            out.append("not_assessed")
-        else:
-            out.append("pass" if p else "fail")
-    return out
+                passed &= v <= th.upper
+    status = np.asarray(statuses)
+    judged = np.where(passed, "pass", "fail") if all(th is not None for th in limits) else "not_assessed"
+    out = np.where(status == "no_contact", "skipped", np.where(status != "complete", "incomplete", judged))
+    return out.tolist()  # type: ignore[no-any-return]
 
 
 @dataclass(frozen=True)
