@@ -121,7 +121,7 @@ RHO_TOP = 0.995
 def design_disturbance_observer(est: EstimatorModel, rho_per_5ms: float, ts: float) -> ObserverDesign:
     """The certified observer with the disturbance state at the requested decay rate, or the fastest certified one
     on a 0.005 grid up to 0.05 above it (per 5 ms; further is an error): the arm's slow, nearly unobservable mode bounds how fast the augmented
-    error can be certified to decay (about 0.95 with the paper's set, 0.975 with the derived one)."""
+    error can be certified to decay (the paper's set certifies 0.945, the derived one only 0.975)."""
     def design(rho: float) -> ObserverDesign:
         return design_observer(list(est.A), list(est.C), rho=decay_rate_at(rho, ts))
 

@@ -14,6 +14,7 @@ from sinusim.controller.models.tracking import build_tracking_model, estimator_m
 from sinusim.controller.mpc.ipm_qmm import design_ipm_qmm
 from sinusim.controller.mpc.qmm import MpcParams, design_qmm
 from sinusim.controller.mpc.rt_qmm import design_rt_qmm
+from sinusim.controller.params import ObserverParams
 from sinusim.controller.stack import design_disturbance_observer
 from tests.controller.recorded_states import hard_and_sampled, recorded_run
 
@@ -47,6 +48,22 @@ def test_augmented_observer_is_certified_and_estimates_the_disturbance(model: st
         e = x - xh
         assert math.sqrt(e @ obs.P @ e) <= obs.rho ** (k + 1) * v0 * (1 + 1e-9) + 1e-12
     assert xh[-1] == pytest.approx(d, abs=1e-3)
+
+
+def test_default_disturbance_rate_is_the_paper_sets_knee_and_leaves_the_derived_set_alone() -> None:
+    """The default request is certified as asked with the paper's set, with a disturbance gain of the order of the
+    next slower grid rate's (past the knee it multiplies, and the exact MPC limit-cycles, docs/BENCHMARKS.md); the
+    derived set cannot be certified that fast, so its observer is the one its own fastest certified rate gives."""
+    default = ObserverParams().disturbance_decay_rate
+    paper_est = estimator_model(build_tracking_model(model_set("paper")), disturbance=True)
+    obs = design_disturbance_observer(paper_est, default, TS)
+    slower = design_disturbance_observer(paper_est, default + 0.005, TS)
+    assert obs.rho == pytest.approx(default)
+    assert abs(obs.L[-1, 0]) <= 2.0 * abs(slower.L[-1, 0])
+    derived_est = estimator_model(build_tracking_model(model_set("derived")), disturbance=True)
+    derived = design_disturbance_observer(derived_est, default, TS)
+    assert derived.rho > default + 0.02
+    np.testing.assert_array_equal(derived.L, design_disturbance_observer(derived_est, derived.rho, TS).L)
 
 
 def test_tail_bound_stays_feasible_under_a_large_feed_forward() -> None:

@@ -12,6 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 from mcap.reader import make_reader
 
+from sinusim.controller.params import ObserverParams
 from tests.helpers import wait_until
 from tests.server.conftest import AUTH
 
@@ -87,7 +88,7 @@ def test_failed_redesign_keeps_the_old_design_and_reports(fresh_client: TestClie
     assert wait_until(lambda: c.get("/api/health").json()["redesign"]["state"] == "failed", 10.0)
     health = c.get("/api/health").json()
     assert "infeasible" in health["redesign"]["error"] and health["status"] == "degraded"
-    assert c.get("/api/params").json()["observer"]["disturbance_decay_rate"] == 0.95
+    assert c.get("/api/params").json()["observer"]["disturbance_decay_rate"] == ObserverParams().disturbance_decay_rate
     assert c.get("/api/health").json()["controller"]["last_status"] == "optimal"  # still stepping
 
 

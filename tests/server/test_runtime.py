@@ -121,7 +121,7 @@ def test_live_change_and_redesign_are_events_of_the_running_trial(runtime: Runti
     assert runtime._stack.design.params.tissue.surface_position_mm == -4.0  # type: ignore[union-attr]
     assert runtime.update_group("observer", ObserverParams(disturbance_decay_rate=0.06)) == "redesigning"
     assert wait_until(lambda: runtime.redesign.state == "failed", 10.0)
-    assert "infeasible" in runtime.redesign.error and runtime.params.observer.disturbance_decay_rate == 0.95
+    assert "infeasible" in runtime.redesign.error and runtime.params.observer.disturbance_decay_rate == ObserverParams().disturbance_decay_rate
     done = runtime.stop_trial(trial.id)
     details = [(e.kind, e.detail) for e in done.events]
     assert any(k == "params" and d.startswith("tissue:") for k, d in details)
