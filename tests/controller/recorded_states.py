@@ -13,10 +13,11 @@ from sinusim.controller.simulation.operators import draw_population, operator_pr
 from sinusim.controller.stack import StackDesign, design_stack
 
 
-#: The observer the states were recorded with (the request before the 0.945 default), so that the solver guard
-#: keeps its states whatever the tuning. At 0.945 the run passes a plunge state (offset -15 N, gamma 6.6e6) where
-#: the IPM's move is 2.0e-3 N off the reference's 8.134 N (2.5e-4 relative; the reference's own move shifts by
-#: 5.7e-4 N between tol 1e-8 and 1e-9): reported to the IPM's owner, not hidden by a looser tolerance.
+#: The observer the states were recorded with (the request before the 0.945 default), so that this regression guard
+#: keeps its states whatever the tuning. It is not the acceptance of "the IPM equals the reference on every state":
+#: at the 0.945 default the sampled run passes a plunge state (call 815, gamma 6.6e6) where the moves differ by
+#: 3.8e-3 N with the reference's cost bound 4.5e-7 relative lower, and 19 of the run's 1112 calls differ by more
+#: than 1e-4 N (on most of them the IPM's bound is the lower one). docs/BENCHMARKS.md (item 3) has the whole run.
 RECORDED_OBSERVER = ObserverParams(disturbance_decay_rate=0.95)
 
 
