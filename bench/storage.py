@@ -289,7 +289,7 @@ def format_store_report(res: dict[str, Any]) -> str:
         lines.append(f"\n{listing['engine']} after a start: without the warm-up, the first request reads every "
                      f"trial's score row: a score card {listing['score_card_first_view_ms']:.0f} ms, the cohort view "
                      f"{listing['cohort_first_view_ms']:.0f} ms; the server's warm-up takes "
-                     f"{listing['warm_up_ms']:.0f} ms (a view asked meanwhile waits for it), the first cohort view "
+                     f"{listing['warm_up_ms']:.0f} ms (the server accepts requests once it is done), the first cohort view "
                      f"after it {listing['cohort_after_warm_up_ms']:.1f} ms")
     for listing in res["listing"]:
         lines += ["", f"{listing['engine']} plan of the default page:", *(f"    {p}" for p in listing["plan"])]

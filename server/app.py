@@ -55,6 +55,9 @@ log = logging.getLogger(__name__)
 #: for the GIL behind dozens of request threads; the rest of a burst waits on the event loop, costing nothing.
 WORKER_THREADS = 8
 
+#: Longest a start waits for the assessment's warm-up before it accepts requests [s].
+WARM_UP_WAIT_S = 5.0
+
 #: Longest string (and most items of a list or object) a 422 echoes of the input it refused.
 ECHO_MAX = 100
 
@@ -277,7 +280,9 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
         scene, viser_url = _start_scene(start_scene, runtime, replayer, settings.viser_port)
         app.state.settings, app.state.store, app.state.runtime = settings, store, runtime
         app.state.assessor, app.state.replay = Assessor(store, store), replayer
-        app.state.assessor.warm_up()
+        # Requests are accepted once the scores are read (10,000 trials: 0.1-0.3 s), so no view meets the cold
+        # read; a store too large for WARM_UP_WAIT_S goes on warming in the background.
+        await asyncio.to_thread(app.state.assessor.warm_up().join, WARM_UP_WAIT_S)
         app.state.instructor_token, app.state.telemetry, app.state.viser_url = token, hub, viser_url
         try:
             yield
