@@ -255,6 +255,13 @@ def test_pass_and_fail_against_an_expert_then_curve_and_cohort(browser: Any, rig
         assert len(page.query_selector_all("#curve-grid figure")) == 9
         curve_png = canvas_png(page, "#curve-grid figure[data-metric='reaction_time_s']")
         assert has_colour(curve_png, (183, 121, 31), tol=20) > 10, "no threshold line on the learning curve"
+        # Every threshold stays in view beside the values, however far from them; the readout names the trial.
+        for spec in rig.request("GET", "/api/assessment/thresholds")["items"]:
+            low, high = page.evaluate("(k) => { const u = document.querySelector(`#curve-grid figure[data-metric='${k}'] "
+                                      ".curve-plot`).plotView.plot; return [u.scales.y.min, u.scales.y.max]; }", spec["key"])
+            for bound in (spec["lower"], spec["upper"]):
+                assert bound is None or low <= bound <= high, (spec["key"], bound, low, high)
+        assert page.text_content("#curve-grid figure[data-metric='reaction_time_s'] .readout-x") == "last trial 3:"
         page.locator(".curve-card").screenshot(path=str(DOCS_IMG / "learning-curve.png"))
 
         desk.click("#tab-instructor")  # re-reads the cohort

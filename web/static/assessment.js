@@ -102,6 +102,7 @@ function curvePlot(spec) {
   entry = { box, threshold: spec };
   entry.plot = linePlot(box.querySelector(".curve-plot"), {
     title: spec.label, xLabel: "trial", yLabel: spec.unit === "-" ? "" : spec.unit, height: 130, integerX: true,
+    yInclude: () => [entry.threshold.lower, entry.threshold.upper], // the threshold stays in view beside the values
     hooks: markersPlugin(() => {
       const t = entry.threshold;
       const y = [];
@@ -112,6 +113,7 @@ function curvePlot(spec) {
     series: [{ label: "value", unit: spec.unit, color: "#5f6673", points: true }, { label: "pass", unit: spec.unit, color: "#1e7b45", points: true, width: 0 },
       { label: "fail", unit: spec.unit, color: "#c0392b", points: true, width: 0 }],
   });
+  entry.plot.nowWord = "last";
   ctx.curvePlots.set(spec.key, entry);
   return entry;
 }

@@ -6,9 +6,10 @@
 //   PALETTE                           colours for N series (distinct, readable on white)
 //
 // opts: { title, xLabel, yLabel, series: [{ label, unit, color, width, dash, points }],
-//         xRange: [lo, hi], yRange: [lo, hi], integerX, height, hooks }
+//         xRange: [lo, hi], yRange: [lo, hi], yInclude, integerX, height, hooks }
 // xRange / yRange are the fixed default ranges: the axis shows at least that span and grows
 // (autoscale) only when the data leave it, so sensor noise at rest is not blown up to full scale.
+// yInclude() returns values the y axis must also show (a threshold line beside the data).
 // PlotView: { plot, setData(data), pause(), resume(), paused, zoomed, resetZoom(), destroy(), el,
 //   nowWord (the readout's word for the latest x, "now" unless set) }.
 // Each view shows its legend as a readout line: the values under the cursor (mouse, or the
@@ -46,9 +47,14 @@ function axis(label, extra = {}) {
 }
 
 /** A range that never shows less than [lo, hi]; it widens, padded, only when the data leave it. */
-function floorRange(view, lo, hi) {
+function floorRange(view, lo, hi, include = null) {
   return (u, min, max) => {
     if (view.zoomed && min != null && max != null && min < max) return [min, max];
+    for (const w of include?.() ?? []) {
+      if (!Number.isFinite(w)) continue;
+      min = min == null || !Number.isFinite(min) ? w : Math.min(min, w);
+      max = max == null || !Number.isFinite(max) ? w : Math.max(max, w);
+    }
     if (min == null || max == null || !Number.isFinite(min) || !Number.isFinite(max)) return [lo ?? 0, hi ?? 1];
     if (lo == null || hi == null) return min === max ? [min - 1, max + 1] : uPlot.rangeNum(min, max, 0.05, true);
     let a = Math.min(min, lo);
@@ -201,7 +207,7 @@ export function linePlot(el, opts) {
   const view = makeView(el, opts, (v) => ({
     scales: {
       x: { time: false, ...(opts.xRange ? { range: floorRange(v, ...opts.xRange) } : {}) },
-      y: { range: floorRange(v, ...(opts.yRange ?? [null, null])) },
+      y: { range: floorRange(v, ...(opts.yRange ?? [null, null]), opts.yInclude) },
     },
     axes: [axis(opts.xLabel, opts.integerX ? { incrs: INTEGER_INCRS } : {}), axis(opts.yLabel)],
     series: [{ label: opts.xLabel }, ...opts.series.map(seriesOpts)],
@@ -214,7 +220,7 @@ export function linePlot(el, opts) {
     if (!data) return;
     const hover = v.plot.cursor.idx;
     const idx = hover != null && hover >= 0 ? hover : lastFinite(data[0]);
-    r.where.textContent = idx < 0 ? "" : `${hover != null && hover >= 0 ? "at" : v.nowWord ?? "now"} ${r.xLabel.replace(/ \[.*\]$/, "")} ${valueText(data[0][idx], r.xUnit)}:`;
+    r.where.textContent = idx < 0 ? "" : `${hover != null && hover >= 0 ? "at" : v.nowWord ?? "now"} ${r.xLabel.replace(/ \[.*\]$/, "")} ${opts.integerX ? String(data[0][idx]) : valueText(data[0][idx], r.xUnit)}:`;
     r.values.forEach((b, i) => (b.textContent = valueText(idx < 0 ? null : data[i + 1][idx], r.series[i].unit)));
   };
   return view;
