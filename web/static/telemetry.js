@@ -56,12 +56,18 @@ class RollingWindow {
     }
   }
 
-  /** Index of the first frame of the last `seconds`. */
+  /** Index of the first frame of the last `seconds` (t only grows within a window: a binary search, since a
+   * running trial keeps up to MAX_TRIAL_S of frames and the live view asks for its last WINDOW_S every draw). */
   since(seconds) {
     const cutoff = this.t[this.t.length - 1] - seconds;
-    let n = 0;
-    while (n < this.t.length && this.t[n] < cutoff) n += 1;
-    return n;
+    let lo = 0;
+    let hi = this.t.length;
+    while (lo < hi) {
+      const mid = (lo + hi) >> 1;
+      if (this.t[mid] < cutoff) lo = mid + 1;
+      else hi = mid;
+    }
+    return lo;
   }
 
   trim() {
