@@ -22,8 +22,9 @@ from __future__ import annotations
 import math
 import time
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import cvxpy as cp
 import numpy as np
@@ -122,9 +123,12 @@ def _psd(m: cp.Expression) -> cp.Constraint:
 class QmmController:
     """Online LMI-MPC step over a frozen problem (build with ``design_qmm``)."""
 
-    def __init__(self, variant: Variant, tm: TrackingModel, params: MpcParams) -> None:
+    def __init__(self, variant: Variant, tm: TrackingModel, params: MpcParams, *,
+                 solver_options: Mapping[str, Any] | None = None) -> None:
         self.variant: Variant = variant
         self.params = params
+        #: Further Clarabel settings for every solve (offline use, e.g. a tight reference without equilibration).
+        self.solver_options: dict[str, Any] = dict(solver_options or {})
         #: The law a failed solve falls back to (``step`` of a controller with the same call shape, e.g. the
         #: closed-form qmm-du-rt move); None: the last feasible tail law, clamped (the paper's formulation).
         self.fallback_law: QmmController | None = None
@@ -289,6 +293,7 @@ class QmmController:
                     tol_gap_rel=p.solver_tol,
                     tol_feas=p.solver_tol,
                     time_limit=p.solver_time_limit_s,
+                    **self.solver_options,
                 )
             status = self._prob.status
             if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
@@ -351,11 +356,15 @@ class QmmController:
         return MpcStep(delta, self.last_psi, float("nan"), why, (time.perf_counter() - t0) * 1e3)
 
 
-def design_qmm(variant: Variant, tm: TrackingModel, params: MpcParams | None = None) -> QmmController:
-    """Build the controller offline (cvxpy problem compiled on a first solve)."""
+def design_qmm(variant: Variant, tm: TrackingModel, params: MpcParams | None = None, *,
+               solver_options: Mapping[str, Any] | None = None) -> QmmController:
+    """Build the controller offline (cvxpy problem compiled on a first solve).
+
+    ``solver_options``: further Clarabel settings passed to every solve (e.g. ``{"equilibrate_enable": False}``).
+    """
     if variant not in ("qmm-du", "qmm-u", "kothare"):
         raise ValueError(f"unknown LMI-MPC variant {variant!r}")
-    ctl = QmmController(variant, tm, params if params is not None else MpcParams())
+    ctl = QmmController(variant, tm, params if params is not None else MpcParams(), solver_options=solver_options)
     # Compile once now, so the first online step is not the slow one.
     ctl.step(np.zeros(ctl.n), 1, innovation=np.zeros(tm.n_states), u_offset_n=0.0, tail_bound_n=1.0)
     ctl.reset()

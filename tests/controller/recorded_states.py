@@ -16,8 +16,9 @@ from sinusim.controller.stack import StackDesign, design_stack
 #: The observer the states were recorded with (the request before the 0.945 default), so that this regression guard
 #: keeps its states whatever the tuning. It is not the acceptance of "the IPM equals the reference on every state":
 #: at the 0.945 default the sampled run passes a plunge state (call 815, gamma 6.6e6) where the moves differ by
-#: 3.8e-3 N with the reference's cost bound 4.5e-7 relative lower, and 19 of the run's 1112 calls differ by more
-#: than 1e-4 N (on most of them the IPM's bound is the lower one). docs/BENCHMARKS.md (item 3) has the whole run.
+#: 3.8e-3 N with the reference's cost bound 4.5e-7 relative lower, and 7 of the run's 1112 calls differ by more
+#: than 1e-4 N from the reference without equilibration (on all 7 the IPM's bound is the higher one: the IPM breaks
+#: down there). docs/BENCHMARKS.md (item 3) has the whole run.
 RECORDED_OBSERVER = ObserverParams(disturbance_decay_rate=0.95)
 
 

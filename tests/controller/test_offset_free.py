@@ -24,6 +24,10 @@ OFFLINE = MpcParams().model_copy(update={"solver_time_limit_s": math.inf})
 #: Clarabel's tolerance for the reference in the IPM-equality test: tight enough that its first move is accurate to
 #: ~1e-6 N (it ends "optimal_inaccurate" near 1e-11, which cvxpy and the controller accept).
 REFERENCE_TOL = 1e-12
+#: ... and without its equilibration: with it, on 13 of the 1112 states of the recorded run the reference stopped
+#: 1e-8 to 2e-7 (relative) above the IPM's feasible cost bound, with moves 1e-4 to 9e-4 N away; without it, it is
+#: never above the IPM's bound there (docs/BENCHMARKS.md, item 3).
+REFERENCE_OPTIONS = {"equilibrate_enable": False}
 
 
 @pytest.mark.parametrize(("model", "rho_max"), [("paper", 0.955), ("derived", 0.985)])
@@ -96,11 +100,13 @@ def test_ipm_equals_the_reference_on_recorded_closed_loop_states(formulation: st
     where cvxpy/Clarabel solves, the IPM (shipped tolerance) solves too, with the same cost bound to 1e-4 relative
     and the same first move to 1e-4 N; where the reference fails, both fall back by the same law.
 
-    The reference runs at ``REFERENCE_TOL``: at the shipped 1e-9 its move is off by up to 6.7e-4 N (against
-    itself tightened), more than the IPM's; docs/BENCHMARKS.md has the whole run, where it is not met."""
+    The reference runs at ``REFERENCE_TOL`` without equilibration (``REFERENCE_OPTIONS``): at the shipped 1e-9 its
+    move is off by up to 6.7e-4 N (against itself tightened), more than the IPM's; docs/BENCHMARKS.md has the whole
+    run, where it is not met."""
     design, calls = recorded_run("qmm-du-ipm", "paper", formulation)
     tm, p = design.tracking, design.controller.params
-    ref = design_qmm("qmm-du", tm, p.model_copy(update={"solver_tol": REFERENCE_TOL, "solver_max_iter": 500}))
+    ref = design_qmm("qmm-du", tm, p.model_copy(update={"solver_tol": REFERENCE_TOL, "solver_max_iter": 500}),
+                     solver_options=REFERENCE_OPTIONS)
     ipm = design_ipm_qmm(tm, p)
     if formulation == "offset-free":
         law = design_rt_qmm(tm, p)
