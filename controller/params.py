@@ -83,7 +83,7 @@ class ObserverParams(BaseModel):
     )
     disturbance_limit_n: float = Field(
         15.0, ge=0, le=30, title="Disturbance estimate limit",
-        description="The disturbance estimate d_hat is clipped to +/- this [N], 0-20, so that a wrong estimate "
+        description="The disturbance estimate d_hat is clipped to +/- this [N], 0-30, so that a wrong estimate "
                     "cannot run the feed-forward away.",
         json_schema_extra=ui(order=3, level="expert"),
     )
