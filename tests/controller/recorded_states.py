@@ -23,13 +23,14 @@ RECORDED_OBSERVER = ObserverParams(disturbance_decay_rate=0.95)
 
 
 @cache
-def recorded_run(controller: str, model: str, formulation: str) -> tuple[StackDesign, tuple[tuple[Any, ...], ...]]:
+def recorded_run(controller: str, model: str, formulation: str, *,
+                 observer: ObserverParams = RECORDED_OBSERVER) -> tuple[StackDesign, tuple[tuple[Any, ...], ...]]:
     """Every controller call of a closed-loop run of the first operator of population (10, 2) who keeps pushing
     after the fracture (the plunge, the travel stop, saturated first moves), as (xi, region, kwargs)."""
     op = next(o for o in draw_population(10, 2) if "keeps-pushing" in o.tags)
     prof = operator_profile(op)
     cp = ControllerParams(name=controller, model=model, formulation=formulation)  # type: ignore[arg-type]
-    design = design_stack(RigParams(controller=cp, observer=RECORDED_OBSERVER), offline=True)
+    design = design_stack(RigParams(controller=cp, observer=observer), offline=True)
     calls: list[tuple[Any, ...]] = []
     step = design.controller.step
 

@@ -4,6 +4,7 @@ large feed-forward, the IPM against the reference on recorded closed-loop states
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 import pytest
@@ -129,6 +130,52 @@ def test_ipm_equals_the_reference_on_recorded_closed_loop_states(formulation: st
     assert solved >= 20
     if formulation == "paper":
         assert fell_back >= 1  # the collapsed tail makes the hard states infeasible for the reference too
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("formulation", ["offset-free", "paper"])
+def test_ipm_point_satisfies_every_lmi_on_every_recorded_state(formulation: str) -> None:
+    """Without a reference: on every call of a closed-loop run recorded at the shipped defaults (the plunge and the
+    travel stop included), the IPM either returns a point that satisfies each of its LMI blocks to ten times its
+    tolerance (smallest eigenvalue >= -10 tol of the block's largest entry; the reference's points are at -3e-10 at
+    the median and down to -1e-6) with |u| <= u_max, or falls back: offset-free to the closed-form qmm-du-rt move
+    for the state (it never has to on this run)."""
+    design, calls = recorded_run("qmm-du-ipm", "paper", formulation, observer=ObserverParams())
+    tm, p = design.tracking, design.controller.params
+    ipm = design_ipm_qmm(tm, p)
+    law = design_rt_qmm(tm, p) if formulation == "offset-free" else None
+    ipm.fallback_law = law
+    solved: list[tuple[int, Any, tuple[Any, ...], dict[str, float]]] = []
+    solve = ipm.solve_lmi
+
+    def spy(free: np.ndarray, region: int, **kw: float) -> tuple[Any, ...]:
+        out = solve(free, region, **kw)
+        solved.append((region, ipm._theta.copy(), out, kw))
+        return out
+
+    ipm.solve_lmi = spy  # type: ignore[method-assign]
+    fallbacks = 0
+    for xi, region, kw in calls:
+        ipm.reset()
+        solved.clear()
+        res = ipm.step(xi, region, **kw)
+        assert abs(kw["u_offset_n"] + res.du) <= p.u_max_n + 1e-9  # the move is exactly bounded, fallback or not
+        if res.fallback:
+            fallbacks += 1
+            if law is not None:
+                assert res.du == law.step(xi, region, **kw).du
+            continue
+        reg, theta, (phi, y, gamma, _), sk = solved[-1]
+        free = theta[: ipm.n]
+        du = ipm.polish_move(free, ipm.B_v[reg][:, 0], phi, gamma, sk["du_lo"], sk["du_hi"])
+        x = np.concatenate([phi[ipm._iu, ipm._ju], y.ravel(), [gamma, du]])
+        for k, blk in enumerate(ipm._blocks(reg, x, theta)):
+            worst = float(np.linalg.eigvalsh(0.5 * (blk + blk.T))[0])
+            assert worst >= -10.0 * p.solver_tol * max(1.0, float(np.abs(blk).max())), (k, worst)
+    if formulation == "offset-free":
+        assert fallbacks == 0
+    else:
+        assert fallbacks <= 0.1 * len(calls)  # the paper's collapsed tail: 73 of 1112 here, 70 where Clarabel fails too
 
 
 def test_failed_solve_falls_back_to_the_closed_form_move(monkeypatch: pytest.MonkeyPatch) -> None:
