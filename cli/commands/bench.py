@@ -1,4 +1,4 @@
-"""``sinusim bench [--quick | --floor SECONDS | --store | --load] [--json]``: controller latency, loop timing and tracking (``sinusim.bench.run``); ``--store``: the store (``sinusim.bench.storage``); ``--load``: the loop under web load (``sinusim.bench.load_test``)."""
+"""``sinusim bench [--quick | --floor SECONDS | --store | --load | --population N] [--json]``: controller latency, loop timing and tracking (``sinusim.bench.run``); ``--store``: the store (``sinusim.bench.storage``); ``--load``: the loop under web load (``sinusim.bench.load_test``); ``--population``: the population benchmark (``sinusim.bench.population``), with ``--bound OPS`` the tracking bound (``sinusim.bench.bound``)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import argparse
 import json
 import math
 import sys
-
+from collections.abc import Callable
 from pathlib import Path
 
 from sinusim.bench.population import format_population, run_population
@@ -22,6 +22,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.floor is not None and not (math.isfinite(args.floor) and 0.5 <= args.floor <= 600):
         print(f"sinusim bench: --floor must be 0.5-600 s, got {args.floor:g}", file=sys.stderr)
         return 2
+    if args.bound is not None:
+        return _bound(args, progress)
     if args.population is not None:
         try:
             pop = run_population(args.population, args.seed, controllers=args.controllers.split(",") if args.controllers else
@@ -51,6 +53,26 @@ def _run(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bound(args: argparse.Namespace, progress: Callable[[str], None]) -> int:
+    from sinusim.bench.bound import format_bounds, run_bounds
+
+    controllers = args.controllers.split(",") if args.controllers else ["qmm-du-ipm"]
+    models = args.models.split(",")
+    try:
+        if args.population is None:
+            raise ValueError("--bound needs --population N (and --seed S)")
+        if len(controllers) != 1 or len(models) != 1:
+            raise ValueError("--bound takes one controller (--controllers) and one model set (--models)")
+        ops = [int(v) for v in args.bound.split(",")]
+        res = run_bounds(args.population, args.seed, ops, controller=controllers[0], model=models[0],
+                         formulation=args.formulation, progress=progress)
+    except ValueError as exc:
+        print(f"sinusim bench: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(res) if args.json else format_bounds(res))
+    return 0
+
+
 def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     p = subparsers.add_parser("bench", help="Benchmark the controllers (latency, loop timing, tracking).")
     p.add_argument("--quick", action="store_true", help="100 states, 10 s loops, the 'fast' profile only.")
@@ -66,6 +88,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
                    help="Controller formulation for --population (docs/CONTROLLER.md section 9).")
     p.add_argument("--workers", type=int, default=1, help="Worker processes for --population (default 1).")
     p.add_argument("--cache", default=None, metavar="DIR", help="Store each --population run here and reuse it.")
+    p.add_argument("--bound", default=None, metavar="OPS",
+                   help="With --population: for these operators (comma-separated), the clairvoyant tracking bound "
+                        "of one controller (--controllers) and model set (--models) and the bound from 0-50 ms before "
+                        "the reference turns (docs/BENCHMARKS.md).")
     p.add_argument("--store", action="store_true",
                    help="Only the store: sample write throughput beside a 1 kHz loop, and trial-table and cohort "
                         "listing latency over 10,000 trials, on SQLite and a throwaway PostgreSQL (docs/BENCHMARKS.md).")

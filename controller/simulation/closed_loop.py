@@ -87,9 +87,16 @@ class TruePlant:
         return float(self._c_vel @ self.x)
 
     def region(self) -> int:
+        return self.region_at(float(self.x[3]))
+
+    def region_at(self, position_m: float) -> int:
+        """The device region (0, 1, 2) at ``position_m`` [m]."""
         lo, hi = self.device.region_bounds_m
-        p = self.x[3]
-        return 0 if p < lo else (2 if p > hi else 1)
+        return 0 if position_m < lo else (2 if position_m > hi else 1)
+
+    def substep_matrices(self, region: int) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(A, b) of one substep in ``region``: x+ = A x + b f for the total device force f [N] (no end stop)."""
+        return self._ad[region], self._bd[region]
 
     def substep(self, force_n: float) -> None:
         """Advance one substep under the total device force ``force_n`` [N] (plus the end stop's)."""
