@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import lsq_linear
 
-from sinusim.bench.population import _design, _population, _profile, _rig
+from sinusim.bench.population import design_of, population_of, profile_of, rig_of
 from sinusim.controller.assessment.metrics import rmsd_percent
 from sinusim.controller.params import RigParams
 from sinusim.controller.simulation.closed_loop import MIN_PLANT_RATE_HZ, SimResult, TruePlant, simulate
@@ -92,11 +92,11 @@ def run_bounds(n: int, seed: int, operators: Sequence[int], *, controller: str, 
     for i in operators:
         if not 0 <= i < n:
             raise ValueError(f"operator {i} is not in a population of {n}")
-    design = _design(controller, model, formulation, rate_hz)
+    design = design_of(controller, model, formulation, rate_hz)
     rows = []
     for i in operators:
-        spec, prof = _population(n, seed)[i], _profile(n, seed, i)
-        params = spec.rig_params(controller=_rig(controller, model, formulation).controller)
+        spec, prof = population_of(n, seed)[i], profile_of(n, seed, i)
+        params = spec.rig_params(controller=rig_of(controller, model, formulation).controller)
         res = simulate(prof.force_at, prof.duration_s, params=params, rate_hz=rate_hz, design=design, seed=spec.seed)
         k_turn = turn_tick(res)
         from_turn = {f"{ms:g}": tracking_bound(res, params, prof.force_at,

@@ -71,28 +71,32 @@ def run_metrics(res: SimResult) -> dict[str, float | int]:
 def _key(seed: int, i: int, controller: str, model: str, formulation: str, rate_hz: float) -> str:
     # The whole design input (controller and observer tuning) is in the key, so a changed default never reuses a
     # run made with the old one.
-    text = f"{seed}|{i}|{rate_hz:g}|{_rig(controller, model, formulation).model_dump_json()}|v3"
+    text = f"{seed}|{i}|{rate_hz:g}|{rig_of(controller, model, formulation).model_dump_json()}|v3"
     return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
 @cache
-def _population(n: int, seed: int) -> tuple[OperatorSpec, ...]:
+def population_of(n: int, seed: int) -> tuple[OperatorSpec, ...]:
+    """The N operators of ``seed`` (cached per process)."""
     return draw_population(n, seed)
 
 
 @cache
-def _profile(n: int, seed: int, i: int):  # type: ignore[no-untyped-def]
-    return operator_profile(_population(n, seed)[i])
+def profile_of(n: int, seed: int, i: int):  # type: ignore[no-untyped-def]
+    """Operator ``i``'s force profile (cached per process)."""
+    return operator_profile(population_of(n, seed)[i])
 
 
-def _rig(controller: str, model: str, formulation: str) -> RigParams:
+def rig_of(controller: str, model: str, formulation: str) -> RigParams:
+    """The shipped defaults with this controller, model set and formulation."""
     cp = ControllerParams(name=controller, model=model, formulation=formulation)  # type: ignore[arg-type]
     return RigParams(controller=cp)
 
 
 @cache
-def _design(controller: str, model: str, formulation: str, rate_hz: float) -> StackDesign:
-    return design_stack(_rig(controller, model, formulation), rate_hz=rate_hz, offline=True)
+def design_of(controller: str, model: str, formulation: str, rate_hz: float) -> StackDesign:
+    """The offline design of ``rig_of(...)`` at ``rate_hz`` (cached per process)."""
+    return design_stack(rig_of(controller, model, formulation), rate_hz=rate_hz, offline=True)
 
 
 def _one(job: tuple[int, int, int, str, str, str, float, str | None]) -> dict[str, Any]:
@@ -100,9 +104,9 @@ def _one(job: tuple[int, int, int, str, str, str, float, str | None]) -> dict[st
     path = Path(cache_dir) / f"{_key(seed, i, controller, model, formulation, rate_hz)}.json" if cache_dir else None
     if path is not None and path.exists():
         return json.loads(path.read_text())
-    spec = _population(n, seed)[i]
-    prof = _profile(n, seed, i)
-    design = _design(controller, model, formulation, rate_hz)
+    spec = population_of(n, seed)[i]
+    prof = profile_of(n, seed, i)
+    design = design_of(controller, model, formulation, rate_hz)
     t0 = time.perf_counter()
     res = simulate(prof.force_at, prof.duration_s, params=spec.rig_params(controller=design.params.controller),
                    rate_hz=rate_hz, design=design, seed=spec.seed)
@@ -184,7 +188,7 @@ def run_population(
                 rows.append(r)
                 if progress is not None:
                     progress(f"{k}/{len(jobs)} {r['controller']}/{r['model']} op{r['operator']}: {r['rmsd_percent']:.2f} %")
-    ops = _population(n, seed)
+    ops = population_of(n, seed)
     return {
         "population": n, "seed": seed, "formulation": formulation, "rate_hz": rate_hz,
         "command": f"sinusim bench --population {n} --seed {seed}",

@@ -5,15 +5,15 @@ from __future__ import annotations
 import pytest
 
 from sinusim.bench.bound import format_bounds, run_bounds, tracking_bound, turn_tick
-from sinusim.bench.population import _design, _population, _profile
+from sinusim.bench.population import design_of, population_of, profile_of
 from sinusim.cli.main import main
 from sinusim.controller.assessment.metrics import rmsd_percent
 from sinusim.controller.simulation.closed_loop import simulate
 
 
 def _run(seed: int = 5, i: int = 0):  # type: ignore[no-untyped-def]
-    spec, prof = _population(2, seed)[i], _profile(2, seed, i)
-    design = _design("qmm-du-rt", "derived", "offset-free", 200.0)
+    spec, prof = population_of(2, seed)[i], profile_of(2, seed, i)
+    design = design_of("qmm-du-rt", "derived", "offset-free", 200.0)
     params = spec.rig_params(controller=design.params.controller)
     res = simulate(prof.force_at, prof.duration_s, params=params, design=design, seed=spec.seed)
     return res, params, prof
