@@ -20,7 +20,6 @@ not a target.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -31,7 +30,7 @@ from scipy.optimize import lsq_linear
 from sinusim.bench.population import design_of, population_of, profile_of, rig_of
 from sinusim.controller.assessment.metrics import rmsd_percent
 from sinusim.controller.params import RigParams
-from sinusim.controller.simulation.closed_loop import MIN_PLANT_RATE_HZ, SimResult, TruePlant, simulate
+from sinusim.controller.simulation.closed_loop import SimResult, TruePlant, simulate, substeps_per_tick
 
 #: How long before the reference turns the bound's moves are set free [ms] (0: at the turn).
 EARLY_MS: tuple[float, ...] = (0.0, 10.0, 25.0, 50.0)
@@ -41,7 +40,7 @@ def _tick_model(res: SimResult, params: RigParams, operator_force: Callable[[flo
                 ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """(y_free, G): the position at each tick start [m] with u = 0, and its response to the held force of each tick."""
     ts = 1.0 / res.rate_hz
-    n_sub = max(1, math.ceil(ts * MIN_PLANT_RATE_HZ * 2 - 1e-9))  # as ``simulate``
+    n_sub = substeps_per_tick(ts)
     h = ts / n_sub
     plant = TruePlant(params.operator.arm, substep_s=h, travel_limit_m=params.virtual_tool.travel_limit_m)
     k_n = res.u_n.size

@@ -38,6 +38,11 @@ END_STOP_STIFFNESS_N_PER_M = 5000.0
 END_STOP_DAMPING_N_S_PER_M = 100.0
 
 
+def substeps_per_tick(ts: float) -> int:
+    """Plant substeps per control tick of ``ts`` [s]: the true plant runs at >= 2 x MIN_PLANT_RATE_HZ."""
+    return max(1, math.ceil(ts * MIN_PLANT_RATE_HZ * 2 - 1e-9))
+
+
 class TruePlant:
     """Exact piecewise-linear integration of the device and the operator's arm.
 
@@ -176,7 +181,7 @@ def simulate(
     params = params if params is not None else RigParams()
     design = design if design is not None else design_stack(params, rate_hz=rate_hz, offline=True)
     ts = design.ts
-    n_sub = max(1, math.ceil(ts * MIN_PLANT_RATE_HZ * 2 - 1e-9))  # >= 2 kHz
+    n_sub = substeps_per_tick(ts)
     true_plant = TruePlant(params.operator.arm, substep_s=ts / n_sub, model=plant,
                            travel_limit_m=params.virtual_tool.travel_limit_m)
     start = params.operator.start_position_m
