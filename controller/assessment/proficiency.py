@@ -7,7 +7,7 @@ trials and calls these. The rules (docs/ASSESSMENT.md):
   ``median + k * MAD`` for a metric where lower is better, and
   ``median -/+ k * MAD`` for one that must stay in a band (MAD: the median
   absolute deviation, unscaled), with the margin ``k * MAD`` at least the
-  metric's ``min_margin``. It needs ``min_expert_trials`` trials; an
+  metric's ``min_margin`` and its ``min_relative_margin`` share of the median. It needs ``min_expert_trials`` trials; an
   instructor may instead set it by hand.
 - A metric passes when its value is within its threshold. A trial passes
   when it is complete (contact and fracture) and every safety metric passes.
@@ -43,6 +43,8 @@ class MetricSpec:
     direction: Direction
     min_margin: float
     why: str
+    #: ... and at least this share of the expert median (a band metric's floor scales with its size).
+    min_relative_margin: float = 0.0
 
 
 #: Every judged trainee metric, in the order they are shown.
@@ -58,7 +60,7 @@ METRICS: tuple[MetricSpec, ...] = (
     MetricSpec("fracture_force_n", "Force at fracture", "N", "quality", "band", 0.3,
                "The force at which the floor broke; depends on the indentation rate."),
     MetricSpec("indentation_rate_mm_s", "Indentation rate", "mm/s", "quality", "band", 0.1,
-               "The mean rate of advance while loading the floor."),
+               "The mean rate of advance while loading the floor.", min_relative_margin=0.1),
     MetricSpec("indentation_rate_cv", "Rate steadiness (CV)", "-", "quality", "lower", 0.05,
                "How much the rate varied while loading (std / mean of 100 ms rates)."),
     MetricSpec("time_in_contact_s", "Time in contact", "s", "efficiency", "lower", 0.5,
@@ -152,10 +154,11 @@ def thresholds_of_columns(columns: Mapping[str, Sequence[float | None]],
         values = columns.get(spec.key, ())
         n = int(_finite(values).size)
         med, mad = median_mad(values)
-        margin = max(rules.mad_factor * mad, spec.min_margin) if n else math.nan
+        margin = max(rules.mad_factor * mad, spec.min_margin, spec.min_relative_margin * abs(med)) if n else math.nan
         k = f"{rules.mad_factor:g}"
-        rule = (f"expert median + max({k} MAD, {spec.min_margin:g} {spec.unit})" if spec.direction == "lower"
-                else f"expert median ± max({k} MAD, {spec.min_margin:g} {spec.unit})")
+        floors = f"{spec.min_margin:g} {spec.unit}" + (f", {spec.min_relative_margin:.0%} of the median" if spec.min_relative_margin else "")
+        rule = (f"expert median + max({k} MAD, {floors})" if spec.direction == "lower"
+                else f"expert median ± max({k} MAD, {floors})")
         manual = rules.manual.get(spec.key)
         if manual is not None:
             out[spec.key] = DerivedThreshold(spec.key, manual, "manual", "set by hand", n, med, mad)

@@ -40,9 +40,21 @@ def test_expert_median_plus_two_mad_and_the_band_rule():
     assert plunge.source == "expert" and plunge.n == 5
     assert plunge.threshold == Threshold(upper=3.0 + 2 * 1.0)
     assert "median + max(2 MAD" in plunge.rule
-    rate = th["indentation_rate_mm_s"]  # median 2, MAD 0 -> the 0.1 mm/s floor on the margin
-    assert rate.threshold == Threshold(lower=1.9, upper=2.1)
+    rate = th["indentation_rate_mm_s"]  # median 2, MAD 0 -> the floor on the margin, 10 % of the median over 0.1 mm/s
+    assert rate.threshold == Threshold(lower=1.8, upper=2.2)
+    assert "10% of the median" in rate.rule
     assert th["reaction_time_s"].source == "none" and th["reaction_time_s"].threshold is None
+
+
+def test_a_band_scales_with_the_experts_median_so_that_identical_experts_leave_a_reachable_band():
+    """Experts scripted to one rate (MAD 0) at 27 mm/s: the band is +-2.7 mm/s, not the 0.1 mm/s floor (0.4 %), which
+    no trainee's hand holds; a spread-out expert set still sets its own band by 2 MAD."""
+    same = derive_thresholds(experts(indentation_rate_mm_s=[27.0, 27.0, 27.0]), ProficiencyRules())
+    th = same["indentation_rate_mm_s"].threshold
+    assert th is not None and th.lower == pytest.approx(24.3) and th.upper == pytest.approx(29.7)
+    spread = derive_thresholds(experts(indentation_rate_mm_s=[20.0, 27.0, 34.0]), ProficiencyRules())
+    th = spread["indentation_rate_mm_s"].threshold
+    assert th is not None and th.lower == pytest.approx(13.0) and th.upper == pytest.approx(41.0)
 
 
 def test_too_few_expert_trials_and_manual_overrides():
