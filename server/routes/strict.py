@@ -10,6 +10,11 @@ body model in pydantic's *strict JSON* mode: a number must be a JSON number
 The JSON parser refuses lone surrogates and invalid UTF-8. Any failure is the
 usual 422 (``loc`` starts with ``"body"``), before the endpoint runs. Every
 router of the app uses this route class.
+
+On a route that needs the instructor, the token is checked first: without
+it the answer is 401 (403 with a wrong one) whatever the body, so a caller
+without credentials learns nothing of the write surface's schema from the
+422's details, and no untrusted body is parsed before the caller is known.
 """
 
 from __future__ import annotations
@@ -20,7 +25,10 @@ from typing import Any
 from fastapi import Request, Response
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
+from fastapi.dependencies.models import Dependant
 from pydantic import BaseModel, ValidationError
+
+from sinusim.server.deps import require_instructor
 
 
 def _body_model(route: APIRoute) -> type[BaseModel] | None:
@@ -31,6 +39,10 @@ def _body_model(route: APIRoute) -> type[BaseModel] | None:
     return annotation if isinstance(annotation, type) and issubclass(annotation, BaseModel) else None
 
 
+def _needs_instructor(dependant: Dependant) -> bool:
+    return any(d.call is require_instructor or _needs_instructor(d) for d in dependant.dependencies)
+
+
 class StrictJsonRoute(APIRoute):
     """An ``APIRoute`` whose JSON body is validated strictly, from its bytes, before FastAPI's own validation."""
 
@@ -39,8 +51,11 @@ class StrictJsonRoute(APIRoute):
         model = _body_model(self)
         if model is None:
             return handler
+        guarded = _needs_instructor(self.dependant)
 
         async def strict_handler(request: Request) -> Response:
+            if guarded:  # 401/403 before the body is looked at (FastAPI checks it again, as a dependency)
+                await require_instructor(request, request.headers.get("authorization"))
             body = await request.body()  # cached: FastAPI's handler reads the same bytes
             if body.strip():
                 try:

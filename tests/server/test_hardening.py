@@ -320,3 +320,29 @@ def test_reads_wait_their_turn_but_an_abort_does_not(tmp_path: Path) -> None:
 
     abort_status, read_waited, read_status = asyncio.run(scenario())
     assert abort_status == 200 and read_waited and read_status == 200
+
+
+# -- a write without credentials is refused before its body is looked at -------------------------
+def test_an_unauthenticated_write_is_401_whatever_its_body_and_shows_no_schema(client: TestClient) -> None:
+    """Every strict-JSON route that needs the instructor answers 401 without a token and 403 with a wrong one, for
+    a malformed body too: the 422's field list (the write surface's schema) is only for a caller who is known."""
+    import importlib
+    import pkgutil
+
+    import sinusim.server.routes as package
+    from sinusim.server.routes.strict import StrictJsonRoute, _body_model, _needs_instructor
+
+    modules = [importlib.import_module(f"{package.__name__}.{m.name}") for m in pkgutil.iter_modules(package.__path__)]
+    routes = [r for m in modules if hasattr(m, "router") for r in m.router.routes
+              if isinstance(r, StrictJsonRoute) and _body_model(r) is not None and _needs_instructor(r.dependant)]
+    assert len(routes) >= 8  # every parameter group, presets, profiles, subjects, ...
+    for route in routes:
+        path = route.path
+        for name in route.param_convertors:
+            path = path.replace("{" + name + "}", "1")
+        for method in route.methods:
+            for headers, code in (({}, 401), ({"Authorization": "Bearer wrong-token"}, 403)):
+                r = client.request(method, path, content=b'{"zzz": 1}', headers=JSON | headers)
+                assert r.status_code == code, (method, path, r.status_code, r.text[:200])
+                assert "zzz" not in r.text and "Field required" not in r.text, (method, path)
+        assert client.request(next(iter(route.methods)), path, content=b'{"zzz": 1}', headers=JSON | AUTH).status_code == 422
