@@ -261,6 +261,9 @@ def test_status_bar_in_plain_words_with_details(wide: tuple[Any, Console], rig: 
     assert page.is_visible("#status-reason") and page.text_content("#status-reason").strip()
     page.click("#status-state")
     assert page.get_attribute("#status-state", "aria-expanded") == "true"
+    # frames are counted per whole second: "connected" until one has passed, then frames/s (0 would be a stall)
+    page.wait_for_function("() => /Live dataconnected, [1-9][0-9]* frames\\/s/.test(document.querySelector('#status-figures').textContent)",
+                           timeout=10_000)
     details = page.text_content("#status-figures")
     for term in ("Control loop", "Deadline misses", "Watchdog", "Haptic device", "Force sensor", "Controller", "Live data"):
         assert term in details

@@ -30,7 +30,7 @@ export const onHealth = (fn) => healthFns.push(fn);
 
 const misses = []; // [time s, cumulative misses] of the polls in the window
 let lastHealth = null;
-let telemetry = { text: "connecting", fps: 0 };
+let telemetry = { text: "connecting", fps: null };
 
 /** The fraction of ticks that missed their deadline over the polls of the last MISS_WINDOW_S (null: too few). */
 function missRate(h) {
@@ -112,8 +112,15 @@ function renderDetails(h, rate) {
     if (h.storage) rows.push(row("Trial storage", `${h.storage.engine}${h.storage.station ? `, station ${h.storage.station}` : ""}: ${h.storage.state === "ok" ? "ok" : h.storage.reason}`, h.storage.state === "ok" ? "ok" : "bad"));
     if (h.safety) rows.push(row("Motor force", safetyText(h.safety), "warn"));
   }
-  rows.push(row("Live data", telemetry.text === "connected" ? `connected, ${telemetry.fps} frames/s` : telemetry.text, telemetry.text === "connected" ? "ok" : "warn"));
+  rows.push(row("Live data", liveDataText(telemetry), telemetry.text === "connected" && telemetry.fps !== 0 ? "ok" : "warn"));
   $("#status-figures").replaceChildren(...rows);
+}
+
+/** The telemetry row: frames/s once a second has been counted; no frame in a whole second is a stalled rig. */
+function liveDataText({ text, fps }) {
+  if (text !== "connected") return text;
+  if (fps == null) return "connected";
+  return fps === 0 ? "connected, but no frame in the last second" : `connected, ${fps} frames/s`;
 }
 
 let lastRate = null;

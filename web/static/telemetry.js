@@ -6,7 +6,8 @@
 //                          the last s seconds, with trialId, fractureT, fracturePos;
 //                          win.trialId: the running trial (or null); win.ended: the last trial that
 //                          ended, whole (same shape as a view), or null
-//   onTelemetryStatus(fn)  fn("connected" | "reconnecting", framesPerSecond)
+//   onTelemetryStatus(fn)  fn("connected" | "reconnecting", framesPerSecond), the frames of the last whole
+//                          second since the socket opened (null until one has passed)
 //   startTelemetry()       connect (reconnects by itself)
 //
 // The x of the window is the trial's time while a trial runs, else the server's clock; a new
@@ -97,14 +98,18 @@ export function startTelemetry() {
   let dirty = false;
   let lastDraw = 0;
   let frames = 0;
+  let counted = false; // a whole second has been counted since the socket opened
   let connected = false;
   let retryMs = RETRY_MIN_MS;
 
   const status = (text) => {
-    for (const fn of statusFns) fn(text, frames);
+    for (const fn of statusFns) fn(text, counted ? frames : null);
   };
   setInterval(() => {
-    if (connected) status("connected");
+    if (connected) {
+      status("connected");
+      counted = true;
+    }
     frames = 0;
   }, 1000);
 
@@ -124,6 +129,7 @@ export function startTelemetry() {
     const ws = new WebSocket(`${scheme}://${location.host}/ws/telemetry`);
     ws.onopen = () => {
       connected = true;
+      counted = false;
       retryMs = RETRY_MIN_MS;
       status("connected");
     };
