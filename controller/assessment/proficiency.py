@@ -7,8 +7,9 @@ trials and calls these. The rules (docs/ASSESSMENT.md):
   ``median + k * MAD`` for a metric where lower is better, and
   ``median -/+ k * MAD`` for one that must stay in a band (MAD: the median
   absolute deviation, unscaled), with the margin ``k * MAD`` at least the
-  metric's ``min_margin`` and its ``min_relative_margin`` share of the median. It needs ``min_expert_trials`` trials; an
-  instructor may instead set it by hand.
+  metric's ``min_margin`` and its ``min_relative_margin`` share of the
+  median. It needs ``min_expert_trials`` trials; an instructor may instead
+  set it by hand.
 - A metric passes when its value is within its threshold. A trial passes
   when it is complete (contact and fracture) and every safety metric passes.
 - A trainee is proficient after ``k_consecutive`` consecutive passing trials.
@@ -156,7 +157,8 @@ def thresholds_of_columns(columns: Mapping[str, Sequence[float | None]],
         med, mad = median_mad(values)
         margin = max(rules.mad_factor * mad, spec.min_margin, spec.min_relative_margin * abs(med)) if n else math.nan
         k = f"{rules.mad_factor:g}"
-        floors = f"{spec.min_margin:g} {spec.unit}" + (f", {spec.min_relative_margin:.0%} of the median" if spec.min_relative_margin else "")
+        relative = f", {spec.min_relative_margin:.0%} of the median" if spec.min_relative_margin else ""
+        floors = f"{spec.min_margin:g} {spec.unit}{relative}"
         rule = (f"expert median + max({k} MAD, {floors})" if spec.direction == "lower"
                 else f"expert median ± max({k} MAD, {floors})")
         manual = rules.manual.get(spec.key)

@@ -23,9 +23,9 @@ from collections.abc import Callable, Coroutine
 from typing import Any
 
 from fastapi import Request, Response
+from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
-from fastapi.dependencies.models import Dependant
 from pydantic import BaseModel, ValidationError
 
 from sinusim.server.deps import require_instructor

@@ -106,7 +106,7 @@ def _reference_bound_at_move(ref: QmmController, du_scaled: float) -> float:
     p = ref.params
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # cvxpy's "Solution may be inaccurate": AlmostSolved is accepted, as in step()
+            warnings.simplefilter("ignore")  # "Solution may be inaccurate": AlmostSolved is accepted, as in step()
             ref._prob.solve(solver=cp.CLARABEL, max_iter=p.solver_max_iter, tol_gap_abs=p.solver_tol,
                             tol_gap_rel=p.solver_tol, tol_feas=p.solver_tol, **ref.solver_options)
         return float(ref._gamma.value) if ref._prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) else math.nan
@@ -152,22 +152,23 @@ def test_ipm_equals_the_reference_on_every_recorded_state(formulation: str) -> N
             else:
                 one_sided.append(i)
             continue
+        # the reference's scaling of its last step (QmmController.step): moves in its units are (du - base) / root
+        root = math.sqrt(max(float((ref.T @ xi) @ (ref.T @ xi)), 1e-8))
+        base = xi[-1] if ref.augmented else 0.0
         if b.cost_bound != pytest.approx(a.cost_bound, rel=1e-4):
             reg, theta, _, _ = solved[-1]
-            root = math.sqrt(max(float((ref.T @ xi) @ (ref.T @ xi)), 1e-8))
-            du_ref = (a.du - (xi[-1] if ref.augmented else 0.0)) / root
-            violation = worst_lmi_eig(ipm, reg, theta, ref._Phi.value, ref._Y.value, float(ref._gamma.value), du_ref)
+            violation = worst_lmi_eig(ipm, reg, theta, ref._Phi.value, ref._Y.value, float(ref._gamma.value),
+                                      (a.du - base) / root)
             cost_apart.append(i)
             assert a.cost_bound < b.cost_bound and violation < -2e-8, (i, a.cost_bound, b.cost_bound, violation)
         if abs(b.du - a.du) > 1e-4:
-            root = math.sqrt(max(float((ref.T @ xi) @ (ref.T @ xi)), 1e-8))
-            base = xi[-1] if ref.augmented else 0.0
             gamma_free = float(ref._gamma.value)
             lo, hi = float(ref._u_lo.value), float(ref._u_hi.value)
             at_ipm = _reference_bound_at_move(ref, min(max((b.du - base) / root, lo), hi))
             at_own = _reference_bound_at_move(ref, (a.du - base) / root)
             flat.append(i)
-            assert at_ipm - gamma_free <= FLAT_OPTIMUM_REL * gamma_free + 2.0 * abs(at_own - gamma_free), (i, a.du, b.du)
+            allowed = FLAT_OPTIMUM_REL * gamma_free + 2.0 * abs(at_own - gamma_free)
+            assert at_ipm - gamma_free <= allowed, (i, a.du, b.du)
     assert flat  # the plunge's flat optima are in the run (7 offset-free, 5 paper)
     if formulation == "offset-free":
         assert one_sided == [] and cost_apart == []

@@ -345,4 +345,5 @@ def test_an_unauthenticated_write_is_401_whatever_its_body_and_shows_no_schema(c
                 r = client.request(method, path, content=b'{"zzz": 1}', headers=JSON | headers)
                 assert r.status_code == code, (method, path, r.status_code, r.text[:200])
                 assert "zzz" not in r.text and "Field required" not in r.text, (method, path)
-        assert client.request(next(iter(route.methods)), path, content=b'{"zzz": 1}', headers=JSON | AUTH).status_code == 422
+        known = client.request(next(iter(route.methods)), path, content=b'{"zzz": 1}', headers=JSON | AUTH)
+        assert known.status_code == 422, (path, known.status_code)
