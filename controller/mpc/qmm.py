@@ -284,18 +284,7 @@ class QmmController:
                 # Bound on the applied deviation delta = base + du.
                 self._u_lo.value = (-p.u_max_n - u_offset_n - base) / root
                 self._u_hi.value = (p.u_max_n - u_offset_n - base) / root
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                self._prob.solve(
-                    solver=cp.CLARABEL,
-                    max_iter=p.solver_max_iter,
-                    tol_gap_abs=p.solver_tol,
-                    tol_gap_rel=p.solver_tol,
-                    tol_feas=p.solver_tol,
-                    time_limit=p.solver_time_limit_s,
-                    **self.solver_options,
-                )
-            status = self._prob.status
+            status = self.solve_problem()
             if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
                 raise ValueError(status)
             psi = self.psi_of(self._Phi.value, self._Y.value)
@@ -309,6 +298,22 @@ class QmmController:
             self.fallbacks += 1
             return self._fallback(xi, base, u_offset_n, f"fallback:{exc}"[:80], t0, region=region, innovation=innovation,
                                   tail_bound_n=tail_bound_n)
+
+    def solve_problem(self) -> str:
+        """Solve the compiled problem for its parameters' current values; cvxpy's status (may raise SolverError)."""
+        p = self.params
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            self._prob.solve(
+                solver=cp.CLARABEL,
+                max_iter=p.solver_max_iter,
+                tol_gap_abs=p.solver_tol,
+                tol_gap_rel=p.solver_tol,
+                tol_feas=p.solver_tol,
+                time_limit=p.solver_time_limit_s,
+                **self.solver_options,
+            )
+        return str(self._prob.status)
 
     def polish_move(self, free: NDArray[np.float64], b: NDArray[np.float64], phi: NDArray[np.float64], gamma: float,
                     lo: float, hi: float) -> float:

@@ -4,7 +4,6 @@ large feed-forward, the IPM against the reference on recorded closed-loop states
 from __future__ import annotations
 
 import math
-import warnings
 
 import cvxpy as cp
 import numpy as np
@@ -103,13 +102,8 @@ def _reference_bound_at_move(ref: QmmController, du_scaled: float) -> float:
     """The reference's scaled cost bound on the data of its last step with the first move pinned to ``du_scaled``."""
     lo, hi = ref._u_lo.value, ref._u_hi.value
     ref._u_lo.value = ref._u_hi.value = du_scaled
-    p = ref.params
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # "Solution may be inaccurate": AlmostSolved is accepted, as in step()
-            ref._prob.solve(solver=cp.CLARABEL, max_iter=p.solver_max_iter, tol_gap_abs=p.solver_tol,
-                            tol_gap_rel=p.solver_tol, tol_feas=p.solver_tol, **ref.solver_options)
-        return float(ref._gamma.value) if ref._prob.status in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) else math.nan
+        return float(ref._gamma.value) if ref.solve_problem() in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) else math.nan
     finally:
         ref._u_lo.value, ref._u_hi.value = lo, hi
 
