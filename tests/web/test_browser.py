@@ -339,8 +339,8 @@ def test_subject_calibration_from_the_card(wide: tuple[Any, Console], interactiv
         cal = subject["calibration"]
         assert cal is not None, item.text_content()
         assert cal["converged"] and cal["applied"], cal
-        status = item.locator(".cal-status")
-        assert status.get_attribute("data-converged") == "true" and status.get_attribute("data-applied") == "true"
+        # the card re-renders from its own fetch after the progress bar goes: wait for it, then read
+        item.locator('.cal-status[data-converged="true"][data-applied="true"]').wait_for(timeout=10_000)
         assert item.locator("button.calibrate").is_enabled()
         for key, value in ARM_30.items():
             assert cal["arm"][key] == pytest.approx(value, rel=ARM_REL_TOL), (key, cal)
