@@ -51,7 +51,13 @@ class StackDesign:
 
 @dataclass(frozen=True)
 class StackOutput:
-    """Everything one tick produced (SI units unless named otherwise)."""
+    """Everything one tick produced (SI units unless named otherwise).
+
+    ``reference_m`` and ``reference_velocity_m_s`` are the virtual tool at this tick's sample time, the same
+    instant as ``position_m`` (the MPC aims at where the tool will be one tick later, the newest information the
+    measured force gives). ``tissue_force_n``, ``phase`` and ``fracture_just_happened`` describe the tissue over
+    this tick's interval (at its end).
+    """
 
     reference_m: float
     reference_velocity_m_s: float
@@ -186,6 +192,8 @@ class ControlStack:
         u_max = cp.u_max_n
         f_meas = force_n if math.isfinite(force_n) else 0.0
         pos = position_m if math.isfinite(position_m) else float(self.z_hat[nz - 1]) / MM_PER_M
+        # Recorded at the sample time, so that y(t_k) is compared with r(t_k), not with the next tick's target.
+        r_now_m, r_dot_now_m_s = self.venv.r, self.venv.r_dot
         ve = self.venv.step(f_meas, ts)
         y_mm = float(pos) * MM_PER_M
         region = tm.region_of(y_mm)
@@ -217,8 +225,8 @@ class ControlStack:
         self.u_prev_n = u
         self.steps += 1
         return StackOutput(
-            reference_m=ve.reference_m,
-            reference_velocity_m_s=ve.reference_velocity_m_s,
+            reference_m=r_now_m,
+            reference_velocity_m_s=r_dot_now_m_s,
             position_m=float(pos),
             force_n=f_meas,
             u_n=u,

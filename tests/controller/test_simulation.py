@@ -75,6 +75,26 @@ def test_short_closed_loop_run_tracks_and_stays_finite(model):
     assert {0, 1} <= set(res.region.tolist())  # crosses the -10 mm boundary on the way in
 
 
+def test_recorded_reference_is_the_virtual_tool_at_the_sample_time():
+    """Each record pairs y(t_k) with r(t_k): the tick's reference is where the tool was when the position was
+    sampled, not the next tick's target (a one-tick lag of ~0.5 mm in the plunge at 200 Hz)."""
+    from sinusim.controller.models.virtual_env import VirtualEnvironment
+
+    prof = load_profile("fast")
+    params = RigParams(controller=ControllerParams(name="pd", model="derived"))
+    res = simulate(prof.force_at, 2.0, params=params)
+    start = params.operator.start_position_m
+    venv = VirtualEnvironment(params.virtual_tool, params.tissue, start_m=start)
+    cell = LoadCell(params.operator, seed=0)
+    expected = []
+    for t in res.t:
+        expected.append(venv.r)
+        venv.step(cell.read(float(t), prof.force_at(float(t))), 1.0 / res.rate_hz)
+    assert res.reference_m[0] == start
+    np.testing.assert_allclose(res.reference_m, expected, rtol=0, atol=1e-12)
+    assert np.ptp(res.reference_m) > 1e-3  # the tool moved, so a one-tick shift would fail the comparison
+
+
 def test_paper_plant_reproduces_eqs_35_to_37_at_5ms():
     from sinusim.controller.models.plant import paper_model_set
 
