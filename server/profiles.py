@@ -17,7 +17,15 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
 
-from sinusim.controller.simulation.profiles import SHIPPED_PROFILES, Profile, ProfileError, load_profile, read_force_csv
+from sinusim.controller.simulation.profiles import (
+    FORCE_COLUMNS,
+    SHIPPED_PROFILES,
+    TIME_COLUMNS,
+    Profile,
+    ProfileError,
+    load_profile,
+    read_force_csv,
+)
 
 PROFILE_DIR = "profiles"
 #: An uploaded profile's name: it becomes a file name, so no dot first, no separators.
@@ -31,7 +39,8 @@ _LINE_PROBLEMS = (
     ("expected numbers", "expected two numbers t,force"),
     ("non-finite", "a value is not finite"),
     ("is not after", "the time does not increase"),
-    ("header must name", "the header must name the columns t and force"),
+    ("header must name", f"the header must name a time column ({', '.join(TIME_COLUMNS)}) and a force column "
+                         f"({', '.join(FORCE_COLUMNS)})"),
 )
 
 

@@ -1,7 +1,8 @@
 """Operator force profiles (Fig. 8 analogues): loading, validation and the generator.
 
 A profile is a ``t,force`` CSV (seconds, newtons, header required, time
-strictly increasing, finite forces). Three synthetic ones ship in
+strictly increasing, finite forces; ``read_force_csv`` says which other
+spellings it reads, among them a trial's CSV export). Three synthetic ones ship in
 ``controller/simulation/data/`` (slow, medium and fast indentation), each with the arm
 the simulated operator has when it is replayed (``SHIPPED_PROFILES``).
 
@@ -71,33 +72,50 @@ class ProfileError(ValueError):
     """A profile file that cannot be used; the message names the problem."""
 
 
+#: Header names accepted for the time [s] and the force [N] column (``force_n`` is the measured force of a
+#: trial's CSV export, so a recorded trial replays as it was downloaded).
+TIME_COLUMNS: tuple[str, ...] = ("t", "t_s", "time", "time_s")
+FORCE_COLUMNS: tuple[str, ...] = ("force", "force_n")
+
+
 def read_force_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """Read and validate a ``t,force`` CSV (the one reader for profiles and replay).
 
-    The header names the columns ``t`` [s] and ``force`` [N] in any order;
-    other columns and blank lines are ignored; values must be finite and
-    ``t`` strictly increasing. ``ProfileError`` names the file and line.
+    The header names a time column [s] (``TIME_COLUMNS``) and a force column [N] (``FORCE_COLUMNS``) in any
+    order, case-insensitive; other columns, blank lines and ``#`` comment lines before the header (a trial
+    export's units line) are ignored, as is a UTF-8 byte-order mark. A header split by ``;`` and not ``,``
+    (a spreadsheet in a decimal-comma locale) reads ``;`` as the separator and ``,`` as the decimal mark.
+    Values must be finite and the time strictly increasing. ``ProfileError`` names the file and line.
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except OSError as exc:
         raise ProfileError(f"{path}: cannot read the file: {exc.strerror or exc}") from None
-    reader = csv.reader(text.splitlines())
-    header = next(reader, None)
-    if header is None:
+    except UnicodeDecodeError:
+        raise ProfileError(f"{path}: cannot read the file: not UTF-8 text") from None
+    lines = text.splitlines()
+    first = next((i for i, line in enumerate(lines) if line.strip() and not line.lstrip().startswith("#")), None)
+    if first is None:
         raise ProfileError(f"{path}: empty file (expected a 't,force' header and rows)")
+    semicolon = ";" in lines[first] and "," not in lines[first]
+    reader = csv.reader(lines[first:], delimiter=";" if semicolon else ",")
+    header = next(reader)
     names = [h.strip().lower() for h in header]
-    if "t" not in names or "force" not in names:
-        raise ProfileError(f"{path}: line 1: header must name columns 't' and 'force', got {','.join(header)!r}")
-    t_col, f_col = names.index("t"), names.index("force")
+    t_col = next((names.index(n) for n in TIME_COLUMNS if n in names), None)
+    f_col = next((names.index(n) for n in FORCE_COLUMNS if n in names), None)
+    if t_col is None or f_col is None:
+        raise ProfileError(
+            f"{path}: line {first + 1}: header must name a time column ({', '.join(TIME_COLUMNS)}) and a force "
+            f"column ({', '.join(FORCE_COLUMNS)}), got {','.join(header)!r}")
     times: list[float] = []
     forces: list[float] = []
-    for line_no, row in enumerate(reader, start=2):
+    for line_no, row in enumerate(reader, start=first + 2):
         if not row or all(not cell.strip() for cell in row):
             continue
         try:
-            t_s, force_n = float(row[t_col]), float(row[f_col])
+            cells = (row[t_col], row[f_col])
+            t_s, force_n = (float(c.replace(",", ".") if semicolon else c) for c in cells)
         except (IndexError, ValueError):
             raise ProfileError(f"{path}: line {line_no}: expected numbers t,force, got {','.join(row)!r}") from None
         if not (math.isfinite(t_s) and math.isfinite(force_n)):

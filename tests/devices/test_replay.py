@@ -54,6 +54,34 @@ def test_extra_columns_and_blank_lines_are_accepted(tmp_path):
     assert times.tolist() == [0.0, 0.5] and forces.tolist() == [1.5, 2.5]
 
 
+@pytest.mark.parametrize(
+    "text",
+    [
+        "\ufefft,force\n0,1.5\n0.5,2.5\n",  # a spreadsheet's UTF-8 byte-order mark
+        "# units: s, N\n# another comment\nt,force\n0,1.5\n0.5,2.5\n",  # a trial export's units line
+        "Time_s,Force_N,phase\n0,1.5,loading\n0.5,2.5,loading\n",
+        "t;force\n0;1,5\n0,5;2,5\n",  # a decimal-comma locale
+    ],
+)
+def test_spreadsheet_and_export_spellings_are_read(tmp_path, text):
+    times, forces = read_force_csv(_csv(tmp_path, text))
+    assert times.tolist() == [0.0, 0.5] and forces.tolist() == [1.5, 2.5]
+
+
+def test_line_numbers_count_the_comment_lines(tmp_path):
+    with pytest.raises(ValueError, match="line 4: expected numbers"):
+        read_force_csv(_csv(tmp_path, "# units: s, N\nt,force\n0,1\n0.1,x\n"))
+    with pytest.raises(ValueError, match="line 2: header must name a time column"):
+        read_force_csv(_csv(tmp_path, "# units\ntime_ms,force\n0,1\n"))
+
+
+def test_a_file_that_is_not_utf8_is_a_clear_error(tmp_path):
+    path = tmp_path / "latin1.csv"
+    path.write_bytes("t,force\n0,1\n# \xb5N\n".encode("latin-1"))
+    with pytest.raises(ValueError, match="not UTF-8 text"):
+        read_force_csv(path)
+
+
 def test_hold_playback_and_end(tmp_path):
     clock = FakeClock()
     sensor = ReplayForceSensor(_csv(tmp_path, "t,force\n1.0,0.5\n1.1,2.0\n1.3,-1.0\n"), clock=clock)

@@ -12,6 +12,7 @@ from datetime import UTC, datetime
 from mcap.reader import make_reader
 
 from sinusim.controller.params import RigParams
+from sinusim.controller.simulation.profiles import load_profile
 from sinusim.server.export import CHUNK_ROWS, iter_export
 from sinusim.server.schemas import SAMPLE_FIELDS, EventPublic, TrialPublic
 
@@ -49,3 +50,14 @@ def test_csv_mcap_and_zip_hold_every_sample() -> None:
     z = zipfile.ZipFile(io.BytesIO(b"".join(iter_export(trial, rows, "zip"))))
     assert z.read("sinusim_trial_7.csv").decode() == text and z.read("sinusim_trial_7.mcap") == data
     assert len(json.loads(z.read("sinusim_trial_7.json"))["samples"]["rows"]) == N
+
+
+def test_a_trial_csv_export_replays_as_an_operator_profile(tmp_path) -> None:
+    """Downloaded CSV -> `sinusim simulate --profile` / `--force-sensor replay:`: the measured force, as recorded."""
+    rows = [r for r in _rows() if not math.isnan(r[3])][:50]
+    rows = [(t, y, r, 0.01 * k, *rest) for k, (t, y, r, _f, *rest) in enumerate(rows)]
+    path = tmp_path / "sinusim_trial_7.csv"
+    path.write_bytes(b"".join(iter_export(_trial(), rows, "csv")))
+    profile = load_profile(path)
+    assert profile.t.tolist() == [r[0] for r in rows]
+    assert profile.force_n.tolist() == [r[3] for r in rows]
