@@ -130,7 +130,7 @@ def read_force_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
 
 
 def load_profile(source: str | Path) -> Profile:
-    """Load a shipped profile by name or any ``t,force`` CSV by path (>= 2 samples)."""
+    """Load a shipped profile by name or any ``t,force`` CSV by path (>= 2 samples), its time from its first row."""
     name = str(source)
     if name in SHIPPED_PROFILES:
         path = DATA_DIR / f"{name}.csv"
@@ -142,7 +142,9 @@ def load_profile(source: str | Path) -> Profile:
     t, f = read_force_csv(path)
     if t.size < 2:
         raise ProfileError(f"{path}: fewer than 2 samples, so no duration")
-    return Profile(name, t, f)
+    # Played from its first row, as the replay sensor plays it: a trace cut from a longer recording (first t of
+    # 5 s) would otherwise hold its first force for 5 s and lose its last 5 s.
+    return Profile(name, t - t[0], f)
 
 
 def save_profile(profile: Profile, path: Path) -> None:

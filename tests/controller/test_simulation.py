@@ -106,3 +106,17 @@ def test_paper_plant_reproduces_eqs_35_to_37_at_5ms():
     assert p.x[:3] == pytest.approx(ms.regions[1].B[:, 0], rel=1e-6)
     with pytest.raises(ValueError, match="unknown plant"):
         TruePlant(ArmParams(), substep_s=0.005, model="matlab")
+
+
+def test_a_profile_plays_from_its_first_row(tmp_path):
+    """A trace cut out of a longer recording (first t = 5 s) plays as the same operator, not 5 s late and cut short."""
+    from sinusim.controller.simulation.profiles import save_profile
+
+    fast = load_profile("fast")
+    shifted = type(fast)("shifted", fast.t + 5.0, fast.force_n)
+    path = tmp_path / "shifted.csv"
+    save_profile(shifted, path)
+    again = load_profile(path)
+    assert again.t[0] == 0.0 and again.duration_s == pytest.approx(fast.duration_s, abs=1e-3)
+    probe = np.linspace(0.0, fast.duration_s, 97)
+    np.testing.assert_allclose([again.force_at(t) for t in probe], [fast.force_at(t) for t in probe], atol=1e-4)
