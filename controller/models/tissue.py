@@ -180,11 +180,14 @@ def loading_force_gf(x_mm: ArrayLike, v_mm_min: ArrayLike, params: TissueParams)
 def cutting_force_gf(
     x_mm: ArrayLike, fracture_rate_mm_min: float, fracture_x_mm: float, params: TissueParams
 ) -> NDArray[np.float64]:
-    """F_2 of eq (2) [gf]: F_f(v_f) + a(v_f) (x - x_f), floored at 0, for x > x_f."""
+    """F_2 of eq (2) [gf]: F_f(v_f) + min(a(v_f), 0) (x - x_f), floored at 0, for x > x_f.
+
+    Table 1's a(v) turns positive above ~505 mm/min (+14 N/mm at 600): read as printed, a fast push would meet
+    a wall that stiffens after the fracture instead of the plunge. The cut is never stiffer than a flat F_f.
+    """
     x = np.asarray(x_mm, dtype=float)
-    f = fracture_force_gf(fracture_rate_mm_min, params) + cutting_slope_gf_per_mm(
-        fracture_rate_mm_min, params
-    ) * (x - fracture_x_mm)
+    slope = np.minimum(cutting_slope_gf_per_mm(fracture_rate_mm_min, params), 0.0)
+    f = fracture_force_gf(fracture_rate_mm_min, params) + slope * (x - fracture_x_mm)
     return np.where(x > fracture_x_mm, np.maximum(f, 0.0), 0.0)
 
 

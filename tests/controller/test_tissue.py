@@ -103,6 +103,26 @@ def test_cutting_force_after_fracture_follows_slope_and_drops():
     assert later.force_n < peak
 
 
+def test_a_fast_push_plunges_after_the_fracture_instead_of_meeting_a_wall():
+    """Table 1's a(v) is positive above ~505 mm/min; a 20 N push at the top of the modelled range must still cut."""
+    from sinusim.controller.models.virtual_env import VirtualEnvironment
+
+    assert cutting_slope_gf_per_mm(P.rate_max_mm_min, P) > 0  # the law as printed, at the clamp
+    venv = VirtualEnvironment(tissue=P, start_m=-0.015)
+    fractured_at_mm, stopped = None, None
+    for k in range(800):  # 10 N/s up to 20 N: ~600 mm/min at the fracture
+        state = venv.step(min(10.0 * k * 0.005, 20.0), 0.005)
+        if state.fracture_just_happened:
+            fractured_at_mm = state.reference_m * 1e3
+            assert venv.tissue.fracture_rate_mm_min == pytest.approx(P.rate_max_mm_min)
+        if fractured_at_mm is not None:
+            f_f = fracture_force_gf(venv.tissue.fracture_rate_mm_min, P) * paper.GRAM_FORCE_N
+            assert state.tissue_force_n <= f_f + 1e-9  # the cut is never stiffer than the fracture
+        stopped = state.reference_m
+    assert fractured_at_mm is not None
+    assert stopped * 1e3 > fractured_at_mm + 20  # plunged on towards the travel stop
+
+
 def test_rate_seen_by_law_is_the_rate_at_fracture_not_later():
     model = TissueModel(P)
     _push(model, 50 / 60000, stop_mm=P.surface_position_mm + fracture_displacement_mm(50, P) + 0.01)
