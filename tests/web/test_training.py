@@ -30,7 +30,7 @@ TRIAL_END_MS = 40_000
 MARKER_RGB = (197, 48, 48)
 FELT_RGB = (124, 58, 237)
 #: The expert holds on this long after seeing the fracture: slower than the trainee's quick release below.
-EXPERT_DELAY_S = 0.3
+EXPERT_DELAY_S = 0.1
 
 
 def open_page(browser: Any, server: Server, width: int, height: int) -> tuple[Any, Any, Console]:
