@@ -31,7 +31,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import TypeVar
 
 import numpy as np
@@ -456,7 +456,10 @@ class Runtime(RuntimeParams):
         self._restart_from_rest()
         params = self._params
         task = TaskProtocol(params.task, surface_position_m=params.tissue.surface_position_mm / 1e3)
-        self._trial = _ActiveTrial(trial_id, self._tick_t_s, utc_now(), task)
+        # The wall time of t = 0, the tick's wake-up: the resets above can take tens of ms on a loaded host, and
+        # started_at + t must be the wall time of every sample and event.
+        started_at = utc_now() - timedelta(seconds=max(time.perf_counter() - self._tick_t_s, 0.0))
+        self._trial = _ActiveTrial(trial_id, self._tick_t_s, started_at, task)
         return self._trial
 
     def _end(self, trial_id: int) -> _ActiveTrial | None:

@@ -190,3 +190,26 @@ def test_a_trial_after_a_plunge_starts_from_rest_without_a_kick(tmp_path: Path) 
         assert max(abs(v) for v in u) < 3.0, u
     finally:
         rt.stop()
+
+
+def test_started_at_is_the_wall_time_of_the_first_sample_even_after_a_slow_reset(runtime: Runtime,
+                                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    """started_at + t is each sample's wall time: a reset that takes 150 ms does not shift the trial's clock."""
+    slow = runtime._restart_from_rest
+
+    def restart_slowly() -> None:
+        time.sleep(0.15)
+        slow()
+
+    monkeypatch.setattr(runtime, "_restart_from_rest", restart_slowly)
+    trial = runtime.store.create_trial(TrialCreate(), runtime.params)
+    called = time.time()
+    started = runtime.start_trial(trial.id)
+    returned = time.time()
+    assert started.started_at is not None
+    t0 = started.started_at.timestamp()
+    assert called - 0.01 <= t0 <= returned - 0.14  # the wake-up before the 150 ms reset, not the end of it
+    time.sleep(0.3)
+    done = runtime.stop_trial(trial.id)
+    rows = runtime.store.samples(trial.id)
+    assert done.sample_count == len(rows) > 0 and rows[0][0] == 0.0  # the first sample is the wake-up's
