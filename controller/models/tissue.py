@@ -71,7 +71,9 @@ class TissueParams(BaseModel):
         paper.CUTTING_SLOPE_COEFFS_GF_PER_MM,
         title="Give after the break",
         description="How fast the resistance falls per mm once the floor is broken (negative: it gives way): the "
-                    "cutting slope a(v) polynomial, highest power first [gf/mm/(mm/min)^k] (Table 1).",
+                    "cutting slope a(v) polynomial, highest power first [gf/mm/(mm/min)^k] (Table 1). A positive "
+                    "slope is read as 0: the cut never gets harder than the fracture force (Table 1's fit turns "
+                    "positive above ~505 mm/min).",
         json_schema_extra=ui(order=12, section="fracture", unit="gf/mm/(mm/min)^k", display_unit="N/mm/(mm/min)^k",
                              display_factor=GF_N, source="Table 1", terms=("v⁴", "v³", "v²", "v", "constant"),
                              preview=("v", "mm/min", (30, 100, 300))),
