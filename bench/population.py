@@ -71,7 +71,7 @@ def run_metrics(res: SimResult) -> dict[str, float | int]:
 def _key(seed: int, i: int, controller: str, model: str, formulation: str, rate_hz: float) -> str:
     # The whole design input (controller and observer tuning) is in the key, so a changed default never reuses a
     # run made with the old one.
-    text = f"{seed}|{i}|{rate_hz:g}|{rig_of(controller, model, formulation).model_dump_json()}|v4"
+    text = f"{seed}|{i}|{rate_hz:g}|{rig_of(controller, model, formulation).model_dump_json()}|v5"
     return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 

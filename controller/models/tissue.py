@@ -158,8 +158,14 @@ def cutting_slope_gf_per_mm(v_mm_min: ArrayLike, params: TissueParams) -> NDArra
 
 
 def clamp_rate(v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
-    """The rate the polynomials are evaluated at: |v| clipped to the valid range [mm/min]."""
-    return np.clip(np.abs(np.asarray(v_mm_min, dtype=float)), params.rate_min_mm_min, params.rate_max_mm_min)
+    """The rate the law is evaluated at: the signed v clipped to the valid range [mm/min].
+
+    The law (eq 2) is fitted to indentation at constant rates; a tool being withdrawn (v < 0) is read as the
+    slowest modelled indentation. With |v|, a withdrawal counted as a fast push: it lowered x_f below the tool, so
+    backing off broke the floor, and it added a fast push's rate term (about B v, up to 0.12 N) to the force
+    pushing the tool out.
+    """
+    return np.clip(np.asarray(v_mm_min, dtype=float), params.rate_min_mm_min, params.rate_max_mm_min)
 
 
 def loading_force_gf(x_mm: ArrayLike, v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:

@@ -123,6 +123,27 @@ def test_a_fast_push_plunges_after_the_fracture_instead_of_meeting_a_wall():
     assert stopped * 1e3 > fractured_at_mm + 20  # plunged on towards the travel stop
 
 
+def test_backing_off_just_before_the_fracture_does_not_break_the_floor():
+    """A trainee who stops 0.4 mm short of x_f and withdraws quickly: the floor holds (with |v|, the withdrawal's
+    rate of ~100-300 mm/min lowered x_f below the tool and broke it), and its rate term is the slowest rate's."""
+    model = TissueModel(P)
+    xf = float(fracture_displacement_mm(70, P))
+    trace = _push(model, 70 / 60000, stop_mm=P.surface_position_mm + xf - 0.4)
+    assert not any(s.fracture_just_happened for _, s in trace)
+    pos = trace[-1][0]
+    for _ in range(150):  # 0.15 s back out at 1000 mm/min (2.5 mm)
+        state = model.step(pos, -1000 / 60000, 1e-3)
+        assert not state.fracture_just_happened and state.phase is not TissuePhase.FRACTURED
+        pos -= 1000 / 60000 * 1e-3
+    assert model.rate_mm_min < -100  # the filtered rate did pass through the range that lowered x_f
+    # Withdrawn, the floor pushes back with its static force and the slowest rate's term, not a fast push's.
+    x = state.indentation_mm
+    slowest = float(loading_force_gf(x, P.rate_min_mm_min, P)) * paper.GRAM_FORCE_N
+    assert state.force_n == pytest.approx(slowest, rel=1e-9)
+    as_a_push = float(loading_force_gf(x, abs(model.rate_mm_min), P)) * paper.GRAM_FORCE_N  # the |v| reading
+    assert as_a_push - state.force_n > 0.09  # B (|v| - rate_min), ~0.11 N here
+
+
 def test_rate_seen_by_law_is_the_rate_at_fracture_not_later():
     model = TissueModel(P)
     _push(model, 50 / 60000, stop_mm=P.surface_position_mm + fracture_displacement_mm(50, P) + 0.01)
