@@ -109,7 +109,7 @@ def test_a_fast_push_plunges_after_the_fracture_instead_of_meeting_a_wall():
 
     assert cutting_slope_gf_per_mm(P.rate_max_mm_min, P) > 0  # the law as printed, at the clamp
     venv = VirtualEnvironment(tissue=P, start_m=-0.015)
-    fractured_at_mm, stopped = None, None
+    fractured_at_mm, last_m = None, None
     for k in range(800):  # 10 N/s up to 20 N: ~600 mm/min at the fracture
         state = venv.step(min(10.0 * k * 0.005, 20.0), 0.005)
         if state.fracture_just_happened:
@@ -118,9 +118,9 @@ def test_a_fast_push_plunges_after_the_fracture_instead_of_meeting_a_wall():
         if fractured_at_mm is not None:
             f_f = fracture_force_gf(venv.tissue.fracture_rate_mm_min, P) * paper.GRAM_FORCE_N
             assert state.tissue_force_n <= f_f + 1e-9  # the cut is never stiffer than the fracture
-        stopped = state.reference_m
+        last_m = state.reference_m
     assert fractured_at_mm is not None
-    assert stopped * 1e3 > fractured_at_mm + 20  # plunged on towards the travel stop
+    assert last_m * 1e3 > fractured_at_mm + 20  # plunged on towards the travel stop
 
 
 def test_backing_off_just_before_the_fracture_does_not_break_the_floor():
