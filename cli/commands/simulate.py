@@ -66,14 +66,18 @@ def _run(args: argparse.Namespace) -> int:
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("simulate", help="run one closed-loop simulation and print its metrics")
-    p.add_argument("--profile", default="medium", help="shipped profile (slow, medium, fast) or a t,force CSV")
+    p.add_argument("--profile", default="medium",
+                   help="shipped profile (slow, medium, fast, default medium) or a t,force CSV; a trial's CSV download "
+                        "replays its measured force")
     p.add_argument("--operator", type=int, default=None, metavar="SEED",
                    help="a seeded synthetic operator (sinusim.controller.simulation.operators) instead of --profile")
     p.add_argument("--controller", default="qmm-du-ipm",
                    help=f"one of {', '.join(CONTROLLER_NAMES)} (default qmm-du-ipm: the exact MPC, chosen on the population benchmark)")
     p.add_argument("--formulation", choices=["offset-free", "paper"], default="offset-free",
                    help="offset-free (ours, default) or the paper's formulation (docs/CONTROLLER.md section 9)")
-    p.add_argument("--model", choices=["paper", "derived"], default="derived")
+    p.add_argument("--model", choices=["paper", "derived"], default="derived",
+                   help="the model set the observer and controller use: derived (ours, from eq 3 + eq 33 with the "
+                        "mean arm; default) or the paper's matrices, eqs 35-37")
     p.add_argument("--rate", type=float, default=200.0, help="control rate [Hz] (default 200)")
     p.add_argument("--plant", choices=["derived", "paper"], default="derived",
                    help="true plant: eq 3 + eq 33 with the profile's arm (default), or the paper's eqs 35-37")
