@@ -199,6 +199,9 @@ def test_instructor_params_validation_and_delete(narrow: tuple[Any, Console], in
     page.screenshot(path=str(screenshots / "instructor-768-validation.png"), full_page=True)
 
     doomed = interactive.request("POST", "/api/trials", {"subject": "to-delete", "condition": "", "notes": ""})
+    # The session card follows the station's newest trial: let it fetch this one first, or that fetch can race the
+    # delete below and meet a 404 (handled, but logged by the browser).
+    page.wait_for_function(f"() => document.querySelector('#trial-info').textContent.startsWith('Trial {doomed['id']} ')")
     page.fill('#filter-form [name="subject"]', "to-delete")
     page.click("#filter-form button[type=submit]")
     row = page.locator(f'#trial-table tr[data-trial="{doomed["id"]}"]')
