@@ -1,9 +1,11 @@
 """The FastAPI application: settings, lifespan (store, runtime, telemetry, 3-D scene) and routers.
 
-``create_app(settings)`` builds the app; its lifespan opens the store
-(recovering trials left ``running``), loads or generates the instructor
-token, starts the runtime and the telemetry hub. The presentation layer
-sits above this one, so it is handed in, never imported: ``static_dir``
+``create_app(settings)`` builds the app; its lifespan locks the station
+in the data dir, opens the store, claims the station (refused while its
+server is alive) and only then recovers the trials it left ``running``
+(:mod:`sinusim.server.startup`), loads or generates the instructor token,
+starts the runtime and the telemetry hub. The presentation layer sits
+above this one, so it is handed in, never imported: ``static_dir``
 (the dashboard, served when it holds ``index.html``) and ``start_scene``
 (called as ``start_scene(runtime.snapshot, port=...)``). ``sinusim.web.app``
 passes both.
@@ -38,11 +40,13 @@ from sinusim.server.routes import (
     assessment, auth, health, params, presets, profiles, replay, sim, state, stations, subjects, telemetry, trials,
 )
 from sinusim.server.routes.telemetry import TelemetryHub
-from sinusim.server.runtime import Runtime, recover_trials
+from sinusim.server.runtime import Runtime
 from sinusim.server.runtime_types import RuntimeConfig
+from sinusim.server.startup import StationLock, StationLockedError, recover_trials
 from sinusim.server.storage import (
     RecordError,
     StationHeartbeat,
+    StationInUseError,
     StorageError,
     Store,
     default_station_name,
@@ -179,17 +183,35 @@ def _exit_on(settings: Settings, message: str) -> None:
 
 
 def _open_store(settings: Settings) -> Store:
-    """The store, migrated, this station registered, its trials left running by a kill recovered."""
+    """The store, migrated, this station claimed (refused while its server is alive), then its trials left
+    running by a dead server recovered: nothing is recovered before the claim."""
     store = open_store(settings.store_url(), station=settings.station_name())
-    if store.revision_before != store.revision:
-        log.info("store %s at schema %s (was %s)", store.url.display, store.revision, store.revision_before or "new")
-    if adopted := store.adopt_unassigned():
-        log.info("%d trials from before stations now belong to station %s", adopted, store.station)
-    for trial_id in recover_trials(store, rate_hz=float(settings.rate)):
-        log.warning("trial %d was running when the server stopped: marked aborted, metrics from its samples",
-                    trial_id)
-    store.register_station(url=settings.dashboard_url(), host=socket.gethostname(), pid=os.getpid())
+    try:
+        if store.revision_before != store.revision:
+            log.info("store %s at schema %s (was %s)", store.url.display, store.revision,
+                     store.revision_before or "new")
+        store.claim_station(url=settings.dashboard_url(), host=socket.gethostname(), pid=os.getpid())
+        if adopted := store.adopt_unassigned():
+            log.info("%d trials from before stations now belong to station %s", adopted, store.station)
+        for trial_id in recover_trials(store, rate_hz=float(settings.rate)):
+            log.warning("trial %d was running when the server stopped: marked aborted, metrics from its samples",
+                        trial_id)
+    except BaseException:
+        store.close()
+        raise
     return store
+
+
+def _release(store: Store, heartbeat: StationHeartbeat | None, lock: StationLock) -> None:
+    """Give the station up: no more beats, offline at once (if the row is still ours), store closed, unlocked."""
+    if heartbeat is not None:
+        heartbeat.stop()
+    try:
+        store.station_stopped()
+    except StorageError:
+        pass  # the heartbeat will age instead; the store logged the incident
+    store.close()
+    lock.release()
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
@@ -228,23 +250,34 @@ def _start_scene(start_scene: SceneStarter | None, runtime: Runtime, replayer: R
     return handle, url
 
 
-async def _start_rig(settings: Settings) -> tuple[Store, StationHeartbeat, str, Runtime]:
-    """Data dir, store (migrated, trials left running recovered), heartbeat, token and the running rig.
+async def _start_rig(settings: Settings) -> tuple[Store, StationHeartbeat, StationLock, str, Runtime]:
+    """Data dir, station lock, store (migrated, station claimed, trials left running recovered), heartbeat,
+    token and the running rig.
 
     Raises ``StartupError`` with one line saying what is wrong and what to do.
     """
     _open_data_dir(settings.data_dir)
+    try:  # before the store is opened: a second server of this station touches nothing
+        lock = StationLock(settings.data_dir, settings.station_name())
+    except StationLockedError as exc:
+        raise StartupError(str(exc)) from None
+    except OSError as exc:
+        raise StartupError(f"cannot lock --data-dir {settings.data_dir} ({exc.strerror or exc}); "
+                           "choose another with --data-dir") from None
     try:
         store = await asyncio.to_thread(_open_store, settings)
+    except StationInUseError as exc:
+        lock.release()
+        raise StartupError(str(exc)) from None
     except (StorageError, ValueError) as exc:
+        lock.release()
         raise StartupError(f"cannot open the store: {exc}") from None
     heartbeat = StationHeartbeat(store)
     heartbeat.start()
     try:
         token, created = load_or_create_token(settings.data_dir, explicit=settings.instructor_token)
     except TokenError as exc:
-        heartbeat.stop()
-        store.close()
+        _release(store, heartbeat, lock)
         raise StartupError(str(exc)) from None
     if created:
         log.warning("instructor token (stored in %s/instructor_token, shown once): %s", settings.data_dir, token)
@@ -254,10 +287,9 @@ async def _start_rig(settings: Settings) -> tuple[Store, StationHeartbeat, str, 
     try:
         await asyncio.to_thread(runtime.start)  # design_stack is slow; keep the event loop free
     except Exception as exc:  # noqa: BLE001 - one line that names the fix, not a traceback
-        heartbeat.stop()
-        store.close()
+        _release(store, heartbeat, lock)
         raise StartupError(f"cannot start the rig: {exc}") from None
-    return store, heartbeat, token, runtime
+    return store, heartbeat, lock, token, runtime
 
 
 def create_app(settings: Settings | None = None, *, static_dir: Path | None = None,
@@ -268,7 +300,7 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         try:
-            store, heartbeat, token, runtime = await _start_rig(settings)
+            store, heartbeat, lock, token, runtime = await _start_rig(settings)
         except StartupError as exc:
             _exit_on(settings, f"cannot start: {exc}")
             raise
@@ -291,12 +323,7 @@ def create_app(settings: Settings | None = None, *, static_dir: Path | None = No
                 scene.stop()
             await hub.stop()
             await asyncio.to_thread(runtime.stop)
-            heartbeat.stop()
-            try:
-                store.station_stopped()
-            except StorageError:
-                pass  # the heartbeat will age instead; the store logged the incident
-            store.close()
+            _release(store, heartbeat, lock)
 
     app = FastAPI(title="SinuSim", version="0.1.0", lifespan=lifespan,
                   description="Haptic training simulator for endoscopic sinus surgery: rig, trials, telemetry.")

@@ -69,7 +69,6 @@ from sinusim.server.schemas import EventCreate, TrialPublic
 from sinusim.server.scoring import trial_metrics
 from sinusim.server.storage import (
     NotFoundError,
-    RecordError,
     RunConflictError,
     SampleWriter,
     StorageError,
@@ -87,21 +86,6 @@ class _ActiveTrial:
     t0_s: float  # perf_counter time of its first tick [s]
     started_at: datetime
     task: TaskProtocol | None = None  # followed in the loop thread only
-
-
-def recover_trials(store: Store, *, rate_hz: float) -> list[int]:
-    """This station's trials left ``running`` by a dead server: aborted, with metrics from their samples."""
-    ids = store.recover_running()
-    for trial_id in ids:
-        try:
-            trial = store.get_trial(trial_id)
-        except RecordError as exc:
-            log.error("recovered trial %d has no metrics: %s", trial_id, exc)
-            continue
-        metrics = trial_metrics(store.samples(trial_id), trial.params, rate_hz=trial.rate_hz or rate_hz)
-        if metrics is not None:
-            store.set_trial_state(trial_id, "aborted", metrics=metrics)
-    return ids
 
 
 def _status_text(status: DeviceStatus) -> str:
@@ -126,7 +110,7 @@ class Runtime(RuntimeParams):
             raise ValueError("--force-sensor sim needs --device sim (the simulated sensor measures the simulated hand)")
         self.config = config
         self.store = store
-        self.writer = SampleWriter(store, on_fault=self._on_storage_fault)
+        self.writer = SampleWriter(store, on_fault=self._on_storage_fault, on_lost=self._on_storage_fault)
         self.device_kind = config.device.split(":", 1)[0]
         self.sensor_kind = config.force_sensor.split(":", 1)[0]
         self._params = config.params
@@ -486,6 +470,8 @@ class Runtime(RuntimeParams):
                 return self.store.set_trial_state(trial_id, "aborted", ended_at=utc_now())
             if trial.state != "running":
                 raise ConflictError(f"trial {trial_id} is {trial.state}, not running")
+            if trial.station != self.store.station:  # only that station records it; closing it here would not stop it
+                raise ConflictError(self.store.running_conflict(trial_id, trial.station))
             active = self._call_in_loop(lambda: self._end(trial_id))
             if active is None:  # already detached (fault) or never ours: just settle the record
                 active = _ActiveTrial(trial_id, time.perf_counter(), utc_now())
@@ -509,6 +495,9 @@ class Runtime(RuntimeParams):
                 with self._trial_lock:
                     self._settle(trial, state, ended_at)
                 return
+            except NotFoundError:  # deleted under us (by hand: the API refuses a running trial)
+                log.error("trial %d was deleted while it ran; nothing to close", trial.id)
+                return
             except StorageError as exc:
                 if self._stopping:
                     log.error("trial %d not closed (storage: %s): the next start marks it aborted, with its "
@@ -527,10 +516,11 @@ class Runtime(RuntimeParams):
         self.store.set_trial_state(trial.id, state, ended_at=ended_at, metrics=metrics)
         log.info("trial %d %s: %d samples", trial.id, state, len(rows))
 
-    def _on_storage_fault(self, reason: str) -> None:
-        """Writer thread, first failure of an incident: abort the running trial with a ``storage:`` event."""
+    def _on_storage_fault(self, reason: str, trial_id: int | None = None) -> None:
+        """The writer's first failure of an incident, or rows of ``trial_id`` it dropped: abort the running trial
+        (if it is ``trial_id``) with a ``storage:`` event. The force does not depend on the storage."""
         trial = self._trial
-        if trial is not None:
+        if trial is not None and trial_id in (None, trial.id):
             self._trial = None  # stop recording now; the samples already queued wait for the retry
             self._finalize_pool.submit(self._finalize, trial, "aborted", "storage", f"storage: {reason}",
                                        time.perf_counter())

@@ -43,9 +43,12 @@ async def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> Heal
     faults = {dev.state, sen.state} & {DeviceState.FAULT, DeviceState.DISCONNECTED}
     safety = snap.safety if snap is not None else "starting"
     stored = store.status()
-    writer_fault = runtime.writer.fault
-    storage = StorageHealth(state="fault" if stored.state == "fault" or writer_fault else "ok",
-                            reason=stored.reason or writer_fault, engine=stored.engine,  # type: ignore[arg-type]
+    # The writer's problem: a failing write, or rows it dropped lately (unwritable, or over its bound).
+    writer_problem = runtime.writer.problem
+    storage = StorageHealth(state="fault" if stored.state == "fault" or writer_problem else "ok",
+                            reason=writer_problem if stored.reason and writer_problem.startswith(stored.reason)
+                            else "; ".join(r for r in (stored.reason, writer_problem) if r),
+                            engine=stored.engine,  # type: ignore[arg-type]
                             url=stored.url, station=stored.station, pending_samples=runtime.writer.pending)
     if tripped or faults or storage.state == "fault":
         overall = "fault"

@@ -13,6 +13,7 @@ from sinusim.server.storage.errors import (
     RecordError,
     RunConflictError,
     SchemaTooNewError,
+    StationInUseError,
     StorageError,
     StoreGoneError,
 )
@@ -24,7 +25,7 @@ from sinusim.server.storage.writer import SampleWriter
 
 __all__ = [
     "MAX_ROW_ID", "RESTART_EVENT", "TRIAL_SORT_KEYS", "DuplicateError", "NotFoundError", "RecordError",
-    "RunConflictError", "SampleWriter", "SchemaTooNewError", "StationHeartbeat", "StationStatus", "StorageError",
-    "StorageStatus", "Store", "StoreGoneError", "TrialPage", "TrialSummary", "default_station_name", "open_store",
-    "utc_now",
+    "RunConflictError", "SampleWriter", "SchemaTooNewError", "StationHeartbeat", "StationInUseError",
+    "StationStatus", "StorageError", "StorageStatus", "Store", "StoreGoneError", "TrialPage", "TrialSummary",
+    "default_station_name", "open_store", "utc_now",
 ]

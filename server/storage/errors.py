@@ -30,6 +30,10 @@ class RunConflictError(RuntimeError):
     """The database refused a start: the trial is not pending, or this station already runs one."""
 
 
+class StationInUseError(RuntimeError):
+    """Another server serves this station now: its heartbeat is fresh (or, on this host, its process lives)."""
+
+
 class StorageError(RuntimeError):
     """The database cannot be used now; ``reason`` is one line, e.g. ``"disk full"``."""
 

@@ -80,3 +80,41 @@ def test_a_busy_scene_port_logs_and_serves_the_real_url(tmp_path: Path) -> None:
         finally:
             proc.terminate()
             proc.wait(20)
+
+
+@pytest.mark.slow
+def test_a_second_serve_of_the_same_station_exits_and_leaves_the_first_alone(tmp_path: Path) -> None:
+    """QA H1: the same command typed again (same data dir, same port) must not abort the first server's trial."""
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    log = tmp_path / "first.log"
+    with log.open("w") as out:
+        first = subprocess.Popen([*SERVE, "--port", str(port), "--viser-port", "0", "--data-dir", str(tmp_path / "d"),
+                                  "--station", "rig-1"], stdout=out, stderr=subprocess.STDOUT,
+                                 env={"PATH": "/usr/bin:/bin", "SINUSIM_INSTRUCTOR_TOKEN": "startup-test-token-123"})
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and first.poll() is None:
+            try:
+                if httpx.get(f"{url}/api/health", timeout=2).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.3)
+        trial = httpx.post(f"{url}/api/trials", json={"subject": "dup"}).json()["id"]
+        assert httpx.post(f"{url}/api/trials/{trial}/start").status_code == 200, log.read_text()
+        second = _serve("--port", str(port), "--viser-port", "0", "--data-dir", str(tmp_path / "d"),
+                        "--station", "rig-1")
+        assert second.returncode == 2 and "Traceback" not in second.stderr + second.stdout
+        errors = _errors(second.stderr)
+        assert len(errors) == 1, second.stderr
+        assert f"by process {first.pid}" in errors[0] and str(tmp_path / "d") in errors[0] and "'rig-1'" in errors[0]
+        assert "recover" not in second.stderr and "aborted" not in second.stderr
+        record = httpx.get(f"{url}/api/trials/{trial}").json()
+        assert record["state"] == "running" and record["events"][-1]["kind"] == "started"
+        stations = httpx.get(f"{url}/api/stations").json()["items"]
+        assert [(s["name"], s["online"], s["url"]) for s in stations] == [("rig-1", True, f"{url}/")]
+        stopped = httpx.post(f"{url}/api/trials/{trial}/stop")
+        assert stopped.status_code == 200 and stopped.json()["state"] == "completed"
+    finally:
+        first.terminate()
+        first.wait(20)

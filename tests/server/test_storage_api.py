@@ -10,7 +10,7 @@ from sqlalchemy import insert
 
 from sinusim.controller.params import RigParams
 from sinusim.server.app import create_app
-from sinusim.server.runtime import recover_trials
+from sinusim.server.startup import recover_trials
 from sinusim.server.schemas import TrialCreate
 from sinusim.server.storage import Store, open_store, utc_now
 from sinusim.server.storage.tables import presets, trials
