@@ -65,18 +65,25 @@ class AssessmentSettings(Protocol):
     def set_expert(self, subject_id: int, expert: bool) -> None: ...
 
 
+def same_person(a: str, b: str) -> bool:
+    """Whether two (normalised) names are one subject: they differ at most in letter case."""
+    return a.casefold() == b.casefold()
+
+
 def ensure_subject(store: Store, name: str) -> SubjectPublic | None:
-    """The subject called ``name``, created if it does not exist yet (None for an empty name)."""
-    name = name.strip()
+    """The subject called ``name`` (ignoring letter case: "alice" is "Alice"), created if none is (None for "").
+
+    ``name`` is normalised already (``TrialCreate``); the trial should carry the returned subject's name.
+    """
     if not name:
         return None
     for subject in store.list_subjects():
-        if subject.name == name:
+        if same_person(subject.name, name):
             return subject
     try:
         return store.create_subject(SubjectCreate(name=name))
     except DuplicateError:  # created meanwhile by another request or station
-        return next(s for s in store.list_subjects() if s.name == name)
+        return next(s for s in store.list_subjects() if same_person(s.name, name))
 
 
 def _values(trial: TrialPublic) -> dict[str, float | None]:
@@ -272,13 +279,18 @@ def cohort_csv(cohort: CohortPublic) -> str:
     w.writerow(head)
     for row in cohort.items:
         p = row.proficiency
-        line: list[object] = [row.name, row.expert, row.trials, p.passes, p.attempts, p.current_streak,
+        line: list[object] = [_text_cell(row.name), row.expert, row.trials, p.passes, p.attempts, p.current_streak,
                               p.proficient, p.proficient_at_trial if p.proficient_at_trial is not None else ""]
         for m in cohort.metrics:
             s = row.metrics[m.key]
             line += [_cell(s.last), _cell(s.best), _cell(s.trend_per_trial)]
         w.writerow(line)
     return out.getvalue()
+
+
+def _text_cell(text: str) -> str:
+    """A name as a spreadsheet shows it, never as a formula: a leading = + - @ (or tab, CR) is quoted with '."""
+    return f"'{text}" if text[:1] in ("=", "+", "-", "@", "\t", "\r") else text
 
 
 def _cell(value: float | None) -> str:

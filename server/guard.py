@@ -20,7 +20,11 @@ Body size
 Concurrency
     At most ``max_active_requests`` reads (GET, HEAD, OPTIONS) are worked on
     at once; the others wait their turn in arrival order, costing nothing.
-    State-changing requests (a trial stop or abort) never wait behind them. The event loop
+    State-changing requests (a trial stop or abort) never wait behind them, nor
+    does ``GET /api/health`` (``unqueued_paths``: answered from memory, it is
+    what a monitor polls). Of the reads, at most ``max_active_exports`` trial
+    exports (``/api/trials/{id}/export``, which encode whole trials) run at once:
+    40 zip downloads together once left the loop with 232 ms gaps. The event loop
     thus always has time for the telemetry frames, and the control loop
     shares the GIL with few threads, however many requests arrive together.
 """
@@ -54,6 +58,8 @@ class GuardPolicy:
     upload_body_bytes: int = 4 * 1024 * 1024
     upload_prefixes: tuple[str, ...] = field(default=())
     max_active_requests: int = 16
+    max_active_exports: int = 2
+    unqueued_paths: frozenset[str] = frozenset({"/api/health"})
 
     def host_allowed(self, host_header: str) -> bool:
         host = split_host(host_header)
@@ -118,6 +124,7 @@ class GuardMiddleware:
         self.app = app
         self.policy = policy
         self._active: asyncio.Semaphore | None = None  # made on the server's event loop
+        self._exports: asyncio.Semaphore | None = None
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         kind = scope["type"]
@@ -137,11 +144,17 @@ class GuardMiddleware:
         if kind == "websocket":
             await self.app(scope, receive, send)
             return
-        if scope.get("method", "GET").upper() not in SAFE_METHODS:
+        path = scope.get("path", "")
+        if scope.get("method", "GET").upper() not in SAFE_METHODS or path in self.policy.unqueued_paths:
             await self._bounded(scope, receive, send, headers)  # a stop or an abort never waits behind reads
             return
         if self._active is None:
             self._active = asyncio.Semaphore(self.policy.max_active_requests)
+            self._exports = asyncio.Semaphore(self.policy.max_active_exports)
+        if path.startswith("/api/trials/") and path.endswith("/export") and self._exports is not None:
+            async with self._exports, self._active:  # waiting for an export turn holds no read slot
+                await self._bounded(scope, receive, send, headers)
+            return
         async with self._active:
             await self._bounded(scope, receive, send, headers)
 

@@ -19,6 +19,7 @@ from typing import Literal
 
 from sinusim.controller.simulation.profiles import (
     FORCE_COLUMNS,
+    MAX_FORCE_N,
     SHIPPED_PROFILES,
     TIME_COLUMNS,
     Profile,
@@ -30,10 +31,10 @@ from sinusim.controller.simulation.profiles import (
 PROFILE_DIR = "profiles"
 #: An uploaded profile's name: it becomes a file name, so no dot first, no separators.
 NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_\-]{0,63}$"
-#: Largest |force| of an uploaded profile [N]: the paper's load cell reads 5 kgf (49 N).
-MAX_FORCE_N = 50.0
 #: Longest uploaded profile [s].
 MAX_DURATION_S = 3600.0
+#: Shortest uploaded profile [s]: two ticks at 200 Hz (a shorter one is a step, not a recording).
+MIN_DURATION_S = 0.01
 
 _LINE_PROBLEMS = (
     ("expected numbers", "expected two numbers t,force"),
@@ -142,9 +143,11 @@ def save_uploaded(name: str, content: bytes, data_dir: Path) -> ProfileInfo:
             raise ProfileUnavailable(f"profile {name!r}: {_describe(exc)}") from None
         if t.size < 2:
             raise ProfileUnavailable(f"profile {name!r}: fewer than 2 samples")
-        if float(abs(force).max()) > MAX_FORCE_N or float(t[-1] - t[0]) > MAX_DURATION_S:
+        duration_s = float(t[-1] - t[0])
+        if float(abs(force).max()) > MAX_FORCE_N or not MIN_DURATION_S <= duration_s <= MAX_DURATION_S:
             raise ProfileUnavailable(f"profile {name!r}: forces must stay within +-{MAX_FORCE_N:g} N and the "
-                                     f"duration within {MAX_DURATION_S:g} s")
+                                     f"duration within {MIN_DURATION_S:g}-{MAX_DURATION_S:g} s "
+                                     f"(it lasts {duration_s:.3g} s)")
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

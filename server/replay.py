@@ -81,8 +81,8 @@ class Replay:
             t_now = self._cursor(now) if self._trial is loaded else 0.0
             self._trial = loaded
             self._t_at = min(body.t_s, float(loaded.t[-1])) if body.t_s is not None else t_now
-            if body.playing and self._t_at >= loaded.t[-1]:
-                self._t_at = 0.0  # play from the start again after the end
+            if body.playing and body.t_s is None and self._t_at >= loaded.t[-1]:
+                self._t_at = 0.0  # "play" at the end plays from the start again; a seek past the end stays there
             self._since, self._speed, self._playing = now, body.speed, body.playing
             return self._public(now)
 

@@ -72,14 +72,17 @@ class RuntimeParams:
 
     # -- parameters -------------------------------------------------------------------
     def update_group(self, group: str, value: BaseModel) -> str:
-        """Apply one validated group: ``"now"`` (at the next step) or ``"redesigning"``."""
+        """Apply one validated group: ``"now"`` (at the next step), ``"redesigning"``, or ``"next_trial"``
+        (the task, while a trial runs: that trial keeps the task it started with)."""
         with self._params_lock:
             if group in REDESIGN_GROUPS:
                 base = self._redesign_target if self._redesign_target is not None else self._params
+                if getattr(base, group) == value:  # nothing to redesign (a form sent back unchanged)
+                    return "redesigning" if self._redesign_target is not None else "now"
                 self._start_redesign(base.model_copy(update={group: value}))
                 return "redesigning"
             self._call_in_loop(lambda: self._apply_live(group, value))
-            return "now"
+            return "next_trial" if group == "task" and self.active_trial_id is not None else "now"
 
     def apply_params(self, params: RigParams) -> str:
         """Apply every group that differs from the current ones (e.g. a preset)."""

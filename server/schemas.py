@@ -9,10 +9,11 @@ the models of :mod:`controller.params`, never redefined here.
 from __future__ import annotations
 
 import copy
+import unicodedata
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, create_model
+from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 from pydantic_core import PydanticUndefined
 
 from sinusim.controller.assessment.proficiency import ProficiencyRules
@@ -37,6 +38,21 @@ SampleRow = tuple[float, float, float, float, float, float, int, str, float, flo
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+
+def person_name(value: str) -> str:
+    """A subject's name as typed, made one name: Unicode NFC, runs of white space as one space, none at the ends.
+
+    Control and invisible format characters (NUL, zero-width space, right-to-left override, ...) are refused:
+    they would make two subjects look alike in every list. Applied where names come in (``SubjectCreate``,
+    ``TrialCreate``), not to stored records, so nothing stored before becomes unreadable.
+    """
+    value = " ".join(unicodedata.normalize("NFC", value).split())
+    bad = sorted({c for c in value if unicodedata.category(c) in ("Cc", "Cf", "Co", "Cs")})
+    if bad:
+        codes = ", ".join(f"U+{ord(c):04X}" for c in bad)
+        raise ValueError(f"a name cannot contain control or invisible characters ({codes})")
+    return value
 
 
 # -- events -----------------------------------------------------------------------
@@ -122,6 +138,11 @@ class TrialBase(_Strict):
 class TrialCreate(TrialBase):
     """Body of ``POST /api/trials``."""
 
+    @field_validator("subject")
+    @classmethod
+    def _subject(cls, value: str) -> str:
+        return person_name(value)
+
 
 class TrialPublic(TrialBase):
     """A trial as returned and exported."""
@@ -182,6 +203,14 @@ class SubjectBase(_Strict):
 
 class SubjectCreate(SubjectBase):
     """Body of ``POST /api/subjects``."""
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, value: str) -> str:
+        value = person_name(value)
+        if not value:
+            raise ValueError("a name is required (white space alone is not a name)")
+        return value
 
 
 class CalibrationCreate(_Strict):
@@ -269,7 +298,9 @@ class ParamsUpdatePublic(BaseModel):
     """Answer to ``PUT /api/params/{group}``."""
 
     group: str
-    applied: Literal["now", "redesigning"]
+    applied: Literal["now", "redesigning", "next_trial"] = Field(
+        description="now: from the next control tick; redesigning: once the controller is re-designed (see "
+                    "/api/health); next_trial: the task, changed while a trial runs, applies from the next start.")
     params: dict[str, Any]
 
 
@@ -506,7 +537,7 @@ class MetricSummaryPublic(BaseModel):
     last: float | None
     best: float | None = Field(description="Lowest; for a band metric, nearest the band's middle.")
     trend_per_trial: float | None = Field(description="Least-squares slope over the last 5 trials [unit per trial].")
-    improving: bool | None = Field(description="Whether the trend points the better way; null: cannot tell.")
+    improving: bool | None = Field(description="Whether the trend points the better way; null: fewer than 2 trials, or a change over the window below the metric's meaningful difference (steady).")
 
 
 class CohortRowPublic(BaseModel):

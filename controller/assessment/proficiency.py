@@ -26,7 +26,7 @@ from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
 Direction = Literal["lower", "band"]
 Category = Literal["safety", "quality", "efficiency"]
@@ -96,6 +96,10 @@ class Threshold(BaseModel):
         return (self.lower is None or value >= self.lower) and (self.upper is None or value <= self.upper)
 
 
+#: The validation context of rules read back from a store (``ProficiencyRules.model_validate(doc, context=...)``).
+STORED_RULES: dict[str, object] = {"stored": True}
+
+
 class ProficiencyRules(BaseModel):
     """How thresholds are derived and when a trainee is proficient."""
 
@@ -108,10 +112,19 @@ class ProficiencyRules(BaseModel):
         default_factory=dict, description="Thresholds set by hand, by metric key; they replace the derived ones.")
 
     @model_validator(mode="after")
-    def _known_metrics(self) -> ProficiencyRules:
+    def _known_metrics(self, info: ValidationInfo) -> ProficiencyRules:
         unknown = sorted(set(self.manual) - set(METRIC_KEYS))
         if unknown:
             raise ValueError(f"unknown metric(s) in manual: {', '.join(unknown)}; known: {', '.join(METRIC_KEYS)}")
+        if (info.context or {}).get("stored"):  # saved before these checks: still read, so nothing stored is lost
+            return self
+        for key, th in self.manual.items():  # every judged metric is >= 0 by its definition
+            spec = SPECS[key]
+            if th.upper is not None and th.upper < 0:
+                raise ValueError(f"{spec.label}: the highest passing value cannot be negative ({th.upper:g} {spec.unit}); "
+                                 "no trial could pass")
+            if spec.direction == "lower" and th.lower is not None:
+                raise ValueError(f"{spec.label}: lower is better, so it has no lowest passing value (got {th.lower:g})")
         return self
 
 
@@ -291,8 +304,11 @@ def summarize_metric(key: str, values: Sequence[float | None], threshold: Thresh
     Best is the lowest value for a lower-is-better metric, the one nearest
     the middle of the threshold band for a band metric (nearest the median
     of the values without a threshold). ``improving`` says whether the trend
-    points the better way (None when it cannot be told: fewer than 2 values
-    or a flat trend).
+    points the better way; it is None when it cannot be told (fewer than 2
+    values) or when the fitted change over the window is smaller than the
+    difference the thresholds count as meaningful (the metric's
+    ``min_margin``, or its ``min_relative_margin`` share of the last value):
+    0.01 N more peak force over five trials is steady, not worse.
     """
     spec = SPECS[key]
     arr = _finite(values)
@@ -311,12 +327,12 @@ def summarize_metric(key: str, values: Sequence[float | None], threshold: Thresh
     if tail.size < 2:
         return MetricSummary(key, int(arr.size), last, best, None, None)
     slope = _slope(tail)
+    meaningful = max(spec.min_margin, spec.min_relative_margin * abs(last))
     if spec.direction == "lower":
-        improving = None if slope == 0 else slope < 0
+        toward = slope
     else:
         centre = ((threshold.lower + threshold.upper) / 2 if threshold is not None and threshold.lower is not None
                   and threshold.upper is not None else float(np.median(arr)))
-        spread = np.abs(tail - centre)
-        s2 = _slope(spread)
-        improving = None if s2 == 0 else s2 < 0
+        toward = _slope(np.abs(tail - centre))  # the distance to the middle of the band
+    improving = None if abs(toward) * (tail.size - 1) < meaningful else toward < 0
     return MetricSummary(key, int(arr.size), last, best, slope, improving)

@@ -74,8 +74,17 @@ class ProfileError(ValueError):
 
 #: Header names accepted for the time [s] and the force [N] column (``force_n`` is the measured force of a
 #: trial's CSV export, so a recorded trial replays as it was downloaded).
+#: Largest |force| a profile may push with [N]: the paper's load cell reads 5 kgf (49 N).
+MAX_FORCE_N = 50.0
 TIME_COLUMNS: tuple[str, ...] = ("t", "t_s", "time", "time_s")
 FORCE_COLUMNS: tuple[str, ...] = ("force", "force_n")
+
+
+def _number(cell: str) -> float:
+    """A CSV cell as a number; Python's ``float`` also reads "1_0" as 10, which no spreadsheet writes."""
+    if "_" in cell:
+        raise ValueError(cell)
+    return float(cell)
 
 
 def read_force_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -115,7 +124,7 @@ def read_force_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
             continue
         try:
             cells = (row[t_col], row[f_col])
-            t_s, force_n = (float(c.replace(",", ".") if semicolon else c) for c in cells)
+            t_s, force_n = (_number(c.replace(",", ".") if semicolon else c) for c in cells)
         except (IndexError, ValueError):
             raise ProfileError(f"{path}: line {line_no}: expected numbers t,force, got {','.join(row)!r}") from None
         if not (math.isfinite(t_s) and math.isfinite(force_n)):
@@ -142,6 +151,9 @@ def load_profile(source: str | Path) -> Profile:
     t, f = read_force_csv(path)
     if t.size < 2:
         raise ProfileError(f"{path}: fewer than 2 samples, so no duration")
+    if float(np.abs(f).max()) > MAX_FORCE_N:
+        raise ProfileError(f"{path}: a force of {float(np.abs(f).max()):.3g} N; a profile stays within "
+                           f"+-{MAX_FORCE_N:g} N (the load cell's range)")
     # Played from its first row, as the replay sensor plays it: a trace cut from a longer recording (first t of
     # 5 s) would otherwise hold its first force for 5 s and lose its last 5 s.
     return Profile(name, t - t[0], f)

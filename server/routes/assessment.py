@@ -9,8 +9,9 @@ from fastapi import APIRouter, Response
 from sinusim.controller.assessment.protocol import TASK_PHASES
 from sinusim.controller.assessment.proficiency import ProficiencyRules
 from sinusim.server.assessment import cohort_csv
-from sinusim.server.deps import AssessorDep, InstructorDep, RuntimeDep
+from sinusim.server.deps import AssessorDep, InstructorDep, RowId, RuntimeDep
 from sinusim.server.routes.errors import as_http
+from sinusim.server.routes.strict import StrictJsonRoute
 from sinusim.server.schemas import (
     CohortPublic,
     CurvePublic,
@@ -21,7 +22,7 @@ from sinusim.server.schemas import (
     TrialAssessmentPublic,
 )
 
-router = APIRouter(prefix="/api/assessment", tags=["assessment"])
+router = APIRouter(prefix="/api/assessment", tags=["assessment"], route_class=StrictJsonRoute)
 
 
 @router.get("/task", response_model=TaskPublic)
@@ -48,7 +49,7 @@ def get_experts(assessor: AssessorDep) -> ExpertsPublic:
 
 
 @router.put("/experts/{subject_id}", response_model=ExpertsPublic)
-def put_expert(subject_id: int, body: ExpertUpdate, assessor: AssessorDep, _: InstructorDep) -> ExpertsPublic:
+def put_expert(subject_id: RowId, body: ExpertUpdate, assessor: AssessorDep, _: InstructorDep) -> ExpertsPublic:
     """Mark a subject as an expert (its complete trials set the thresholds) or not (404: no such subject)."""
     return ExpertsPublic(items=as_http(lambda: assessor.set_expert(subject_id, body.expert)))
 
@@ -60,13 +61,13 @@ def get_thresholds(assessor: AssessorDep) -> ThresholdsPublic:
 
 
 @router.get("/trials/{trial_id}", response_model=TrialAssessmentPublic)
-def get_trial_assessment(trial_id: int, assessor: AssessorDep) -> TrialAssessmentPublic:
+def get_trial_assessment(trial_id: RowId, assessor: AssessorDep) -> TrialAssessmentPublic:
     """The trial judged against the thresholds in force (409 if it has no trainee metrics)."""
     return as_http(lambda: assessor.trial(trial_id))
 
 
 @router.get("/subjects/{subject_id}/curve", response_model=CurvePublic)
-def get_curve(subject_id: int, assessor: AssessorDep) -> CurvePublic:
+def get_curve(subject_id: RowId, assessor: AssessorDep) -> CurvePublic:
     """A trainee's completed trials in order, judged, with the thresholds and the proficiency."""
     return as_http(lambda: assessor.curve(subject_id))
 

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Path, Request, Response, status
+from fastapi import APIRouter, HTTPException, Path, Request, Response, status
 
 from sinusim.controller.params import RigParams
+from sinusim.server import profiles
 from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
 from sinusim.server.routes.errors import as_http
 from sinusim.server.routes.strict import StrictJsonRoute
@@ -15,8 +16,15 @@ from sinusim.server.schemas import PresetPublic, PresetState
 
 router = APIRouter(prefix="/api/presets", tags=["presets"], route_class=StrictJsonRoute)
 
-PresetName = Annotated[str, Path(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.\- ]+$",
-                                  description="Preset name: letters, digits, space, _ . -")]
+#: A new preset's name: it starts with a letter, digit or _ and does not end in a space or a dot, so that no
+#: URL path normalisation (".", "..") or trimming makes it unreachable from a browser.
+PresetName = Annotated[str, Path(min_length=1, max_length=100,
+                                  pattern=r"^[A-Za-z0-9_](?:[A-Za-z0-9_.\- ]*[A-Za-z0-9_\-])?$",
+                                  description=("Preset name: letters, digits, space, _ . -; starting with a letter, "
+                                               "digit or _, not ending in a space or a dot"))]
+#: An existing preset's name (read, load, delete), also one saved before ``PresetName`` was this strict.
+PresetRef = Annotated[str, Path(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.\- ]+$",
+                                 description="Preset name: letters, digits, space, _ . -")]
 
 
 def active_preset(app_state: Any, runtime: Runtime) -> PresetState | None:
@@ -47,22 +55,26 @@ def save_preset(name: PresetName, request: Request, runtime: RuntimeDep, store: 
 
 
 @router.get("/{name}")
-def get_preset(name: PresetName, store: StoreDep) -> dict[str, Any]:
+def get_preset(name: PresetRef, store: StoreDep) -> dict[str, Any]:
     return as_http(lambda: store.get_preset(name)).model_dump(mode="json")
 
 
 @router.post("/{name}/load")
-def load_preset(name: PresetName, request: Request, runtime: RuntimeDep, store: StoreDep,
+def load_preset(name: PresetRef, request: Request, runtime: RuntimeDep, store: StoreDep,
                 _: InstructorDep) -> dict[str, Any]:
     """Apply a preset: ``{name, applied: "now"|"redesigning", params}``; it becomes the active one."""
     params = as_http(lambda: store.get_preset(name))
+    profile = params.operator.profile
+    if profile != runtime.params.operator.profile and not profiles.available(profile, runtime.config.data_dir):
+        raise HTTPException(status.HTTP_409_CONFLICT, f"preset {name!r} replays a profile that is gone: "
+                                                      f"{profiles.unavailable_message(profile)}")
     applied = as_http(lambda: runtime.apply_params(params))
     _remember(request, name, params)
     return {"name": name, "applied": applied, "params": params.model_dump(mode="json")}
 
 
 @router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT)
-def delete_preset(name: PresetName, request: Request, store: StoreDep, _: InstructorDep) -> Response:
+def delete_preset(name: PresetRef, request: Request, store: StoreDep, _: InstructorDep) -> Response:
     as_http(lambda: store.delete_preset(name))
     if (getattr(request.app.state, "active_preset", None) or ("",))[0] == name:
         _remember(request, None)

@@ -6,9 +6,10 @@ from fastapi import APIRouter, Response, status
 
 from sinusim.server.deps import ReplayDep
 from sinusim.server.routes.errors import as_http
+from sinusim.server.routes.strict import StrictJsonRoute
 from sinusim.server.schemas import ReplayPublic, ReplayUpdate
 
-router = APIRouter(prefix="/api/replay", tags=["replay"])
+router = APIRouter(prefix="/api/replay", tags=["replay"], route_class=StrictJsonRoute)
 
 
 @router.get("", response_model=ReplayPublic | None)

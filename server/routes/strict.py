@@ -27,6 +27,7 @@ from fastapi.dependencies.models import Dependant
 from fastapi.exceptions import RequestValidationError
 from fastapi.routing import APIRoute
 from pydantic import BaseModel, ValidationError
+from starlette.requests import ClientDisconnect
 
 from sinusim.server.deps import require_instructor
 
@@ -56,7 +57,10 @@ class StrictJsonRoute(APIRoute):
         async def strict_handler(request: Request) -> Response:
             if guarded:  # 401/403 before the body is looked at (FastAPI checks it again, as a dependency)
                 await require_instructor(request, request.headers.get("authorization"))
-            body = await request.body()  # cached: FastAPI's handler reads the same bytes
+            try:
+                body = await request.body()  # cached: FastAPI's handler reads the same bytes
+            except ClientDisconnect:  # the client left mid-body: nobody to answer, nothing to log as an error
+                return Response(status_code=400)
             if body.strip():
                 try:
                     model.model_validate_json(body, strict=True)

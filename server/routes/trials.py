@@ -37,8 +37,13 @@ def _utc(value: datetime | None) -> datetime | None:
 
 @router.post("", response_model=TrialPublic, status_code=status.HTTP_201_CREATED)
 def create_trial(body: TrialCreate, runtime: RuntimeDep, store: StoreDep) -> TrialPublic:
-    """A pending trial of this station with the parameters applied now; its subject joins the subjects list if new."""
-    as_http(lambda: ensure_subject(store, body.subject))
+    """A pending trial of this station with the parameters applied now; its subject joins the subjects list if new.
+
+    A name that differs from a subject's only in letter case or spacing is that subject ("alice " is "Alice").
+    """
+    subject = as_http(lambda: ensure_subject(store, body.subject))
+    if subject is not None and subject.name != body.subject:
+        body = body.model_copy(update={"subject": subject.name})
     return as_http(lambda: store.create_trial(body, runtime.params))
 
 
@@ -49,13 +54,16 @@ TrialSort = Literal[TRIAL_SORT_KEYS]  # type: ignore[valid-type]
 @router.get("", response_model=TrialsPublic)
 def list_trials(
     store: StoreDep,
-    subject: str | None = None,
+    subject: Annotated[str | None, Query(max_length=100, description="Only this subject's trials (the exact name).")] = None,
+    subject_contains: Annotated[str | None, Query(max_length=100, description=(
+        "Only subjects whose name contains this, ignoring case (a search box)."))] = None,
     state: TrialState | None = None,
     station: Annotated[str | None, Query(max_length=100, description="Only this station's trials.")] = None,
     since: Annotated[datetime | None, Query(description="Created at or after (ISO 8601; UTC if naive).")] = None,
     until: Annotated[datetime | None, Query(description="Created before (ISO 8601; UTC if naive).")] = None,
     sort: Annotated[TrialSort, Query(description=(  # type: ignore[valid-type]
-        "Sort key: created_at, id, subject, state, station, condition, duration, sample_count or a metric key; "
+        "Sort key: created_at, id, subject, state, station, condition, duration, sample_count, a metric key, or "
+        "trainee_<key> for a judged trainee metric (the score card's, e.g. trainee_plunge_depth_mm); "
         "trials without a value last."))] = "created_at",
     order: Literal["asc", "desc"] = "desc",
     offset: Annotated[int, Query(ge=0, le=MAX_ROW_ID)] = 0,
@@ -63,7 +71,7 @@ def list_trials(
 ) -> TrialsPublic:
     """A page of the trials of every station of the store, with the total matching the filters."""
     page = store.list_trials(subject=subject, state=state, station=station, since=_utc(since), until=_utc(until),
-                             sort=sort, order=order, offset=offset, limit=limit)
+                             sort=sort, order=order, offset=offset, limit=limit, subject_contains=subject_contains)
     return TrialsPublic(items=page.items, total=page.total, unreadable=page.unreadable)
 
 
@@ -100,7 +108,7 @@ def get_samples(trial_id: RowId, store: StoreDep, every: Annotated[int, Query(ge
 
 @router.delete("/{trial_id}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_trial(trial_id: RowId, runtime: RuntimeDep, store: StoreDep, _: InstructorDep) -> Response:
-    """Delete a trial with its events and samples (409 while it runs)."""
+    """Delete a trial with its events and samples (409 while it runs, here or on another station)."""
     if runtime.active_trial_id == trial_id:
         raise HTTPException(status.HTTP_409_CONFLICT, f"trial {trial_id} is running; stop it first")
     as_http(lambda: store.delete_trial(trial_id))

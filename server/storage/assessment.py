@@ -11,7 +11,7 @@ from sqlalchemy import delete, select
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.dialects import postgresql, sqlite
 
-from sinusim.controller.assessment.proficiency import ProficiencyRules
+from sinusim.controller.assessment.proficiency import STORED_RULES, ProficiencyRules
 from sinusim.server.storage.base import StoreBase, utc_now, valid_id, validated
 from sinusim.server.storage.errors import NotFoundError
 from sinusim.server.storage.tables import assessment_experts, assessment_settings, subjects
@@ -26,7 +26,9 @@ class AssessmentRepo(StoreBase):
         """The rules in force (the defaults until an instructor saved some)."""
         with self._read() as conn:
             doc = conn.execute(select(assessment_settings.c.doc).where(assessment_settings.c.name == RULES)).scalar()
-        return validated(ProficiencyRules, doc, "proficiency rules") if doc is not None else ProficiencyRules()
+        if doc is None:
+            return ProficiencyRules()
+        return validated(ProficiencyRules, doc, "proficiency rules", context=STORED_RULES)
 
     def set_proficiency_rules(self, rules: ProficiencyRules) -> ProficiencyRules:
         dialect = postgresql if self.url.engine == "postgresql" else sqlite

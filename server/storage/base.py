@@ -43,10 +43,10 @@ def valid_id(row_id: int) -> bool:
     return 1 <= row_id <= MAX_ROW_ID
 
 
-def validated(model: type[M], data: object, what: str) -> M:
+def validated(model: type[M], data: object, what: str, *, context: dict[str, object] | None = None) -> M:
     """``model`` of ``data``, or RecordError naming the record and its first bad field."""
     try:
-        return model.model_validate(data)
+        return model.model_validate(data, context=context)
     except ValidationError as exc:
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"]) or "(root)"
@@ -84,6 +84,8 @@ class StoreBase:
             raise ValueError(f"station must be 1-100 characters, got {station!r}")
         self.url = parse_store_url(url)
         self.station = station
+        self._claim: tuple[str, int] | None = None  # (host, pid) once this server claimed its station's row
+        self._lost_claim = False
         self.engine, self._identity = make_engine(self.url, busy_timeout_s=busy_timeout_s)
         # SQLite has one writer: our own threads queue here instead of spinning on SQLITE_BUSY.
         self._write_lock: contextlib.AbstractContextManager[object] = (
@@ -174,6 +176,11 @@ class StoreBase:
             except sa_exc.DBAPIError as exc:
                 raise self._failed(exc) from exc
         self._succeeded()
+
+    def _running_elsewhere(self, conn: Connection, trial_id: int, station: str) -> str:
+        """Why ``trial_id``, running on another ``station``, cannot be closed or deleted here (``StationsRepo``
+        names whether that station is online)."""
+        return f"trial {trial_id} is running on station {station}: stop or abort it there"
 
     def close(self) -> None:
         """Close the pooled connections."""

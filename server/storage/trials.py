@@ -13,13 +13,14 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import Any, Literal, get_args
 
 from pydantic import TypeAdapter, ValidationError
 from sqlalchemy import ColumnElement, Connection, Row, Select, and_, func, insert, select, true, update
 from sqlalchemy import exc as sa_exc
 
+from sinusim.controller.assessment.proficiency import METRIC_KEYS
 from sinusim.controller.params import RigParams
 from sinusim.server.schemas import (
     SAMPLE_FIELDS,
@@ -62,8 +63,12 @@ def _metric_kind(annotation: Any) -> str | None:
 
 _METRIC_KINDS = {name: kind for name, info in TrialMetrics.model_fields.items()
                  if name not in _COLUMN_SORTS and (kind := _metric_kind(info.annotation)) is not None}
-#: What ``GET /api/trials?sort=`` accepts: trial columns and every metric key.
-TRIAL_SORT_KEYS: tuple[str, ...] = (*_COLUMN_SORTS, *_METRIC_KINDS)
+#: ``trainee_<key>``: the judged trainee metrics (what the score card shows), read from the metrics JSON.
+#: The rig's ``plunge_depth_mm`` (the first PLUNGE_WINDOW_S after the fracture) is not the trainee's (the whole
+#: rest of the trial), so a table that shows the trainee's figure must sort by it.
+_TRAINEE_SORTS = {f"trainee_{key}": key for key in METRIC_KEYS}
+#: What ``GET /api/trials?sort=`` accepts: trial columns, every metric key and every trainee metric.
+TRIAL_SORT_KEYS: tuple[str, ...] = (*_COLUMN_SORTS, *_METRIC_KINDS, *_TRAINEE_SORTS)
 
 
 def metric_value_rows(trial: Row[Any]) -> list[dict[str, Any]]:
@@ -151,12 +156,15 @@ class TrialsRepo(StoreBase):
 
     @staticmethod
     def _filters(table: Any = trials, *, subject: str | None, state: str | None, station: str | None,
-                 since: datetime | None, until: datetime | None) -> list[ColumnElement[bool]]:
+                 since: datetime | None, until: datetime | None,
+                 subject_contains: str | None = None) -> list[ColumnElement[bool]]:
         """The filters on ``table``: ``trials``, or ``metric_values``, which carries the same columns."""
         where: list[ColumnElement[bool]] = []
         for column, value in ((table.c.subject, subject), (table.c.state, state), (table.c.station, station)):
             if value is not None:
                 where.append(column == value)
+        if subject_contains:  # a search box: any part of the name, case-insensitive (ASCII case on SQLite)
+            where.append(func.lower(table.c.subject).contains(subject_contains.lower(), autoescape=True))
         if since is not None:
             where.append(table.c.created_at >= since)
         if until is not None:
@@ -166,14 +174,18 @@ class TrialsRepo(StoreBase):
     def list_trials(
         self, *, subject: str | None = None, state: str | None = None, station: str | None = None,
         since: datetime | None = None, until: datetime | None = None, sort: str = "created_at",
-        order: Literal["asc", "desc"] = "desc", offset: int = 0, limit: int = 50,
+        order: Literal["asc", "desc"] = "desc", offset: int = 0, limit: int = 50, subject_contains: str | None = None,
     ) -> TrialPage:
-        """A page of the trials of every station matching the filters, sorted (nulls last, then by id)."""
+        """A page of the trials of every station matching the filters, sorted (nulls last, then by id).
+
+        ``subject`` matches the name exactly, ``subject_contains`` any part of it, ignoring case.
+        """
         if sort not in TRIAL_SORT_KEYS:
             raise ValueError(f"sort must be one of {', '.join(TRIAL_SORT_KEYS)}, got {sort!r}")
         if order not in ("asc", "desc"):
             raise ValueError(f"order must be asc or desc, got {order!r}")
-        filters = {"subject": subject, "state": state, "station": station, "since": since, "until": until}
+        filters = {"subject": subject, "state": state, "station": station, "since": since, "until": until,
+                   "subject_contains": subject_contains}
         where = and_(true(), *self._filters(**filters))
 
         def direction(column: ColumnElement[Any], reverse: bool) -> ColumnElement[Any]:
@@ -197,7 +209,12 @@ class TrialsRepo(StoreBase):
                 ids += _run(conn, lambda rev: select(trials.c.id).where(lacking).order_by(direction(trials.c.id, rev)),
                             total - valued, max(0, offset - valued), limit - len(ids))
             else:
-                key = _COLUMN_SORTS[sort] if sort in _COLUMN_SORTS else trials.c.metrics[sort].as_string()
+                if sort in _COLUMN_SORTS:
+                    key = _COLUMN_SORTS[sort]
+                elif sort in _TRAINEE_SORTS:
+                    key = trials.c.metrics[("trainee", _TRAINEE_SORTS[sort])].as_float()
+                else:
+                    key = trials.c.metrics[sort].as_string()
                 # NULLS LAST only where a value can be missing: on a NOT NULL column it would keep PostgreSQL off
                 # the index.
                 first = direction if sort in _NOT_NULL_SORTS else nulls_last
@@ -335,24 +352,37 @@ class TrialsRepo(StoreBase):
             raise RunConflictError(f"station {self.station} already runs a trial") from exc
 
     def delete_trial(self, trial_id: int) -> None:
+        """Delete a trial with its events and samples; RunConflictError while it runs (on any station)."""
         with self._write() as conn:
             if valid_id(trial_id):
+                found = conn.execute(select(trials.c.state, trials.c.station).where(trials.c.id == trial_id)
+                                     .with_for_update()).first()
+                if found is not None and found.state == "running":
+                    raise RunConflictError(
+                        f"trial {trial_id} is running; stop it first" if found.station == self.station
+                        else self._running_elsewhere(conn, trial_id, found.station))
                 drop_score(conn, trial_id)
             if not valid_id(trial_id) or conn.execute(trials.delete().where(trials.c.id == trial_id)).rowcount == 0:
                 raise NotFoundError(f"trial {trial_id} not found")
 
     def recover_running(self) -> list[int]:
-        """Mark this station's trials left ``running`` by a dead server ``aborted`` (samples kept); their ids."""
+        """Mark this station's trials left ``running`` by a dead server ``aborted`` (samples kept); their ids.
+
+        Call it only once this server holds the station (``claim_station``): the trials of a live server are
+        its own. A trial ends where its record does, at its last stored sample (``started_at`` + its ``t``;
+        ``started_at`` without samples), not at the restart: the downtime is not part of its duration.
+        """
         now = utc_now()
         with self._write() as conn:
             rows = conn.execute(select(trials.c.id, trials.c.started_at).where(
                 trials.c.state == "running", trials.c.station == self.station)).all()
             for trial_id, started_at in rows:
                 last = conn.execute(select(func.max(samples.c.t)).where(samples.c.trial_id == trial_id)).scalar()
+                last_s = max(float(last or 0.0), 0.0)
+                ended_at = started_at + timedelta(seconds=last_s) if started_at is not None else now
                 conn.execute(update(metric_values).where(metric_values.c.trial_id == trial_id).values(state="aborted"))
                 conn.execute(update(trials).where(trials.c.id == trial_id).values(
-                    state="aborted", ended_at=now,
-                    duration_s=(now - started_at).total_seconds() if started_at is not None else None))
+                    state="aborted", ended_at=ended_at, duration_s=last_s if started_at is not None else None))
                 conn.execute(insert(events).values(trial_id=trial_id, t=float(last or 0.0), kind="aborted",
                                                    detail=RESTART_EVENT, station=self.station))
         return [int(r[0]) for r in rows]

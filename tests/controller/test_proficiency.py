@@ -11,6 +11,7 @@ from pydantic import ValidationError
 
 from sinusim.controller.assessment.proficiency import (
     METRIC_KEYS,
+    STORED_RULES,
     ProficiencyRules,
     Threshold,
     derive_thresholds,
@@ -116,13 +117,21 @@ def test_learning_curve_summary_last_best_trend():
     assert summarize_metric("reaction_time_s", [0.3]).trend_per_trial is None
 
 
+def test_a_change_below_the_meaningful_difference_is_steady_not_a_trend():
+    creep = summarize_metric("peak_force_n", [7.00, 7.01, 7.02, 7.03])  # +0.03 N over 4 trials; min_margin 0.3 N
+    assert creep.trend_per_trial == pytest.approx(0.01) and creep.improving is None
+    assert summarize_metric("peak_force_n", [7.0, 7.2, 7.4]).improving is False  # +0.4 N
+    rate = summarize_metric("indentation_rate_mm_s", [27.3, 27.5, 27.4, 27.6], Threshold(lower=20.0, upper=30.0))
+    assert rate.improving is None  # 0.2 mm/s against 10 % of 27.6 mm/s
+
+
 def test_every_metric_has_a_documented_definition():
     doc = (Path(__file__).resolve().parents[2] / "docs" / "ASSESSMENT.md").read_text(encoding="utf-8")
     for key in METRIC_KEYS:
         assert f"`{key}`" in doc, key
 
 
-@pytest.mark.parametrize("manual", [{}, {"plunge_depth_mm": Threshold(upper=3.0), "overshoot_n": Threshold(lower=0.01, upper=0.2)}])
+@pytest.mark.parametrize("manual", [{}, {"plunge_depth_mm": Threshold(upper=3.0), "fracture_force_n": Threshold(lower=0.01, upper=0.2)}])
 def test_judge_matrix_equals_judge_trial_on_every_kind_of_trial(manual: dict[str, Threshold]) -> None:
     import random
 
@@ -139,3 +148,16 @@ def test_judge_matrix_equals_judge_trial_on_every_kind_of_trial(manual: dict[str
     assert judge_matrix([], np.empty((0, len(keys))), th) == []
     with pytest.raises(ValueError, match="values must be"):
         judge_matrix(["complete"], np.empty((1, 2)), th)
+
+
+@pytest.mark.parametrize(("manual", "message"), [
+    ({"plunge_depth_mm": {"upper": -5.0}}, "cannot be negative"),
+    ({"reaction_time_s": {"lower": 0.1, "upper": 0.5}}, "no lowest passing value"),
+])
+def test_manual_thresholds_no_trial_could_meet_are_refused(manual: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        ProficiencyRules(manual=manual)
+    band = ProficiencyRules(manual={"indentation_rate_mm_s": {"lower": 1.0, "upper": 5.0}, "plunge_depth_mm": {"upper": 0.0}})
+    assert band.manual["plunge_depth_mm"].upper == 0.0
+    saved_before = {"manual": {"plunge_depth_mm": {"upper": -5.0}}}  # what a store may hold from before the check
+    assert ProficiencyRules.model_validate(saved_before, context=STORED_RULES).manual["plunge_depth_mm"].upper == -5.0

@@ -120,3 +120,13 @@ def test_a_profile_plays_from_its_first_row(tmp_path):
     assert again.t[0] == 0.0 and again.duration_s == pytest.approx(fast.duration_s, abs=1e-3)
     probe = np.linspace(0.0, fast.duration_s, 97)
     np.testing.assert_allclose([again.force_at(t) for t in probe], [fast.force_at(t) for t in probe], atol=1e-4)
+
+
+def test_a_profile_cell_with_an_underscore_is_not_a_number(tmp_path):
+    """Python's float reads "1_0" as 10; a CSV cell like that is a typo, and a 10x force on the hand."""
+    from sinusim.controller.simulation.profiles import ProfileError
+
+    path = tmp_path / "typo.csv"
+    path.write_text("t,force\n0,0\n0.5,1_0\n1,0\n", encoding="utf-8")
+    with pytest.raises(ProfileError, match="line 3: expected numbers"):
+        load_profile(path)

@@ -7,6 +7,7 @@ import io
 import json
 import time
 import zipfile
+from urllib.parse import quote
 
 import pytest
 from fastapi.testclient import TestClient
@@ -106,6 +107,28 @@ def test_presets_crud(client: TestClient) -> None:
     assert client.delete("/api/presets/base", headers=BAD).status_code == 403
     assert client.delete("/api/presets/base", headers=AUTH).status_code == 204
     assert client.delete("/api/presets/base", headers=AUTH).status_code == 404
+
+
+@pytest.mark.parametrize("name", [".", "..", "...", " x", "p1 ", "x.", "-x"])
+def test_a_preset_name_a_browser_cannot_reach_is_refused(client: TestClient, name: str) -> None:
+    r = client.put(f"/api/presets/{quote(name, safe='')}", headers=AUTH)
+    assert r.status_code in (404, 405, 422), (name, r.status_code)  # 405: the client made it /api/presets/
+    assert name not in [p["name"] for p in client.get("/api/presets").json()]
+
+
+def test_a_preset_whose_profile_was_deleted_is_not_loaded(fresh_client: TestClient) -> None:
+    c = fresh_client
+    assert c.put("/api/presets/v1.2 final", headers=AUTH).status_code == 200  # dots and spaces inside are fine
+    assert c.put("/api/profiles/pp1", content=b"t,force\n0,0\n0.5,1\n1,0\n", headers=AUTH).status_code in (200, 201)
+    op = c.get("/api/params").json()["operator"]
+    assert c.put("/api/params/operator", json=op | {"mode": "profile", "profile": "pp1"}, headers=AUTH).status_code == 200
+    assert c.put("/api/presets/replays-pp1", headers=AUTH).status_code == 200
+    assert c.put("/api/params/operator", json=op, headers=AUTH).status_code == 200
+    assert c.delete("/api/profiles/pp1", headers=AUTH).status_code == 204
+    before = c.get("/api/params").json()
+    r = c.post("/api/presets/replays-pp1/load", headers=AUTH)
+    assert r.status_code == 409 and "pp1" in r.json()["detail"], r.text
+    assert c.get("/api/params").json() == before
 
 
 def test_trial_lifecycle_conflicts_and_404s(client: TestClient) -> None:

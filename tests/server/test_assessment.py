@@ -69,9 +69,11 @@ def test_the_timeout_ends_a_trial_without_contact(fresh_client: TestClient):
     assert c.get("/api/assessment/task").json()["params"]["timeout_s"] == 1.5
     trial = c.post("/api/trials", json={}).json()
     c.post(f"/api/trials/{trial['id']}/start")
+    longer = c.put("/api/params/task", json={**task, "timeout_s": 60.0}, headers=AUTH).json()
+    assert longer["applied"] == "next_trial"  # the running trial keeps the task it started with
     assert wait_until(lambda: c.get(f"/api/trials/{trial['id']}").json()["state"] == "completed", 15.0)
     done = c.get(f"/api/trials/{trial['id']}").json()
-    assert done["metrics"]["trainee"]["status"] == "no_contact"
+    assert done["duration_s"] < 5.0 and done["metrics"]["trainee"]["status"] == "no_contact"
     assert any(e["detail"] == "task done: timeout" for e in done["events"])
     assert c.get(f"/api/assessment/trials/{trial['id']}").json()["verdict"] == "skipped"
 
@@ -143,6 +145,10 @@ def test_replay_cursor_and_its_snapshot(fresh_client: TestClient):
     time.sleep(0.2)
     end = c.get("/api/replay").json()
     assert end["t_s"] == 6.0 and not end["playing"]  # 2x for 0.2 s runs past the end and stops there
+    past = c.put("/api/replay", json={"trial_id": trial_id, "t_s": 999.0, "playing": True}).json()
+    assert past["t_s"] == 6.0 and not past["playing"]  # a seek past the end goes to the end, not to 0
+    again = c.put("/api/replay", json={"trial_id": trial_id, "playing": True}).json()
+    assert again["t_s"] < 1.0 and again["playing"]  # play at the end plays it again
     assert c.delete("/api/replay").status_code == 204 and replay.snapshot() is None
 
 
@@ -217,3 +223,13 @@ def test_the_scores_read_only_what_changed_and_follow_other_stations(store_url: 
     assert cohort["bob"].expert and cohort["ann"].trials == 2
     rig2.set_trial_state(other, "aborted")  # no longer a completed trial: out of the cohort
     assert {row.name: row.trials for row in assessor.cohort().items} == {"ann": 1, "bob": 1}
+
+
+def test_the_cohort_csv_never_hands_a_spreadsheet_a_formula(fresh_client: TestClient):
+    c = fresh_client
+    for name in ('=HYPERLINK("http://x","y")', "+1 Novak", "@SUM(A1)", "Hale"):
+        assert c.post("/api/subjects", json={"name": name}, headers=AUTH).status_code == 201
+    table = list(csv.DictReader(io.StringIO(c.get("/api/assessment/cohort?format=csv").text)))
+    names = {r["subject"] for r in table}
+    assert names >= {"'=HYPERLINK(\"http://x\",\"y\")", "'+1 Novak", "'@SUM(A1)", "Hale"}, names
+    assert not any(n[:1] in "=+-@" for n in names)

@@ -300,26 +300,51 @@ def _guard(app: object) -> GuardMiddleware:
     return layer
 
 
-def test_reads_wait_their_turn_but_an_abort_does_not(tmp_path: Path) -> None:
+def test_reads_wait_their_turn_but_an_abort_and_the_health_probe_do_not(tmp_path: Path) -> None:
     app = create_app(make_settings(tmp_path, max_active_requests=1))
 
-    async def scenario() -> tuple[int, bool, int]:
+    async def scenario() -> tuple[int, bool, int, int]:
         async with app.router.lifespan_context(app):
             async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://testserver") as ac:
                 tid = (await ac.post("/api/trials", json={})).json()["id"]
-                await ac.get("/api/health")  # the guard makes its read semaphore
+                await ac.get("/api/params")  # the guard makes its read semaphore
                 active = _guard(app)._active
                 assert active is not None
                 await active.acquire()  # a slow read (an export download) holds the only place
-                read = asyncio.create_task(ac.get("/api/health"))
+                read = asyncio.create_task(ac.get("/api/trials"))
                 await asyncio.sleep(0.2)
+                health = await asyncio.wait_for(ac.get("/api/health"), 10.0)  # a monitor's probe
                 abort = await asyncio.wait_for(ac.post(f"/api/trials/{tid}/abort"), 10.0)
                 waited = not read.done()
                 active.release()
-                return abort.status_code, waited, (await read).status_code
+                return abort.status_code, waited, (await read).status_code, health.status_code
 
-    abort_status, read_waited, read_status = asyncio.run(scenario())
-    assert abort_status == 200 and read_waited and read_status == 200
+    abort_status, read_waited, read_status, health_status = asyncio.run(scenario())
+    assert abort_status == 200 and read_waited and read_status == 200 and health_status == 200
+
+
+def test_trial_exports_take_turns(tmp_path: Path) -> None:
+    """At most max_active_exports downloads encode at once; the others wait without holding a read slot."""
+    app = create_app(make_settings(tmp_path))
+
+    async def scenario() -> tuple[bool, int, int]:
+        async with app.router.lifespan_context(app):
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://testserver") as ac:
+                tid = (await ac.post("/api/trials", json={})).json()["id"]
+                await ac.get("/api/params")
+                exports = _guard(app)._exports
+                assert exports is not None
+                for _ in range(_guard(app).policy.max_active_exports):
+                    await exports.acquire()  # every export turn taken
+                download = asyncio.create_task(ac.get(f"/api/trials/{tid}/export?format=csv"))
+                await asyncio.sleep(0.2)
+                other = await asyncio.wait_for(ac.get("/api/trials"), 10.0)
+                waited = not download.done()
+                exports.release()
+                return waited, (await download).status_code, other.status_code
+
+    waited, download_status, other_status = asyncio.run(scenario())
+    assert waited and download_status == 200 and other_status == 200
 
 
 # -- a write without credentials is refused before its body is looked at -------------------------
@@ -347,3 +372,35 @@ def test_an_unauthenticated_write_is_401_whatever_its_body_and_shows_no_schema(c
                 assert "zzz" not in r.text and "Field required" not in r.text, (method, path)
         known = client.request(next(iter(route.methods)), path, content=b'{"zzz": 1}', headers=JSON | AUTH)
         assert known.status_code == 422, (path, known.status_code)
+
+
+def test_every_route_with_a_body_is_strict_json(client: TestClient) -> None:
+    """The assessment and replay routers once missed the strict route class: ``true`` became 1 expert trial."""
+    import importlib
+    import pkgutil
+
+    from fastapi.routing import APIRoute
+
+    import sinusim.server.routes as package
+    from sinusim.server.routes.strict import StrictJsonRoute, _body_model
+
+    modules = [importlib.import_module(f"{package.__name__}.{m.name}") for m in pkgutil.iter_modules(package.__path__)]
+    with_body = [r for m in modules if hasattr(m, "router") for r in m.router.routes
+                 if isinstance(r, APIRoute) and _body_model(r) is not None]
+    assert len(with_body) >= 10
+    assert [r.path for r in with_body if not isinstance(r, StrictJsonRoute)] == []
+    rules = client.get("/api/assessment/rules").json()
+    for bad in ({"min_expert_trials": True}, {"mad_factor": "3.5"}):
+        r = client.put("/api/assessment/rules", content=json.dumps({**rules, **bad}), headers=AUTH | JSON)
+        assert r.status_code == 422, (bad, r.text)
+    assert client.put("/api/assessment/rules", content=b"{bad", headers=JSON).status_code == 401
+    assert client.get("/api/assessment/rules").json() == rules
+    r = client.put("/api/replay", content=json.dumps({"trial_id": "1", "speed": 1.0, "playing": True}), headers=JSON)
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "trial_id"]
+    assert client.get("/api/assessment/subjects/9223372036854775808/curve").status_code == 422  # past 2^63 - 1
+
+
+def test_a_profile_too_short_to_play_is_refused(client: TestClient) -> None:
+    r = client.put("/api/profiles/blip", content=b"t,force\n0,0\n1e-300,5\n", headers=AUTH)
+    assert r.status_code == 422 and "0.01-3600 s" in r.json()["detail"], r.text
+    assert "blip" not in [p["name"] for p in client.get("/api/profiles").json()]

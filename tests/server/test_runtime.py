@@ -213,3 +213,11 @@ def test_started_at_is_the_wall_time_of_the_first_sample_even_after_a_slow_reset
     done = runtime.stop_trial(trial.id)
     rows = runtime.store.samples(trial.id)
     assert done.sample_count == len(rows) > 0 and rows[0][0] == 0.0  # the first sample is the wake-up's
+
+
+def test_a_group_sent_back_unchanged_is_not_redesigned(runtime: Runtime) -> None:
+    """A form submitted without a change applies nothing, instead of a redesign that changes nothing."""
+    assert wait_until(lambda: runtime.redesign.state in ("idle", "done", "failed"), 10.0)
+    before = runtime.redesign
+    assert runtime.update_group("controller", runtime.params.controller) == "now"
+    assert runtime.redesign is before

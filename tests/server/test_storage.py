@@ -9,7 +9,14 @@ from sqlalchemy import insert, select
 
 from sinusim.controller.models.plant import ArmParams
 from sinusim.controller.params import RigParams
-from sinusim.server.schemas import ArmCalibrationPublic, EventCreate, SubjectCreate, TrialCreate, TrialMetrics
+from sinusim.server.schemas import (
+    ArmCalibrationPublic,
+    EventCreate,
+    SubjectCreate,
+    TraineeMetricsPublic,
+    TrialCreate,
+    TrialMetrics,
+)
 from sinusim.server.storage import (
     RESTART_EVENT,
     DuplicateError,
@@ -137,6 +144,35 @@ def test_trials_filters_sort_pages_and_delete(store: Store, store_url: str) -> N
         store.get_trial(ids[0])
     with pytest.raises(NotFoundError):
         store.delete_trial(ids[0])
+
+
+def test_trials_sort_by_the_trainee_metric_and_search_subjects(store: Store) -> None:
+    """The score card's plunge (the rest of the trial) is not the rig's (300 ms): sorting by one must not order the other."""
+    rig_plunge, trainee_plunge = (1.0, 2.0, 3.0, 4.0), (30.0, None, 10.0, 20.0)
+    ids = []
+    for i, name in enumerate(("Ana Novak", "Novakova", "Hale", "ANA NOVAK")):
+        trial = store.create_trial(TrialCreate(subject=name), RigParams())
+        trainee = TraineeMetricsPublic(
+            status="complete" if trainee_plunge[i] is not None else "no_fracture", released=True, end_reason="released",
+            peak_force_n=7.0, fracture_force_n=7.0, overshoot_n=0.0, plunge_depth_mm=trainee_plunge[i],
+            reaction_time_s=0.2, indentation_rate_mm_s=5.0, indentation_rate_cv=0.3, time_in_contact_s=1.0,
+            time_to_fracture_s=0.5, contact_t_s=0.1, fracture_t_s=0.6, release_t_s=0.8, phases=[])
+        metrics = TrialMetrics(rmsd_percent=1.0, max_abs_u=1.0, u_max=10.0, constraint_violations=0,
+                               fracture_detected=True, fracture_time_s=0.6, fracture_force_n=7.0,
+                               plunge_depth_mm=rig_plunge[i], peak_force_n=7.0, solve_ms_median=None, solve_ms_p99=None,
+                               fallbacks=0, controller="pd", model="derived", rate_hz=200.0, trainee=trainee)
+        store.set_trial_state(trial.id, "completed", metrics=metrics)
+        ids.append(trial.id)
+    assert [t.id for t in store.list_trials(sort="plunge_depth_mm", order="asc").items] == ids
+    by_trainee = [t.id for t in store.list_trials(sort="trainee_plunge_depth_mm", order="asc").items]
+    assert by_trainee == [ids[2], ids[3], ids[0], ids[1]]  # 10, 20, 30, then the trial without one
+    assert [t.id for t in store.list_trials(sort="trainee_plunge_depth_mm", order="desc").items] == [ids[0], ids[3], ids[2], ids[1]]
+    assert sorted(t.id for t in store.list_trials(subject_contains="novak").items) == [ids[0], ids[1], ids[3]]
+    assert [t.id for t in store.list_trials(subject_contains="ana n", sort="id", order="asc").items] == [ids[0], ids[3]]
+    assert [t.id for t in store.list_trials(subject="Ana Novak").items] == [ids[0]]  # exact stays exact
+    assert store.list_trials(subject_contains="%").total == 0  # LIKE wildcards are literal
+    page = store.list_trials(subject_contains="NOVAK", sort="rmsd_percent")  # the narrow metric table's path
+    assert page.total == 3 and sorted(t.id for t in page.items) == [ids[0], ids[1], ids[3]]
 
 
 def test_every_page_equals_its_slice_of_the_whole_listing(store: Store) -> None:

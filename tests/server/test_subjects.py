@@ -41,6 +41,22 @@ def test_subject_crud_needs_the_instructor(fresh_client: TestClient):
     assert c.post(f"/api/subjects/{sid}/calibrate", json={}, headers=AUTH).status_code == 404
 
 
+def test_one_trainee_is_one_subject_whatever_the_spacing_case_or_unicode_form(fresh_client: TestClient):
+    c = fresh_client
+    made = c.post("/api/subjects", json={"name": "  Zoë   Hale "}, headers=AUTH)
+    assert made.status_code == 201 and made.json()["name"] == "Zoë Hale"
+    for twin in ("zoë hale", "Zoe\u0308 Hale", "ZOË\tHALE"):  # case, NFD, a tab
+        r = c.post("/api/subjects", json={"name": twin}, headers=AUTH)
+        assert r.status_code == 409 and "Zoë Hale" in r.json()["detail"], twin
+    for bad in ("   ", "\u0000", "a\u200bb", "\u202eevil"):
+        r = c.post("/api/subjects", json={"name": bad}, headers=AUTH)
+        assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "name"], bad
+        assert c.post("/api/trials", json={"subject": bad}).status_code == (201 if bad == "   " else 422)
+    trial = c.post("/api/trials", json={"subject": " zoë  HALE"}).json()
+    assert trial["subject"] == "Zoë Hale"  # the trial joins the existing subject's record
+    assert [s["name"] for s in c.get("/api/subjects").json()["items"]] == ["Zoë Hale"]
+
+
 @pytest.mark.parametrize(("body", "field"), [
     ('{"amplitude_n": 2.5}', "amplitude_n"), ('{"duration_s": 10}', "duration_s"), ('{"amplitude_n": NaN}', "amplitude_n"),
     ('{"duration_s": "long"}', "duration_s"), ('{"apply": true, "extra": 1}', "extra"),
