@@ -45,12 +45,12 @@ class ControllerParams(MpcParams):
         json_schema_extra=ui(order=10, level="expert"),
     )
     arm_source: str = Field("table-3", min_length=1, max_length=200, title="Arm from",
-                            description="Where `arm` comes from: table-3, or the subject and time of its calibration.",
+                            description="Where the arm comes from: table-3, or the subject and time of its calibration.",
                             json_schema_extra=ui(order=4, read_only=True))
     formulation: Literal["offset-free", "paper"] = Field(
         "offset-free", title="MPC formulation",
         description="offset-free (ours, docs/CONTROLLER.md section 9): the observer estimates a constant input "
-                    "disturbance d [N] that corrects the feed-forward, the tail bounds the deviation input by u_max, "
+                    "disturbance d (in N) that corrects the feed-forward, the tail bounds the deviation input by u_max, "
                     "a failed solve falls back to the closed-form qmm-du-rt move. paper: the paper's formulation "
                     "(no disturbance state, tail bound u_max - |offset| floored at tail_bound_min_n, fallback to the "
                     "last tail law), kept for the reproduction of Table 4.",
@@ -83,8 +83,8 @@ class ObserverParams(BaseModel):
     )
     disturbance_limit_n: float = Field(
         15.0, ge=0, le=30, title="Disturbance estimate limit",
-        description="The disturbance estimate d_hat is clipped to +/- this [N], 0-30, so that a wrong estimate "
-                    "cannot run the feed-forward away.",
+        description="The disturbance estimate d_hat is clipped to +/- this, 0-30, so that a wrong estimate "
+                    "cannot run the feed-forward away [N].",
         json_schema_extra=ui(order=3, level="expert"),
     )
 

@@ -278,7 +278,9 @@ class ControlLoop:
             failed = False
             try:
                 self._tick(slot, t_wake)
-            except Exception:  # noqa: BLE001 - a tick error is a miss, never a dead loop
+            except BaseException as exc:  # noqa: BLE001 - a tick error is a miss, never a dead loop
+                if isinstance(exc, (KeyboardInterrupt, SystemExit)):  # a Rust panic (a BaseException) is an error
+                    raise
                 log.exception("control tick %d failed", slot)
                 failed = True
             t_end = time.perf_counter()

@@ -57,20 +57,27 @@ def _factors(value: str) -> tuple[float, ...]:
 
 def _read_csv(path: Path) -> CalibrationData:
     try:
-        with path.open(newline="") as fh:
+        with path.open(newline="", encoding="utf-8-sig") as fh:  # -sig: a spreadsheet's byte-order mark
             rows = list(csv.DictReader(fh))
-    except OSError as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise CliError(f"cannot read {path}: {exc}") from None
     need = ("t", "position_m", "force_n")
     if not rows or any(k not in rows[0] for k in need):
         raise CliError(f"{path}: expected a header with {', '.join(need)}[, command_n]")
-    try:
-        cols = {k: np.array([float(r[k]) for r in rows]) for k in (*need, "command_n") if k in rows[0]}
-    except ValueError as exc:
-        raise CliError(f"{path}: {exc}") from None
+    if len(rows) < 2:
+        raise CliError(f"{path}: fewer than 2 rows, so no sampling interval")
+    keys = [k for k in (*need, "command_n") if k in rows[0]]
+    cols_of: dict[str, list[float]] = {k: [] for k in keys}
+    for line_no, r in enumerate(rows, start=2):
+        try:
+            for k in keys:
+                cols_of[k].append(float(r[k]))  # r[k] is None on a short row
+        except (TypeError, ValueError):
+            raise CliError(f"{path}: line {line_no}: expected numbers in {', '.join(keys)}") from None
+    cols = {k: np.array(v) for k, v in cols_of.items()}
     dt = np.diff(cols["t"])
-    if dt.size == 0 or not np.allclose(dt, dt[0], rtol=1e-3):
-        raise CliError(f"{path}: t must be uniformly sampled")
+    if not (dt[0] > 0 and np.allclose(dt, dt[0], rtol=1e-3)):
+        raise CliError(f"{path}: t must increase in uniform steps (the first step is {dt[0]:g} s)")
     return CalibrationData(float(dt[0]), cols["position_m"], cols["force_n"],
                            cols.get("command_n", np.zeros_like(cols["t"])))
 

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from sinusim.cli.commands import CliError
+from sinusim.cli.commands import CliError, checked_rate
 from sinusim.controller.params import CONTROLLER_NAMES
 from sinusim.controller.simulation.profiles import SHIPPED_PROFILES
 
@@ -19,6 +19,12 @@ def _run(args: argparse.Namespace) -> int:
     from sinusim.server.report import run_all, write_report
 
     profiles, controllers, models = _csv(args.profiles), _csv(args.controllers), _csv(args.models)
+    for flag, values in (("--profiles", profiles), ("--controllers", controllers), ("--models", models)):
+        if not values:
+            raise CliError(f"{flag} names nothing: give at least one, comma-separated")
+    checked_rate(args.rate)
+    if args.jobs is not None and args.jobs < 1:
+        raise CliError(f"--jobs must be at least 1, got {args.jobs}")
     for c in controllers:
         name, _, form = c.partition(":")
         if name not in CONTROLLER_NAMES or form not in ("", "paper"):

@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Callable
 
-from sinusim.cli.commands import CliError
+from sinusim.cli.commands import CliError, checked_rate
 from sinusim.controller.params import CONTROLLER_NAMES, ControllerParams
 from sinusim.controller.simulation.closed_loop import metrics_of, simulate
 from sinusim.controller.simulation.operators import draw_operator, operator_profile
@@ -31,14 +30,13 @@ def progress_bar(label: str) -> Callable[[float], None]:
 def _run(args: argparse.Namespace) -> int:
     if args.controller not in CONTROLLER_NAMES:
         raise CliError(f"unknown controller {args.controller!r}: expected one of {', '.join(CONTROLLER_NAMES)}")
-    if not (math.isfinite(args.rate) and 1 <= args.rate <= 5000):
-        raise CliError(f"--rate must be within 1-5000 Hz, got {args.rate}")
+    checked_rate(args.rate)
     if args.operator is not None:
         # A seeded synthetic operator (its arm, start and push shape) instead of a profile.
         try:
             spec = draw_operator(args.operator)
         except ValueError as exc:
-            raise CliError(str(exc)) from None
+            raise CliError(f"--operator: {exc}") from None
         prof = operator_profile(spec)
         params = spec.rig_params(controller=ControllerParams(name=args.controller, model=args.model,  # type: ignore[arg-type]
                                                              formulation=args.formulation))
@@ -48,6 +46,9 @@ def _run(args: argparse.Namespace) -> int:
         except ProfileError as exc:
             raise CliError(str(exc)) from None
         params = rig_params_for(args.profile, controller=args.controller, model=args.model, formulation=args.formulation)
+    if prof.duration_s < 1.0 / args.rate:
+        raise CliError(f"profile {prof.name!r} lasts {prof.duration_s:.3g} s, less than one control tick "
+                       f"({1e3 / args.rate:.3g} ms at {args.rate:g} Hz)")
     bar = None if args.json else progress_bar(f"{prof.name} {args.controller}")
     try:
         res = simulate(prof.force_at, prof.duration_s, params=params, rate_hz=args.rate, plant=args.plant, progress=bar)

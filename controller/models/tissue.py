@@ -71,9 +71,9 @@ class TissueParams(BaseModel):
         paper.CUTTING_SLOPE_COEFFS_GF_PER_MM,
         title="Give after the break",
         description="How fast the resistance falls per mm once the floor is broken (negative: it gives way): the "
-                    "cutting slope a(v) polynomial, highest power first [gf/mm/(mm/min)^k] (Table 1). A positive "
-                    "slope is read as 0: the cut never gets harder than the fracture force (Table 1's fit turns "
-                    "positive above ~505 mm/min).",
+                    "cutting slope a(v) polynomial, highest power first (Table 1). A positive slope is read as 0: "
+                    "the cut never gets harder than the fracture force (Table 1's fit turns positive above "
+                    "~505 mm/min) [gf/mm/(mm/min)^k].",
         json_schema_extra=ui(order=12, section="fracture", unit="gf/mm/(mm/min)^k", display_unit="N/mm/(mm/min)^k",
                              display_factor=GF_N, source="Table 1", terms=("v⁴", "v³", "v²", "v", "constant"),
                              preview=("v", "mm/min", (30, 100, 300))),
@@ -87,8 +87,10 @@ class TissueParams(BaseModel):
     )
     relaxation_b: float = Field(
         paper.RELAXATION_B, gt=0, le=1e3, title="Rate damping B",
-        description="How much a faster push adds to the resistance; tau_s = B/K [min] (Table 2).",
-        json_schema_extra=ui(order=3, section="feel", unit="min", source="Table 2"),
+        description="How much a faster push adds to the resistance; with K it sets the relaxation time "
+                    "tau_s = B/K, in minutes (Table 2) [gf min/mm].",
+        json_schema_extra=ui(order=3, section="feel", unit="gf min/mm", display_unit="N min/mm", display_factor=GF_N,
+                             source="Table 2"),
     )
     stiffness_mode: Literal["constant", "local"] = Field(
         "constant", title="Stiffness in the rate term",
@@ -120,12 +122,13 @@ class TissueParams(BaseModel):
     @model_validator(mode="after")
     def _rate_range(self) -> "TissueParams":
         if self.rate_min_mm_min >= self.rate_max_mm_min:
-            raise ValueError("rate_min_mm_min must be below rate_max_mm_min")
+            raise ValueError(f"the slowest push speed modelled (rate_min_mm_min, {self.rate_min_mm_min:g} mm/min) "
+                             f"must be below the fastest (rate_max_mm_min, {self.rate_max_mm_min:g} mm/min)")
         return self
 
     @property
     def tau_s(self) -> float:
-        """Relaxation time constant tau_s = B/K [min] (Table 1)."""
+        """Relaxation time constant tau_s = B/K [min] (Table 2)."""
         return self.relaxation_b / self.relaxation_k
 
 

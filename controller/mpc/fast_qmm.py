@@ -36,7 +36,7 @@ import scipy.sparse
 from numpy.typing import NDArray
 
 from sinusim.controller.models.tracking import TrackingModel
-from sinusim.controller.mpc.qmm import MpcParams, MpcStep, QmmController
+from sinusim.controller.mpc.qmm import NOT_SOLVER_FAILURES, MpcParams, MpcStep, QmmController
 
 #: Clarabel statuses whose point is used (the reference accepts cvxpy's optimal and optimal_inaccurate).
 _ACCEPTED = frozenset({"Solved", "AlmostSolved"})
@@ -100,7 +100,9 @@ class DirectQmmController(QmmController):
             # to its bounds: unique, so every solver returns the same one, and |u| <= u_max is exact.
             du = self.polish_move(free, self.B_v[region][:, 0], phi, gamma, du_lo, du_hi)
             return self._accept(base, self.psi_of(phi, y), du * root, gamma * scale, t0)
-        except Exception as exc:  # noqa: BLE001 - step() must never raise
+        except BaseException as exc:  # noqa: BLE001 - step() must never raise (see NOT_SOLVER_FAILURES)
+            if isinstance(exc, NOT_SOLVER_FAILURES):
+                raise
             self.fallbacks += 1
             return self._fallback(xi, base if math.isfinite(base) else 0.0, u_offset_n, f"fallback:{exc}"[:80], t0,
                                   region=region, innovation=innovation, tail_bound_n=tail_bound_n)

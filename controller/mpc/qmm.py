@@ -38,6 +38,11 @@ from sinusim.controller.schema_ui import ui
 
 Variant = Literal["qmm-du", "qmm-u", "kothare"]
 
+#: What a ``step`` lets through: an interrupt or an exit. Anything else is the solver failing, and it falls
+#: back; that includes a Rust solver's panic (Clarabel's ``pyo3_runtime.PanicException``, e.g. on a non-finite
+#: state), which derives from ``BaseException`` and so escapes ``except Exception``.
+NOT_SOLVER_FAILURES: tuple[type[BaseException], ...] = (KeyboardInterrupt, SystemExit)
+
 
 class MpcParams(BaseModel):
     """Weights, bound and solver settings of the LMI-based MPC (Section 4.2 defaults)."""
@@ -52,9 +57,9 @@ class MpcParams(BaseModel):
         gt=0,
         le=1e6,
         title="Position-error weight",
-        description="Weight on the position error [1/mm^2]; our tuning, chosen on the population benchmark "
+        description="Weight on the position error; our tuning, chosen on the population benchmark "
                     "(docs/BENCHMARKS.md; 1000 before, fitted to the three shipped profiles); the paper's 1.5 is too "
-                    "weak here (REPRODUCTION.md D13).",
+                    "weak here (REPRODUCTION.md D13) [1/mm^2].",
         json_schema_extra=ui(order=21, level="expert", unit="1/mm^2"),
     )
     input_weight: float = Field(paper.MPC_INPUT_WEIGHT, gt=0, le=1e6, title="Input weight R",
@@ -82,7 +87,7 @@ class MpcParams(BaseModel):
                               json_schema_extra=ui(order=31, level="expert"))
     solver_time_limit_s: float = Field(
         1.0, gt=0, le=10, title="Solver time limit",
-        description="Solver watchdog [s]; a real-time loop also has its own deadline watchdog.",
+        description="Solver watchdog; a real-time loop also has its own deadline watchdog [s].",
         json_schema_extra=ui(order=32, level="expert", unit="s"),
     )
 
@@ -294,7 +299,9 @@ class QmmController:
                 du = self.polish_move(self._free.value, self._b_now.value, self._Phi.value, float(self._gamma.value),
                                       float(self._u_lo.value), float(self._u_hi.value)) * root
             return self._accept(base, psi, du, float(self._gamma.value) * scale, t0)
-        except Exception as exc:  # noqa: BLE001 - step() must never raise
+        except BaseException as exc:  # noqa: BLE001 - step() must never raise (see NOT_SOLVER_FAILURES)
+            if isinstance(exc, NOT_SOLVER_FAILURES):
+                raise
             self.fallbacks += 1
             return self._fallback(xi, base, u_offset_n, f"fallback:{exc}"[:80], t0, region=region, innovation=innovation,
                                   tail_bound_n=tail_bound_n)

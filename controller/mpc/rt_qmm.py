@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 
 from sinusim.controller.models.tracking import TrackingModel
 from sinusim.controller.mpc.fast_qmm import FastQmmController
-from sinusim.controller.mpc.qmm import MpcParams, MpcStep, QmmController
+from sinusim.controller.mpc.qmm import NOT_SOLVER_FAILURES, MpcParams, MpcStep, QmmController
 
 #: Design state: this error in every z state (mm, mm/s or N), none in u(k-1). With the
 #: position error alone the ellipsoid is 0.07-0.3 N thin along the arm's spring force
@@ -144,7 +144,9 @@ class RtQmmController(QmmController):
             if status != "optimal":
                 self.relaxed += 1
             return MpcStep(base + du, self.psi, cost, status, (time.perf_counter() - t0) * 1e3)
-        except Exception as exc:  # noqa: BLE001 - step() must never raise
+        except BaseException as exc:  # noqa: BLE001 - step() must never raise (see NOT_SOLVER_FAILURES)
+            if isinstance(exc, NOT_SOLVER_FAILURES):
+                raise
             self.fallbacks += 1
             return self._fallback(xi, base, u_offset_n, f"fallback:{exc}"[:80], t0)
 

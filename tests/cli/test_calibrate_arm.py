@@ -57,6 +57,18 @@ def test_still_csv_is_rejected_with_the_reason(tmp_path):
     assert proc.returncode == 2 and "no motion" in proc.stderr and proc.stderr.strip().count("\n") == 0
 
 
+@pytest.mark.parametrize(("content", "needle"), [
+    ("t,position_m,force_n\n0,0,0\n0.005,0\n0.01,0,0\n", "line 3: expected numbers"),  # a short row
+    ("t,position_m,force_n\n" + "0,0,0\n" * 5, "uniform steps"),  # every t equal
+    ("t,position_m,force_n\n0,0,0\n", "fewer than 2 rows"),
+])
+def test_malformed_csv_is_a_one_line_error(tmp_path, content, needle):
+    path = tmp_path / "bad.csv"
+    path.write_text(content)
+    proc = run("--csv", str(path))
+    assert proc.returncode == 2 and needle in proc.stderr and proc.stderr.strip().count("\n") == 0, proc.stderr
+
+
 def test_server_mode_reports_a_wrong_token(live_server, tmp_path):
     proc = run("--server", live_server, "--subject", "dave", "--token", "wrong", "--data-dir", str(tmp_path))
     assert proc.returncode == 2 and "HTTP 403: wrong instructor token" in proc.stderr

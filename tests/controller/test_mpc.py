@@ -96,6 +96,31 @@ def test_forced_solver_failure_falls_back_to_last_law_clamped(monkeypatch):
     assert c.fallbacks == 0 and not np.any(c.last_psi)
 
 
+class _Panic(BaseException):
+    """What a Rust solver raises when it panics (pyo3's PanicException derives from BaseException)."""
+
+
+def test_a_solver_panic_falls_back_and_an_interrupt_still_interrupts(monkeypatch):
+    c = design_qmm("qmm-du", TM)
+    xi = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
+    real = c.step(np.zeros(5), 1, innovation=np.zeros(4), u_offset_n=0.0, tail_bound_n=1e9)  # panicked Clarabel 0.11
+    assert math.isfinite(real.du) and abs(real.du) <= U_MAX + 1e-12
+
+    def panic(*a, **k):
+        raise _Panic("index out of bounds")
+
+    monkeypatch.setattr(c._prob, "solve", panic)
+    res = c.step(xi, 1, innovation=np.zeros(4), u_offset_n=2.0, tail_bound_n=8.0)
+    assert res.fallback and "index out of bounds" in res.status and abs(2.0 + res.du) <= U_MAX + 1e-12
+
+    def interrupt(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(c._prob, "solve", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        c.step(xi, 1, innovation=np.zeros(4), u_offset_n=0.0, tail_bound_n=U_MAX)
+
+
 def test_pd_is_tuned_and_respects_the_bound():
     pd = design_pd(TM, u_max_n=U_MAX)
     assert pd.kp > 0 and pd.kd > 0
