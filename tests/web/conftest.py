@@ -159,6 +159,13 @@ def browser() -> Iterator[Any]:
         chromium.close()
 
 
+@pytest.fixture(scope="module")
+def rig(server: Server) -> Server:
+    """The running server with the simulated operator in interactive mode and no push."""
+    set_operator(server, mode="interactive", push_n=0.0)
+    return server
+
+
 @pytest.fixture(scope="session")
 def screenshots() -> Path:
     """``artifacts/screenshots/`` (gitignored)."""
@@ -207,3 +214,9 @@ def pixels(data: bytes) -> list[tuple[int, int, int]]:
     """The RGB pixels of a PNG, row by row."""
     width, height, channels, raw = decode_png(data)
     return [tuple(raw[i : i + 3]) for i in range(0, width * height * channels, channels)]  # type: ignore[misc]
+
+
+def set_operator(server: Server, **changes: Any) -> None:
+    """Change fields of the simulated operator (``PUT /api/params/operator``, the rest as they are)."""
+    operator = server.request("GET", "/api/params")["operator"]
+    server.request("PUT", "/api/params/operator", {**operator, **changes}, auth=True)

@@ -108,7 +108,7 @@ def test_trial_to_fracture_with_keys_then_export(
         page.keyboard.press("ArrowUp")
     assert page.input_value("#push") == "7"
     page.wait_for_selector('#phase-badge[data-phase="fractured"]', timeout=FRACTURE_TIMEOUT_MS)
-    assert page.text_content("#phase-badge") == "fractured"
+    assert page.text_content("#phase-badge") in ("Fracture", "Stop & release")  # the stepper's words
     page.wait_for_timeout(600)  # the plunge after the fracture
     for sel, png in before.items():
         assert canvas_png(page, sel) != png, f"{sel} did not redraw"
@@ -193,7 +193,7 @@ def test_instructor_params_validation_and_delete(narrow: tuple[Any, Console], in
     form.locator("button[type=submit]").click()
     error = form.locator('.field[data-field="surface_position_mm"] .ferror')
     page.wait_for_function("() => document.querySelector('.field[data-field=surface_position_mm] .ferror').textContent !== ''")
-    assert "greater than or equal to -50" in error.text_content()
+    assert "from -50 to 50 mm" in error.text_content(), error.text_content()  # checked here, in the unit shown
     assert "invalid" in (form.locator('.field[data-field="surface_position_mm"]').get_attribute("class") or "")
     assert interactive.request("GET", "/api/params")["tissue"]["surface_position_mm"] == pytest.approx(new_surface)
     page.screenshot(path=str(screenshots / "instructor-768-validation.png"), full_page=True)

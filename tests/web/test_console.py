@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import DOCS_IMG, REPO, Console, Server, ServeProcess, pixels
+from tests.web.conftest import DOCS_IMG, REPO, Console, Server, ServeProcess, pixels, set_operator
 
 pytestmark = pytest.mark.browser
 
@@ -114,14 +114,6 @@ def press(page: Any, key: str, times: int) -> None:
         page.keyboard.press(key)
 
 
-@pytest.fixture(scope="module")
-def rig(server: Server) -> Server:
-    """The simulated operator in interactive mode and no push."""
-    operator = server.request("GET", "/api/params")["operator"]
-    server.request("PUT", "/api/params/operator", {**operator, "mode": "interactive", "push_n": 0.0}, auth=True)
-    return server
-
-
 @pytest.fixture()
 def wide(browser: Any, rig: Server) -> Iterator[tuple[Any, Console]]:
     context, page, console = open_page(browser, rig)
@@ -143,10 +135,10 @@ def test_reload_and_two_tabs_show_the_servers_push_and_trial(browser: Any, rig: 
         b.wait_for_function("() => Number(document.querySelector('#push').value) === 3.25")
         assert rig.request("GET", "/api/sim/push") == {"push_n": 3.25}
 
-        choose_subject(a, "sync-1")
+        choose_subject(a, "Okafor")
         a.click("#btn-next")
         b.wait_for_selector('#trial-info[data-state="pending"]')
-        assert "sync-1" in b.text_content("#trial-info") and b.is_enabled("#btn-start")
+        assert "Okafor" in b.text_content("#trial-info") and b.is_enabled("#btn-start")
         b.click("#btn-start")
         a.wait_for_selector('#trial-info[data-state="running"]')
         assert a.is_enabled("#btn-stop") and a.is_disabled("#btn-start") and a.is_disabled("#btn-next")
@@ -315,7 +307,7 @@ def run_trial(server: Server, subject: str, push_n: float, *, min_samples: int =
 
 @pytest.fixture(scope="module")
 def five_trials(rig: Server) -> list[int]:
-    return [run_trial(rig, "overlay-5", push) for push in (8.0, 7.0, 6.5, 6.0, 7.5)]
+    return [run_trial(rig, "Lindqvist", push) for push in (8.0, 7.0, 6.5, 6.0, 7.5)]
 
 
 def test_trials_table_sorts_paginates_and_overlays_five_trials_aligned(
@@ -323,14 +315,14 @@ def test_trials_table_sorts_paginates_and_overlays_five_trials_aligned(
 ) -> None:
     page, console = wide
     sign_in(page, rig.token)
-    page.fill('#filter-form [name="subject"]', "overlay-5")
+    page.fill('#filter-form [name="subject"]', "lindq")  # a search: any part of the name, any case
     page.select_option('#filter-form [name="limit"]', "10")
     page.click("#filter-form button[type=submit]")
     # The first, unfiltered listing may still be on screen: wait for the filtered one.
     page.wait_for_function("() => document.querySelector('#table-msg').textContent.startsWith('1–5 of 5')")
     page.wait_for_selector(f'#trial-table tr[data-trial="{five_trials[0]}"]')
     headers = page.eval_on_selector_all("#trial-table thead th", "ths => ths.map((t) => t.textContent)")
-    for name in ("Peak force [N]", "Fracture force [N]", "Plunge [mm]", "Time to fracture [s]", "Duration [s]"):
+    for name in ("Peak force [N]", "Fracture force [N]", "Plunge past the fracture [mm]", "Fracture at [s from start]", "Duration [s]"):
         assert any(name in h for h in headers), headers
 
     page.click('#trial-table button[data-sort="peak_force_n"]')
@@ -343,7 +335,7 @@ def test_trials_table_sorts_paginates_and_overlays_five_trials_aligned(
     assert peaks == sorted(peaks)
 
     for _ in range(8):  # enough trials for a second page of 10
-        rig.request("POST", "/api/trials", {"subject": "page-filler", "condition": "", "notes": ""})
+        rig.request("POST", "/api/trials", {"subject": "Ortiz", "condition": "", "notes": ""})
     page.fill('#filter-form [name="subject"]', "")
     page.click("#filter-form button[type=submit]")
     page.wait_for_function("() => /^1–10 of \\d+/.test(document.querySelector('#table-msg').textContent)")
@@ -354,7 +346,7 @@ def test_trials_table_sorts_paginates_and_overlays_five_trials_aligned(
     page.click("#page-prev")
     page.wait_for_function("() => document.querySelector('#table-msg').textContent.startsWith('1–10')")
 
-    page.fill('#filter-form [name="subject"]', "overlay-5")
+    page.fill('#filter-form [name="subject"]', "Lindqvist")
     page.click("#filter-form button[type=submit]")
     for trial_id in five_trials:
         page.locator(f'#trial-table tr[data-trial="{trial_id}"] input[type=checkbox]').check()
@@ -384,7 +376,7 @@ def test_trials_table_sorts_paginates_and_overlays_five_trials_aligned(
 def test_json_export_holds_the_samples(wide: tuple[Any, Console], rig: Server, five_trials: list[int], tmp_path: Path) -> None:
     page, console = wide
     sign_in(page, rig.token)
-    page.fill('#filter-form [name="subject"]', "overlay-5")
+    page.fill('#filter-form [name="subject"]', "Lindqvist")
     page.click("#filter-form button[type=submit]")
     row = page.locator(f'#trial-table tr[data-trial="{five_trials[0]}"]')
     with page.expect_download() as dl:
@@ -516,13 +508,14 @@ def test_wcag_aa_everywhere_and_one_live_region(browser: Any, rig: Server) -> No
         context.close()
 
 
-def test_phone_layout_puts_the_trial_and_score_first(browser: Any, rig: Server) -> None:
+def test_phone_layout_puts_the_trial_and_push_first(browser: Any, rig: Server) -> None:
     context, page, console = open_page(browser, rig, width=390, height=844)
     try:
         top = {sel: page.eval_on_selector(sel, "e => e.getBoundingClientRect().top + window.scrollY")
                for sel in (".trial", ".score", ".push", "#plot-force", ".scene")}
-        assert top[".trial"] < top[".score"] < top[".push"] < top["#plot-force"] < top[".scene"], top
-        assert top[".score"] < 844, "the score card is on the first screen"
+        # The push right under Start/Stop: a trial needs no scrolling past the score card (QA M5).
+        assert top[".trial"] < top[".push"] < top[".score"] < top["#plot-force"] < top[".scene"], top
+        assert top[".push"] < 844, "the push is on the first screen"
         assert page.evaluate("document.documentElement.scrollWidth <= window.innerWidth")
         for sel in ("#btn-next", "#btn-start", "#btn-stop"):
             assert page.eval_on_selector(sel, "e => e.getBoundingClientRect().height") >= 40, "touch target"

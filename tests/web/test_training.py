@@ -17,13 +17,13 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import DOCS_IMG, Console, Server, decode_png, pixels
+from tests.web.conftest import DOCS_IMG, Console, Server, decode_png, pixels, set_operator
 from tests.web.test_browser import EXPECTED_ERROR, canvas_png, no_horizontal_overflow, sign_in
 
 pytestmark = pytest.mark.browser
 
-TRAINEE = "trainee-kb"
-EXPERT = "expert-api"
+TRAINEE = "Novak"
+EXPERT = "Hale"
 PUSH_PRESSES = 28  # 7 N in 0.25 N steps: fractures the default floor in ~2 s
 TRIAL_END_MS = 40_000
 #: The fracture marker's colour on the plots (markers.js) and the felt force's (app.js).
@@ -47,11 +47,6 @@ def open_page(browser: Any, server: Server, width: int, height: int) -> tuple[An
     page.goto(server.base + "/")
     page.wait_for_function("() => document.body.dataset.connection === 'online'")
     return context, page, console
-
-
-def set_operator(server: Server, **changes: Any) -> None:
-    operator = server.request("GET", "/api/params")["operator"]
-    server.request("PUT", "/api/params/operator", {**operator, **changes}, auth=True)
 
 
 @pytest.fixture(scope="module")
@@ -287,14 +282,14 @@ def test_pass_and_fail_against_an_expert_then_curve_and_cohort(browser: Any, rig
         set_operator(rig, push_rate_n_per_s=4.0)
 
 
-def test_phone_layout_puts_the_session_and_score_first(browser: Any, rig: Server) -> None:
+def test_phone_layout_puts_the_session_and_push_first(browser: Any, rig: Server) -> None:
     context, page, console = open_page(browser, rig, 390, 844)
     try:
         page.select_option("#session-subject", TRAINEE)
         page.wait_for_selector("#curve-grid figure")
         top = {sel: page.eval_on_selector(sel, "e => e.getBoundingClientRect().top")
                for sel in (".session", ".score", ".push", "#plot-force")}
-        assert top[".session"] < top[".score"] < top[".push"] < top["#plot-force"], top
+        assert top[".session"] < top[".push"] < top[".score"] < top["#plot-force"], top  # the push under Start/Stop
         assert no_horizontal_overflow(page)
         page.screenshot(path=str(DOCS_IMG / "session-phone.png"))
         assert console.unexpected() == []

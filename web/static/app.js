@@ -24,7 +24,9 @@ const PUSH_STEP_KEYS_N = 0.25;
 const PUSH_SEND_MS = 50;
 /** After a local push change the slider follows this page, not the server, for this long [ms]. */
 const PUSH_LOCAL_MS = 800;
-const PHASE_TEXT = { no_contact: "no contact", loading: "loading", fractured: "fractured", unknown: "no data" };
+/** The badge speaks the phase stepper's words (session.js): the task phase during a trial, else the tool's state. */
+const PHASE_TEXT = { no_contact: "Ready", loading: "Loading", fractured: "Fracture", unknown: "No data" };
+const STEP_TEXT = { ready: "Ready", approach: "Approach", contact: "Contact", loading: "Loading", fracture: "Fracture", stop: "Stop & release", done: "Done" };
 const PHASE_STABLE_MS = 250;
 const SCENE_KEY = "sinusim.scene";
 const SCENE_RETRY_MS = 500;
@@ -92,14 +94,17 @@ function setPush(value) {
   if (!pushInFlight) flushPush();
 }
 
-function typingInField(target) {
-  return target !== $("#push") && target.closest("input, textarea, select, [contenteditable]");
+/** Keys that belong to the focused element: a field being typed in, a plot (its own arrows, +/-, 0), a tab list. */
+function keyIsTheTargets(target) {
+  if (target === $("#push")) return false;
+  return Boolean(target.closest?.("input, textarea, select, [contenteditable], .plot-view, [role=tab], dialog"));
 }
 
 function wirePush() {
   $("#push").addEventListener("input", (event) => setPush(Number(event.target.value)));
   document.addEventListener("keydown", (event) => {
-    if (!["ArrowUp", "ArrowDown", "0"].includes(event.key) || typingInField(event.target) || $("#view-trainee").hidden) return;
+    if (!["ArrowUp", "ArrowDown", "0"].includes(event.key) || event.defaultPrevented || keyIsTheTargets(event.target)) return;
+    if ($("#view-trainee").hidden || event.ctrlKey || event.metaKey || event.altKey) return;
     if ($("#push").disabled) return;
     event.preventDefault();
     if (event.key === "0") setPush(0); // let go of the tool at once (issue #17)
@@ -112,8 +117,10 @@ function renderPush() {
   const state = serverState.current;
   const sim = state ? state.push_n !== null : true;
   const interactive = state?.operator_mode === "interactive";
-  if (state && state.push_n !== null && !pushInFlight && performance.now() > localPushUntil) showPush(state.push_n);
-  $("#push").disabled = !connection.online || !sim;
+  // Not interactive (a recorded profile pushes): the slider shows the server's value and does nothing, so it is off.
+  const local = interactive && (pushInFlight || performance.now() <= localPushUntil);
+  if (state && state.push_n !== null && !local) showPush(state.push_n);
+  $("#push").disabled = !connection.online || !sim || (state !== null && !interactive);
   const hint = $("#push-hint");
   hint.hidden = !state || (sim && interactive);
   $("#btn-interactive").hidden = !state || !sim || interactive || !page.signedIn;
@@ -138,14 +145,18 @@ async function switchInteractive() {
 
 let phaseTimer = null;
 
-function renderPhase(phase) {
+function renderPhase(phase, step = "") {
   const badge = $("#phase-badge");
-  if (badge.dataset.phase === phase) return;
+  const text = (phase !== "unknown" && STEP_TEXT[step]) || PHASE_TEXT[phase] || phase;
+  if (badge.dataset.phase === phase && badge.textContent === text) return;
+  const changed = badge.dataset.phase !== phase;
   badge.dataset.phase = phase;
-  badge.textContent = PHASE_TEXT[phase] ?? phase;
+  badge.dataset.step = step;
+  badge.textContent = text;
+  if (!changed) return;
   clearTimeout(phaseTimer);
   // Announced once it holds, so a tool resting on the surface does not chatter.
-  if (phase !== "unknown") phaseTimer = setTimeout(() => announce(`Phase: ${PHASE_TEXT[phase] ?? phase}.`), PHASE_STABLE_MS);
+  if (phase !== "unknown") phaseTimer = setTimeout(() => announce(`Phase: ${badge.textContent}.`), PHASE_STABLE_MS);
 }
 
 // -- live plots -------------------------------------------------------------------
@@ -203,7 +214,7 @@ function startLivePlots() {
     fd.setData([null, [shown.pos, shown.force]]);
   });
   onFrame((frame) => {
-    renderPhase(frame.fracture ? "fractured" : frame.phase);
+    renderPhase(frame.fracture ? "fractured" : frame.phase, frame.trial_id != null ? frame.task_phase : "");
     session.onFrame(frame);
   });
 }
@@ -233,16 +244,25 @@ async function loadScene() {
   $("#scene-missing").hidden = Boolean(url) || !sceneWanted();
   $("#scene-off").hidden = sceneWanted();
   if (!sceneWanted() || !url) {
+    page.sceneLoads += 1; // a load still waiting for viser is void
+    $("#scene-loading").hidden = true;
     frame.hidden = true;
     if (frame.getAttribute("src") !== "about:blank") frame.src = "about:blank"; // unloads it: no WebGL rendering
     frame.dataset.src = "";
     return;
   }
   const load = (page.sceneLoads += 1);
-  if (!(await viserReady(url)) || load !== page.sceneLoads || !sceneWanted()) return;
+  $("#scene-loading").hidden = false;
+  if (!(await viserReady(url)) || load !== page.sceneLoads || !sceneWanted()) {
+    if (load === page.sceneLoads) $("#scene-loading").hidden = true;
+    return;
+  }
   frame.hidden = false;
   frame.dataset.src = url;
   frame.dataset.load = String(load);
+  frame.addEventListener("load", () => {
+    if (load === page.sceneLoads) $("#scene-loading").hidden = true;
+  }, { once: true });
   frame.src = `${url}/?hideViserLogo&load=${load}`;
 }
 

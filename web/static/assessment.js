@@ -4,12 +4,12 @@
 import { api, errorText, token } from "./api.js";
 import { markersPlugin } from "./markers.js";
 import { linePlot } from "./plots.js";
-import { announce } from "./ui.js";
+import { announce, checkNumber, setMessage } from "./ui.js";
 
 const $ = (sel) => document.querySelector(sel);
 const VERDICT_TEXT = {
   pass: "PASS", fail: "FAIL", incomplete: "Incomplete: no fracture, not scored", skipped: "No contact: not scored",
-  not_assessed: "Not assessed: no thresholds yet (mark an expert, or set them by hand)",
+  not_assessed: "Not assessed yet: your instructor has not set pass thresholds.",
 };
 const ctx = { currentSubject: () => ({ name: "", subject: null }), specs: [], curvePlots: new Map(), cohort: null, sort: { key: "name", dir: 1 } };
 
@@ -40,20 +40,24 @@ async function specs() {
 // -- score card -----------------------------------------------------------------------------
 
 /** The score card of a finished `trial`, or cleared for `running` (a trial just started or prepared). */
-export async function showTrialScore(trial, running = null) {
+export async function showTrialScore(trial, running = null, { reviewed = false } = {}) {
   const card = $("#score");
+  if (!reviewed) ctx.runningId = !trial && running?.state === "running" ? running.id : null;
   if (!trial) {
     $("#score-trial").textContent = running ? `trial ${running.id} ${running.state === "running" ? "running" : "ready"}` : "";
     $("#verdict").dataset.verdict = "";
     $("#verdict").textContent = "The score appears when the trial ends.";
     card.replaceChildren();
     $("#rig-quality").textContent = "";
+    $("#score-legend").hidden = true;
+    delete $("#score-trial").dataset.trial;
     return;
   }
   try {
     const [judged, th] = await Promise.all([api(`/api/assessment/trials/${trial.id}`), api("/api/assessment/thresholds")]);
     ctx.specs = th.items;
-    $("#score-trial").textContent = `trial ${trial.id}${trial.subject ? ` · ${trial.subject}` : ""}`;
+    $("#score-trial").textContent = `trial ${trial.id}${trial.subject ? ` · ${trial.subject}` : ""}${reviewed ? " (reviewed)" : ""}`;
+    $("#score-trial").dataset.trial = String(trial.id);
     $("#verdict").dataset.verdict = judged.verdict;
     // The verdict is on the safety metrics (⚠); a pass with skill metrics outside their range says so.
     const skillMisses = judged.metrics.filter((m) => m.passed === false && th.items.find((s) => s.key === m.key)?.category !== "safety");
@@ -61,7 +65,7 @@ export async function showTrialScore(trial, running = null) {
       ? `: ${judged.failed_safety.map((k) => th.items.find((s) => s.key === k).label.toLowerCase()).join(", ")}`
       : judged.verdict === "pass" && skillMisses.length
         ? ` on safety; to work on: ${skillMisses.map((m) => th.items.find((s) => s.key === m.key).label.toLowerCase()).join(", ")}` : "";
-    $("#verdict").textContent = VERDICT_TEXT[judged.verdict] + detail;
+    $("#verdict").textContent = VERDICT_TEXT[judged.verdict].replace(/\.$/, detail ? "" : ".") + detail;
     const rows = th.items.map((spec) => {
       const m = judged.metrics.find((x) => x.key === spec.key);
       const row = document.createElement("div");
@@ -79,11 +83,13 @@ export async function showTrialScore(trial, running = null) {
       return row;
     });
     card.replaceChildren(...rows);
-    announce(`Trial ${trial.id} ${trial.state}. ${$("#verdict").textContent}.`);
+    $("#score-legend").hidden = !th.items.some((spec) => spec.category === "safety");
+    if (!reviewed) announce(`Trial ${trial.id} ${trial.state}. ${$("#verdict").textContent.replace(/\.$/, "")}.`);
     $("#rig-quality").textContent = `Rig quality (not the trainee's score): tracking RMSD ${num(judged.rmsd_percent, "%")}`;
   } catch (error) {
     $("#verdict").textContent = `No score: ${errorText(error)}`;
   }
+  if (reviewed) return; // a past trial: the curve and the cohort have it already
   document.dispatchEvent(new CustomEvent("sinusim:trial-finished", { detail: { trial } }));
   refreshCurve();
 }
@@ -167,6 +173,7 @@ async function refreshProficiency() {
   ctx.specs = th.items;
   const rules = th.rules;
   $("#rule-k").value = rules.mad_factor;
+  for (const [, sel] of RULE_FIELDS) $(sel).removeAttribute("aria-invalid");
   $("#rule-min").value = rules.min_expert_trials;
   $("#rule-consecutive").value = rules.k_consecutive;
   const experts = new Set(th.experts.map((e) => e.subject_id));
@@ -185,7 +192,8 @@ async function refreshProficiency() {
     tr.dataset.metric = t.key;
     const manual = rules.manual[t.key];
     tr.innerHTML = `<td></td><td></td><td></td><td class="num"></td><td class="num"></td><td class="rng"></td><td></td>
-      <td><input class="man-lo" type="number" step="any" aria-label="lowest passing value"> – <input class="man-hi" type="number" step="any" aria-label="highest passing value"></td>`;
+      <td><input class="man-lo" type="text" inputmode="decimal" autocomplete="off" aria-label="lowest passing value"> – <input class="man-hi" type="text" inputmode="decimal" autocomplete="off" aria-label="highest passing value">
+        <small class="man-note muted" hidden></small><small class="man-error error"></small></td>`;
     const td = tr.querySelectorAll("td");
     td[0].textContent = t.label;
     td[0].title = t.why;
@@ -197,7 +205,16 @@ async function refreshProficiency() {
     td[6].textContent = `${t.source}: ${t.rule}`;
     tr.querySelector(".man-lo").value = manual?.lower ?? "";
     tr.querySelector(".man-hi").value = manual?.upper ?? "";
-    tr.querySelector(".man-lo").disabled = t.direction === "lower";
+    const lowerIsBetter = t.direction === "lower";
+    tr.querySelector(".man-lo").disabled = lowerIsBetter;
+    const note = tr.querySelector(".man-note");
+    note.hidden = !lowerIsBetter;
+    note.id = `man-note-${t.key}`;
+    note.textContent = "Lower is better: only a highest passing value.";
+    if (lowerIsBetter) tr.querySelector(".man-lo").setAttribute("aria-describedby", note.id);
+    tr.dataset.direction = t.direction;
+    tr.dataset.label = t.label;
+    tr.dataset.unit = t.unit;
     return tr;
   }));
 }
@@ -205,27 +222,72 @@ async function refreshProficiency() {
 async function setExpert(id, expert) {
   try {
     await api(`/api/assessment/experts/${id}`, { method: "PUT", body: { expert }, auth: true });
-    $("#prof-msg").textContent = expert ? "Marked as expert: the thresholds follow their trials." : "No longer an expert.";
+    setMessage($("#prof-msg"), expert ? "Marked as expert: the thresholds follow their trials." : "No longer an expert.");
   } catch (error) {
-    $("#prof-msg").textContent = errorText(error);
+    setMessage($("#prof-msg"), errorText(error), true);
   }
   await Promise.all([refreshProficiency(), refreshCohort(), refreshCurve()]);
 }
 
+/** The rules form's fields: [body key, input, label, rule]. */
+const RULE_FIELDS = [
+  ["mad_factor", "#rule-k", "k of median + k MAD", { exclusiveMin: 0, max: 10 }],
+  ["min_expert_trials", "#rule-min", "Expert trials needed", { integer: true, min: 1, max: 1000 }],
+  ["k_consecutive", "#rule-consecutive", "Passes in a row for proficient (K)", { integer: true, min: 1, max: 100 }],
+];
+const RULE_LABELS = Object.fromEntries(RULE_FIELDS.map(([key, , label]) => [key, label]));
+/** Every metric scored is a size, a time or a rate of a push: none can be negative. */
+const NON_NEGATIVE = new Set(["plunge_depth_mm", "reaction_time_s", "overshoot_n", "peak_force_n", "fracture_force_n",
+  "indentation_rate_mm_s", "indentation_rate_cv", "time_in_contact_s", "time_to_fracture_s"]);
+
+/** One metric row's hand-set threshold: { value: {lower, upper} | null } or { error }. */
+function manualThreshold(tr) {
+  const lo = tr.querySelector(".man-lo");
+  const hi = tr.querySelector(".man-hi");
+  const min = NON_NEGATIVE.has(tr.dataset.metric) ? 0 : undefined;
+  const unit = tr.dataset.unit;
+  const a = lo.disabled ? { value: null } : checkNumber(lo.value, { required: false, min, unit });
+  const b = checkNumber(hi.value, { required: false, min, unit });
+  lo.setAttribute("aria-invalid", String(Boolean(a.error)));
+  hi.setAttribute("aria-invalid", String(Boolean(b.error)));
+  if (a.error) return { error: `lowest passing value ${a.error}` };
+  if (b.error) return { error: `highest passing value ${b.error}` };
+  if (a.value === null && b.value === null) return { value: null };
+  if (a.value !== null && b.value !== null && a.value > b.value) {
+    lo.setAttribute("aria-invalid", "true");
+    hi.setAttribute("aria-invalid", "true");
+    return { error: "the lowest passing value must not be above the highest" };
+  }
+  return { value: { lower: a.value, upper: b.value } };
+}
+
 async function saveRules(event) {
   event.preventDefault();
+  const msg = $("#prof-msg");
+  const errors = [];
   const manual = {};
   for (const tr of document.querySelectorAll("#threshold-table tbody tr")) {
-    const lo = tr.querySelector(".man-lo").value;
-    const hi = tr.querySelector(".man-hi").value;
-    if (lo !== "" || hi !== "") manual[tr.dataset.metric] = { lower: lo === "" ? null : Number(lo), upper: hi === "" ? null : Number(hi) };
+    const { value, error } = manualThreshold(tr);
+    tr.querySelector(".man-error").textContent = error ? `${error[0].toUpperCase()}${error.slice(1)}.` : "";
+    if (error) errors.push(`${tr.dataset.label}: ${error}`);
+    else if (value) manual[tr.dataset.metric] = value;
   }
-  const body = { mad_factor: Number($("#rule-k").value), min_expert_trials: Number($("#rule-min").value), k_consecutive: Number($("#rule-consecutive").value), manual };
+  const body = { manual };
+  for (const [key, sel, label, rule] of RULE_FIELDS) {
+    const { value, error } = checkNumber($(sel).value, rule);
+    $(sel).setAttribute("aria-invalid", String(Boolean(error)));
+    if (error) errors.push(`${label}: ${error}`);
+    body[key] = value;
+  }
+  if (errors.length) {
+    setMessage(msg, `Not saved. ${errors.join("; ")}.`, true);
+    return; // nothing is sent
+  }
   try {
     await api("/api/assessment/rules", { method: "PUT", body, auth: true });
-    $("#prof-msg").textContent = "Saved: every trial is judged against these thresholds now.";
+    setMessage(msg, "Saved: every trial is judged against these thresholds now.");
   } catch (error) {
-    $("#prof-msg").textContent = errorText(error);
+    setMessage(msg, errorText(error, RULE_LABELS), true);
   }
   await Promise.all([refreshProficiency(), refreshCohort(), refreshCurve()]);
 }
@@ -283,7 +345,8 @@ function renderCohort() {
       td.dataset.metric = m.key;
       if (!s.n) td.textContent = "–";
       else {
-        const arrow = s.improving == null ? "→" : s.improving ? "▲ better" : "▼ worse";
+        // improving is null for one value or a change below the metric's meaningful difference
+        const arrow = s.trend_per_trial == null ? "" : s.improving == null ? "→ steady" : s.improving ? "▲ better" : "▼ worse";
         td.innerHTML = `<span class="last"></span> <span class="best muted"></span> <span class="trend-arrow"></span>`;
         td.querySelector(".last").textContent = num(s.last, "");
         td.querySelector(".best").textContent = `best ${num(s.best, "")}`;
@@ -319,6 +382,11 @@ export function initAssessment({ currentSubject }) {
     refreshCohort();
   });
   document.addEventListener("sinusim:subject", () => refreshCurve());
+  // A past trial picked for review: the score card shows that trial too, unless one runs now (L13).
+  document.addEventListener("sinusim:review", (e) => {
+    const { trial, picked } = e.detail ?? {};
+    if (picked && trial && ctx.runningId == null) showTrialScore(trial, null, { reviewed: true });
+  });
   document.addEventListener("sinusim:trial-finished", () => refreshCohort());
   specs().catch(() => undefined);
   refreshCohort();

@@ -55,7 +55,7 @@ export function setOffline(reason = "the rig server does not answer") {
   connection.online = false;
   document.body.dataset.connection = "offline";
   const banner = $("#offline-banner");
-  $("#offline-reason").textContent = reason;
+  $("#offline-reason").textContent = reason ? reason[0].toUpperCase() + reason.slice(1) : "";
   banner.hidden = false;
   markControls(true);
   emit({ reason });

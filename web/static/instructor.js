@@ -9,7 +9,7 @@ import { initOverlay } from "./overlay.js";
 import { initParamPanel } from "./param_panel.js";
 import { initPresets } from "./presets.js";
 import { initTrials } from "./trials.js";
-import { $, confirmDialog } from "./ui.js";
+import { $, checkNumber, confirmDialog, setMessage } from "./ui.js";
 import { initLab } from "./lab.js";
 
 let paramPanel = null;
@@ -51,15 +51,17 @@ function wireLogin(ctx) {
     $("#login-error").textContent = "";
     $("#token-input").value = "";
     showSignedIn(true, ctx);
+    // Keyboard focus stays in the view: on its first control, not lost on <body> with the hidden form.
+    $("#btn-signout").focus();
     await refreshAll();
   });
   $("#btn-signout").addEventListener("click", () => {
     token.clear();
     showSignedIn(false, ctx);
+    $("#token-input").focus();
   });
 }
 
-  initLab($("#lab-card"));
 // -- subjects and arm calibration ---------------------------------------------------
 
 /** The arm fields of eq (33): [key, symbol, unit]. */
@@ -77,8 +79,8 @@ let calibrating = null; // { id, durationS, startedAt, timer } while a calibrati
 let armSource = "";
 let subjects = []; // the last GET /api/subjects items
 
-function subjectMsg(text) {
-  $("#subject-msg").textContent = text;
+function subjectMsg(text, error = false) {
+  setMessage($("#subject-msg"), text, error);
 }
 
 /** Show where the controller's arm comes from (controller.arm_source). */
@@ -224,7 +226,7 @@ async function refreshSubjects() {
     if (!page.total) subjectMsg("No subjects yet.");
     else if ($("#subject-msg").textContent === "No subjects yet.") subjectMsg("");
   } catch (error) {
-    subjectMsg(errorText(error));
+    subjectMsg(errorText(error), true);
   }
 }
 
@@ -236,23 +238,48 @@ async function refreshController() {
 async function createSubject(event) {
   event.preventDefault();
   const name = $("#subject-name").value.trim();
+  if (!name) {
+    subjectMsg("Type the subject's name.", true);
+    $("#subject-name").focus();
+    return;
+  }
   try {
     await api("/api/subjects", { method: "POST", body: { name }, auth: true });
     $("#subject-name").value = "";
     subjectMsg(`Added “${name}”.`);
   } catch (error) {
-    subjectMsg(errorText(error));
+    subjectMsg(error.status === 409 ? `A subject named “${name}” already exists.` : errorText(error, { name: "Name" }), true);
   }
   await refreshSubjects();
 }
 
-function numberOrNull(input) {
-  return input.value.trim() === "" ? null : Number(input.value);
+/** The calibration form's values, checked against its limits (the server's: docs/API.md); errors for people. */
+const CAL_FIELDS = [
+  ["duration_s", "#cal-duration", "Duration", { min: 20, max: 120, unit: "s" }],
+  ["amplitude_n", "#cal-amplitude", "Amplitude", { exclusiveMin: 0, max: 2, unit: "N" }],
+];
+const CAL_LABELS = { duration_s: "Duration", amplitude_n: "Amplitude" };
+
+function calibrationBody() {
+  const body = { apply: $("#cal-apply").checked };
+  const errors = [];
+  for (const [key, sel, label, rule] of CAL_FIELDS) {
+    const { value, error } = checkNumber($(sel).value, rule);
+    $(sel).setAttribute("aria-invalid", String(Boolean(error)));
+    if (error) errors.push(`${label}: ${error}`);
+    else body[key] = value;
+  }
+  return { body, errors };
 }
 
 async function calibrateSubject(subject) {
   if (calibrating) return;
-  const body = { duration_s: numberOrNull($("#cal-duration")), amplitude_n: numberOrNull($("#cal-amplitude")), apply: $("#cal-apply").checked };
+  const { body, errors } = calibrationBody();
+  if (errors.length) {
+    subjectMsgs.set(subject.id, { text: `Not started. ${errors.join("; ")}.`, error: true });
+    renderSubjects();
+    return;
+  }
   calibrating = { id: subject.id, durationS: Number.isFinite(body.duration_s) ? body.duration_s : 0, startedAt: Date.now(), timer: null };
   calibrating.timer = setInterval(() => {
     const p = document.querySelector(`#subject-list li[data-id="${subject.id}"] .cal-progress`);
@@ -265,12 +292,12 @@ async function calibrateSubject(subject) {
     const cal = result.calibration;
     subjectMsgs.set(subject.id, { text: `Calibrated: ${cal.converged ? "converged" : "did not converge"}, ${cal.applied ? "applied" : "not applied"}.` });
   } catch (error) {
-    subjectMsgs.set(subject.id, { text: errorText(error), error: true });
+    subjectMsgs.set(subject.id, { text: errorText(error, CAL_LABELS), error: true });
   } finally {
     clearInterval(calibrating.timer);
     calibrating = null;
   }
-  await refreshController().catch((error) => subjectMsg(errorText(error)));
+  await refreshController().catch((error) => subjectMsg(errorText(error), true));
   await refreshSubjects();
 }
 

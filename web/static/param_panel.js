@@ -10,7 +10,7 @@
 
 import { api, errorText } from "./api.js";
 import { connection, onConnection } from "./connection.js";
-import { clearErrors, fillForm, groupForm, markDiffs, readForm, showErrors } from "./params.js";
+import { checkForm, clearErrors, fillForm, groupForm, markDiffs, readForm, showErrors } from "./params.js";
 import { onState, serverState } from "./state.js";
 import { $, $$, confirmDialog, el } from "./ui.js";
 
@@ -74,8 +74,9 @@ async function submitGroup(event) {
   const form = event.currentTarget;
   const group = form.dataset.group;
   clearErrors(form);
+  if (!checkForm(form)) return; // nothing is sent with a value out of range, empty or unreadable
   const trial = serverState.current?.trial;
-  if (trial?.state === "running") {
+  if (trial?.state === "running" && group !== "task") { // the task applies from the next start: nothing changes now
     const ok = await confirmDialog(`Trial ${trial.id} is running. Change ${GROUP_WORDS[group] ?? group} now? The trainee feels it at once, and the change is recorded in the trial's events.`, "Apply now");
     if (!ok) {
       form.querySelector(".form-msg").textContent = "Not applied.";
@@ -86,11 +87,17 @@ async function submitGroup(event) {
     const result = await api(`/api/params/${group}`, { method: "PUT", body: readForm(form), auth: true });
     fillForm(form, result.params);
     if (result.applied === "redesigning") redesignSince = Date.now();
-    form.querySelector(".form-msg").textContent = result.applied === "now" ? "Applied." : "Applied; the controller is being redesigned (see below).";
+    form.querySelector(".form-msg").textContent = {
+      now: "Applied.",
+      next_trial: "Saved: it applies from the next trial (the running one keeps its task).",
+    }[result.applied] ?? "Applied; the controller is being redesigned (see below).";
     await refresh({ force: false });
   } catch (error) {
     if (error.status === 422) showErrors(form, error.detail);
-    else form.querySelector(".form-msg").textContent = errorText(error);
+    else {
+      form.querySelector(".form-msg").textContent = errorText(error);
+      form.querySelector(".form-msg").classList.add("error");
+    }
   }
 }
 

@@ -12,7 +12,8 @@
 // A value shown in a display unit (gram-force shown in newtons) is converted back on apply;
 // a value the user did not touch is sent exactly as the server gave it.
 
-import { el, fmtSig } from "./ui.js";
+import { humanMsg } from "./api.js";
+import { checkNumber, el, fmtSig, parseDecimal } from "./ui.js";
 
 const SECTION_TITLES = { feel: "Tissue feel", fracture: "Fracture and cutting" };
 let fieldIds = 0;
@@ -31,8 +32,20 @@ function plainDescription(f) {
   return (f.description ?? "").replace(/\s*\[[^\]]+\]\s*(\([^)]*\))?\.?$/, (m, ref) => (ref ? ` ${ref}.` : ".")).trim();
 }
 
+/** The description as nodes: `code` in backticks as <code>, the rest as text. */
+function richText(text) {
+  return String(text).split(/`([^`]*)`/).map((part, i) => (i % 2 ? el("code", { text: part }) : document.createTextNode(part)));
+}
+
+/** A group's name for people: "VirtualToolParams" -> "virtual tool". */
+export function groupWord(node, group) {
+  return (node.title ?? group).replace(/Params$/, "").replace(/([a-z])([A-Z])/g, "$1 $2").replace(/_/g, " ").toLowerCase();
+}
+
 function storedUnit(f) {
   if (f["x-unit"]) return f["x-unit"];
+  // Only a number (or a list of numbers) has a unit; a choice's description may quote one of another field.
+  if (!["number", "integer", "array"].includes(f.type) || f.enum) return "";
   const match = (f.description ?? "").match(/\[([^\]]+)\][^[]*$/);
   return match ? match[1] : "";
 }
@@ -52,16 +65,19 @@ function rangeText(f, factor) {
   return lo !== undefined ? `at least ${show(lo)}` : `at most ${show(hi)}`;
 }
 
-function scalarInput(path, f, factor, label) {
+function scalarInput(path, f, factor, label, unit = "") {
   const attrs = { "data-path": path, "data-factor": String(factor), "aria-label": label };
   if (f["x-read-only"]) attrs.readonly = true;
   if (f.enum) return el("select", { ...attrs, "data-kind": "str" }, ...f.enum.map((v) => el("option", { value: v, text: v })));
   if (f.type === "integer" || f.type === "number") {
     const lo = f.minimum ?? f.exclusiveMinimum;
     const hi = f.maximum ?? f.exclusiveMaximum;
-    return el("input", { ...attrs, type: "number", step: f.type === "integer" ? "1" : "any", inputmode: "decimal",
-      min: lo === undefined ? undefined : lo * factor, max: hi === undefined ? undefined : hi * factor,
-      "data-kind": f.type === "integer" ? "int" : "num" });
+    // A text box with our own parsing: a number box would drop a decimal comma ("0,5" read as 5) without a word.
+    const shown = (v) => (v === undefined ? undefined : String(v * factor));
+    return el("input", { ...attrs, type: "text", inputmode: "decimal", autocomplete: "off", spellcheck: "false",
+      "data-min": shown(f.minimum), "data-max": shown(f.maximum), "data-xmin": shown(f.exclusiveMinimum),
+      "data-xmax": shown(f.exclusiveMaximum), "data-unit": unit, "data-kind": f.type === "integer" ? "int" : "num",
+      "data-bounded": lo !== undefined || hi !== undefined ? "true" : undefined });
   }
   if (f.type === "boolean") return el("input", { ...attrs, type: "checkbox", "data-kind": "bool" });
   return el("input", { ...attrs, type: "text", "data-kind": "str", maxlength: f.maxLength });
@@ -88,9 +104,9 @@ function fieldRow(path, f, defaults) {
     const terms = f["x-terms"] ?? items.map((_, i) => `#${i + 1}`);
     control = el("div", { class: "array", role: "group", "aria-labelledby": `${id}-label` },
       ...items.map((item, i) => el("label", { class: "term" }, el("span", { text: terms[i] }),
-        scalarInput(`${path}.${i}`, item, factor, `${title}, ${terms[i]} term`))));
+        scalarInput(`${path}.${i}`, item, factor, `${title}, ${terms[i]} term`, unit))));
   } else {
-    control = scalarInput(path, f, factor, undefined);
+    control = scalarInput(path, f, factor, undefined, unit);
     control.id = id;
     control.removeAttribute("aria-label");
   }
@@ -100,13 +116,13 @@ function fieldRow(path, f, defaults) {
   const preview = f["x-preview"];
   return el(
     "div",
-    { class: `field${isArray ? " wide" : ""}`, "data-field": path, "data-level": f["x-level"] ?? "expert",
+    { class: `field${isArray ? " wide" : ""}`, "data-field": path, "data-level": f["x-level"] ?? "expert", "data-title": title,
       "data-read-only": f["x-read-only"] ? "true" : undefined },
     el("label", { id: `${id}-label`, for: isArray ? undefined : id, class: "flabel" },
       el("span", { class: "fname", text: title }),
       unit || range ? el("span", { class: "fmeta", text: [unit && (isArray ? `in ${unit}` : unit), range].filter(Boolean).join(" · ") }) : null),
     el("div", { class: "finput" }, control, unit && !isArray ? el("span", { class: "funit", "aria-hidden": "true", text: unit }) : null),
-    el("small", { class: "fdesc", id: `${id}-desc`, text: plainDescription(f) }),
+    el("small", { class: "fdesc", id: `${id}-desc` }, ...richText(plainDescription(f))),
     preview ? el("small", { class: "fpreview", "data-preview": JSON.stringify(preview), "data-value-unit": valueUnit(unit) }) : null,
     f["x-source"] ? el("small", { class: "fpaper", text: paperText(f, defaults) }) : null,
     el("small", { class: "fdiff", id: `${id}-diff` }),
@@ -126,7 +142,7 @@ function fields(schema, node, prefix, defaults) {
     const dflt = defaults?.[name];
     if (f.type === "object" && f.properties) {
       return el("fieldset", { "data-field": path, "data-level": f["x-level"] ?? "expert", class: "nested" },
-        el("legend", { text: f.title ?? name }), el("small", { class: "fdesc", text: plainDescription(f) }),
+        el("legend", { text: f.title ?? name }), el("small", { class: "fdesc" }, ...richText(plainDescription(f))),
         ...fields(schema, f, path, dflt));
     }
     return fieldRow(path, f, dflt);
@@ -147,7 +163,7 @@ export function groupForm(schema, group, defaults) {
     if (!sections.has(key)) sections.set(key, []);
     sections.get(key).push(basic.find((n) => n.dataset.field === name));
   }
-  form.append(el("p", { class: "group-desc muted", text: node.description ?? "" }));
+  form.append(el("p", { class: "group-desc muted" }, ...richText(node.description ?? "")));
   for (const [key, nodes] of sections) {
     form.append(el("section", { class: "param-section" }, key ? el("h3", { text: SECTION_TITLES[key] ?? key }) : null,
       el("div", { class: "param-fields" }, ...nodes)));
@@ -157,7 +173,7 @@ export function groupForm(schema, group, defaults) {
       el("div", { class: "param-fields" }, ...expert)));
   }
   form.append(
-    el("div", { class: "buttons" }, el("button", { type: "submit", "data-needs-server": true, text: `Apply ${(node.title ?? group).replace(/Params$/, "").toLowerCase()}` })),
+    el("div", { class: "buttons" }, el("button", { type: "submit", "data-needs-server": true, text: `Apply ${groupWord(node, group)}` })),
     el("p", { class: "form-msg", "data-stale-error": true }),
   );
   form.addEventListener("input", (event) => {
@@ -206,9 +222,10 @@ export function fillForm(form, params, { force = true } = {}) {
 function readControl(input) {
   if (input.dataset.kind === "bool") return input.checked;
   if (input.dataset.kind === "str") return input.value;
-  if (input.value.trim() === "") return null;
+  const shown = parseDecimal(input.value);
+  if (shown === null) return null;
   if (input.value === input.dataset.shown && input.dataset.raw !== "") return Number(input.dataset.raw);
-  return Number(input.value) / Number(input.dataset.factor);
+  return shown / Number(input.dataset.factor);
 }
 
 /** The group object the form holds, in stored units (an empty number is null, so the server names it). */
@@ -224,8 +241,8 @@ function updatePreviews(form) {
     const field = small.closest(".field");
     const { var: v, unit, at } = JSON.parse(small.dataset.preview);
     const inputs = [...field.querySelectorAll("[data-path]")];
-    const coeffs = inputs.map((i) => Number(i.value));
-    if (coeffs.some((c) => !Number.isFinite(c))) {
+    const coeffs = inputs.map((i) => parseDecimal(i.value));
+    if (coeffs.some((c) => c === null || !Number.isFinite(c))) { // an empty or invalid coefficient: no made-up value
       small.textContent = "";
       continue;
     }
@@ -273,7 +290,9 @@ export function clearErrors(form) {
   form.querySelectorAll(".field.invalid").forEach((f) => f.classList.remove("invalid"));
   form.querySelectorAll("[aria-invalid]").forEach((i) => i.removeAttribute("aria-invalid"));
   form.querySelectorAll(".ferror").forEach((e) => (e.textContent = ""));
-  form.querySelector(".form-msg").textContent = "";
+  const msg = form.querySelector(".form-msg");
+  msg.textContent = "";
+  msg.classList.remove("error");
 }
 
 /** The field path of a 422 `loc`, without "body" and the group name. */
@@ -294,23 +313,98 @@ function fieldFor(form, parts) {
   return { field: null, rest: parts };
 }
 
-/** Show FastAPI 422 `detail[]` next to the fields it names (expert ones unfolded); the rest in the form message. */
+/** Mark `field` invalid with `text` (added to what it already shows). */
+function fieldError(field, text) {
+  field.classList.add("invalid");
+  field.closest("details")?.setAttribute("open", "");
+  field.querySelectorAll("[data-path]").forEach((i) => i.setAttribute("aria-invalid", "true"));
+  const error = field.querySelector(".ferror");
+  if (!error.textContent.split("; ").includes(text)) error.textContent = [error.textContent, text].filter(Boolean).join("; ");
+}
+
+/** A message that names fields by their API names ("rate_min_mm_min must be below rate_max_mm_min"), with their
+ * titles instead, and those fields. */
+function namedFields(form, msg) {
+  const fieldsNamed = [];
+  let text = msg;
+  for (const field of form.querySelectorAll(".field[data-field]")) {
+    const name = field.dataset.field.split(".").at(-1);
+    const re = new RegExp(`\\b${name}\\b`, "g"); // API names are [a-z0-9_]
+    if (!re.test(text)) continue;
+    fieldsNamed.push(field);
+    text = text.replace(re, `“${field.dataset.title}”`);
+  }
+  return { fields: fieldsNamed, text };
+}
+
+/** The term's name of an array input ("constant term") for its index. */
+function termName(field, index) {
+  const term = field.querySelectorAll(".array .term > span")[Number(index)];
+  return term ? `${term.textContent} term` : `item ${Number(index) + 1}`;
+}
+
+/** Show FastAPI 422 `detail[]` next to the fields it names (expert ones unfolded), in the unit shown; the rest in
+ * the form message, styled as an error. */
 export function showErrors(form, detail) {
   const unplaced = [];
   for (const item of Array.isArray(detail) ? detail : [{ loc: [], msg: String(detail) }]) {
     const parts = locPath(item.loc ?? [], form.dataset.group);
     const { field, rest } = fieldFor(form, parts);
     if (!field) {
-      unplaced.push(`${parts.join(".") || "error"}: ${item.msg}`);
+      const msg = humanMsg(item.msg);
+      const named = namedFields(form, msg);
+      if (named.fields.length) {
+        const text = named.text[0].toUpperCase() + named.text.slice(1);
+        for (const f of named.fields) fieldError(f, text);
+      } else unplaced.push(`${parts.length ? `${parts.join(" ").replace(/_/g, " ")}: ` : ""}${msg}`);
       continue;
     }
-    field.classList.add("invalid");
-    field.closest("details")?.setAttribute("open", "");
-    field.querySelectorAll("[data-path]").forEach((i) => i.setAttribute("aria-invalid", "true"));
-    const error = field.querySelector(".ferror");
-    const text = rest.length ? `[${rest.join(".")}] ${item.msg}` : item.msg;
-    error.textContent = [error.textContent, text].filter(Boolean).join("; ");
+    const input = field.querySelector("[data-path]");
+    const msg = humanMsg(item.msg, { factor: Number(input?.dataset.factor ?? 1), unit: input?.dataset.unit ?? "" });
+    fieldError(field, rest.length ? `${termName(field, rest[0])}: ${msg}` : msg[0].toUpperCase() + msg.slice(1));
   }
-  form.querySelector(".form-msg").textContent = unplaced.join("; ");
+  const formMsg = form.querySelector(".form-msg");
+  formMsg.textContent = unplaced.join("; ");
+  formMsg.classList.toggle("error", unplaced.length > 0);
   form.querySelector(".field.invalid [data-path]")?.focus();
+}
+
+/** Check the form before it is sent: every number parses (a decimal comma is fine), lies within the schema's
+ * range in the unit shown, and a field's "min" is below its "max" partner. Shows the errors; true when all is well. */
+export function checkForm(form) {
+  let ok = true;
+  for (const input of form.querySelectorAll('[data-path][data-kind="num"], [data-path][data-kind="int"]')) {
+    if (input.readOnly) continue;
+    const field = input.closest(".field");
+    const bound = (k) => (input.dataset[k] === undefined ? undefined : Number(input.dataset[k]));
+    const { error } = checkNumber(input.value, {
+      integer: input.dataset.kind === "int", min: bound("min"), max: bound("max"), exclusiveMin: bound("xmin"),
+      exclusiveMax: bound("xmax"), unit: input.dataset.unit ?? "",
+    });
+    if (!error) continue;
+    ok = false;
+    const index = input.dataset.path.split(".").at(-1);
+    const inArray = input.closest(".array");
+    fieldError(field, inArray ? `${termName(field, index)}: ${error}` : error[0].toUpperCase() + error.slice(1));
+  }
+  // Pairs such as rate_min_mm_min / rate_max_mm_min: the lower bound must stay below the upper one.
+  for (const low of form.querySelectorAll(".field[data-field*='_min']")) {
+    const path = low.dataset.field;
+    const high = form.querySelector(`.field[data-field="${CSS.escape(path.replace(/_min(?=_|$)/, "_max"))}"]`);
+    if (!high || high === low) continue;
+    const a = parseDecimal(low.querySelector("[data-path]")?.value);
+    const b = parseDecimal(high.querySelector("[data-path]")?.value);
+    if (a === null || b === null || !Number.isFinite(a) || !Number.isFinite(b) || a < b) continue;
+    ok = false;
+    const text = `“${low.dataset.title}” must be below “${high.dataset.title}”`;
+    fieldError(low, text);
+    fieldError(high, text);
+  }
+  if (!ok) {
+    const msg = form.querySelector(".form-msg");
+    msg.textContent = "Not applied: correct the marked fields.";
+    msg.classList.add("error");
+    form.querySelector(".field.invalid [data-path]")?.focus();
+  }
+  return ok;
 }

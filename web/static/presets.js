@@ -7,13 +7,15 @@
 
 import { api, errorText } from "./api.js";
 import { onState } from "./state.js";
-import { $, confirmDialog, el } from "./ui.js";
+import { $, confirmDialog, el, setMessage } from "./ui.js";
 
 let refreshParams = async () => undefined;
 let presets = [];
 let active = null;
 
-const msg = (text) => ($("#preset-msg").textContent = text);
+const msg = (text, error = false) => setMessage($("#preset-msg"), text, error);
+const NAME_RULE = /^[A-Za-z0-9 _.\-]+$/;
+const NAME_HELP = "letters, digits, spaces, _ . and -, at most 100 characters";
 
 function render() {
   $("#preset-list").replaceChildren(...presets.map(({ name, created_at: created }) => {
@@ -33,7 +35,7 @@ async function refresh() {
   try {
     presets = await api("/api/presets");
   } catch (error) {
-    msg(errorText(error));
+    msg(errorText(error), true);
   }
   render();
 }
@@ -49,20 +51,29 @@ async function action(name, kind) {
       msg(`Deleted “${name}”.`);
     }
   } catch (error) {
-    msg(errorText(error));
+    msg(errorText(error), true);
   }
   await refresh();
 }
 
 async function save(event) {
   event.preventDefault();
-  const name = $("#preset-name").value.trim();
+  const input = $("#preset-name");
+  const name = input.value.trim();
+  const problem = !name ? `Type a name for the preset (${NAME_HELP}).`
+    : !NAME_RULE.test(name) || name.length > 100 ? `The preset name can use only ${NAME_HELP}.` : "";
+  input.setAttribute("aria-invalid", String(Boolean(problem)));
+  if (problem) {
+    msg(problem, true);
+    input.focus();
+    return; // nothing is sent
+  }
   try {
     await api(`/api/presets/${encodeURIComponent(name)}`, { method: "PUT", auth: true });
     msg(`Saved “${name}”.`);
     $("#preset-name").value = "";
   } catch (error) {
-    msg(errorText(error));
+    msg(errorText(error, { name: "Preset name" }), true);
   }
   await refresh();
 }
@@ -76,7 +87,7 @@ async function resetDefaults() {
     await refreshParams();
     msg(changed.length ? `Reset ${changed.map((g) => g.replace("_", " ")).join(", ")} to the paper's defaults.` : "Already at the paper's defaults.");
   } catch (error) {
-    msg(errorText(error));
+    msg(errorText(error), true);
   }
 }
 

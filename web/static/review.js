@@ -106,7 +106,7 @@ function pause() {
 }
 
 /** Show the review of `trial` (a trial object or id): its whole curves, phases and the replay controls. */
-export async function openReview(trial) {
+export async function openReview(trial, { picked = false } = {}) {
   try {
     const t = typeof trial === "object" ? trial : await api(`/api/trials/${trial}`);
     const every = Math.max(1, Math.ceil((t.sample_count || 1) / MAX_POINTS));
@@ -130,7 +130,7 @@ export async function openReview(trial) {
     p.force.setData([view.t, col("force_n"), col("tissue_force_n")]);
     p.disp.setData([view.t, view.pos]);
     renderCursor();
-    document.dispatchEvent(new CustomEvent("sinusim:review", { detail: { trialId: t.id } }));
+    document.dispatchEvent(new CustomEvent("sinusim:review", { detail: { trialId: t.id, trial: t, picked } }));
   } catch (error) {
     $("#review-msg").textContent = `Cannot review: ${errorText(error)}`;
   }
@@ -169,11 +169,11 @@ export function initReview({ currentSubject }) {
     await api("/api/replay", { method: "DELETE" }).catch(() => undefined);
     $("#review-msg").textContent = "The 3-D scene shows the live rig again.";
   });
-  $("#review-pick").addEventListener("change", (e) => e.target.value && openReview(Number(e.target.value)));
+  $("#review-pick").addEventListener("change", (e) => e.target.value && openReview(Number(e.target.value), { picked: true }));
   document.addEventListener("click", (e) => {
     const button = e.target.closest("[data-review-trial]");
     if (!button) return;
-    openReview(Number(button.dataset.reviewTrial));
+    openReview(Number(button.dataset.reviewTrial), { picked: true });
     document.querySelector("#tab-trainee")?.click();
     $("#review-card").scrollIntoView({ behavior: "smooth", block: "start" });
   });

@@ -263,17 +263,31 @@ async function act(action) {
 }
 
 function typing(target) {
-  return target.closest("input:not([type=range]):not([type=checkbox]), textarea, select, [contenteditable]");
+  return target.closest?.("input:not([type=range]), textarea, select, [contenteditable]");
+}
+
+/** Where the Space shortcut (Start/Stop) applies: nothing focused (the page), the push slider (no Space action of its
+ * own), or a Start/Stop button that is disabled while focused. Anywhere else Space is the focused control's own:
+ * it presses that button, ticks that checkbox, opens that list. */
+function spaceIsShortcut(target) {
+  if (!target || target === document.body || target === document.documentElement) return true;
+  if (target.id === "push") return true;
+  return (target.id === "btn-start" || target.id === "btn-stop") && target.disabled;
 }
 
 function wireKeys() {
   document.addEventListener("keydown", (event) => {
-    if ($("#view-trainee").hidden || typing(event.target) || event.ctrlKey || event.metaKey || event.altKey) return;
+    if ($("#view-trainee").hidden || event.defaultPrevented || event.ctrlKey || event.metaKey || event.altKey) return;
     if (event.code === "Space") {
+      if (!spaceIsShortcut(event.target)) return;
       event.preventDefault();
-      if (state.trial?.state === "running") act("stop");
-      else if (!state.calibrating) act("start");
+      if (event.repeat) return; // a held Space must not start and stop in turn
+      // The shortcut is the button's: never more than what a click on it could do (offline, calibrating: nothing).
+      if (state.trial?.state === "running") {
+        if (!$("#btn-stop").disabled) act("stop");
+      } else if (!$("#btn-start").disabled) act("start");
     } else if (event.key === "n" || event.key === "N") {
+      if (typing(event.target) || event.repeat) return;
       if (!$("#btn-next").disabled) act("next");
     }
   });
@@ -283,7 +297,12 @@ function wireKeys() {
 async function followState(server) {
   const cal = server.calibration ?? { running: false, progress: 0 };
   if (cal.running && !state.calibrating) announce("Arm calibration running: hold the tool loosely.");
+  const calibrationEnded = state.calibrating && !cal.running;
   state.calibrating = cal.running;
+  if (calibrationEnded) { // the subject's new calibration at once, not at the next poll
+    loadSubjects();
+    setTimeout(loadSubjects, 1000);
+  }
   $("#calibration-banner").hidden = !cal.running;
   $("#calibration-progress").value = cal.progress;
   $("#calibration-percent").textContent = `${Math.round(cal.progress * 100)} %`;

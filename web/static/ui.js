@@ -47,3 +47,47 @@ export function fmtSig(value) {
   if (typeof value !== "number" || !Number.isFinite(value)) return "–";
   return String(Number(value.toPrecision(4)));
 }
+
+/** A number typed by a person: "0.5", "0,5" (decimal comma), "-3", "1e3"; null for an empty text, NaN for anything else. */
+export function parseDecimal(text) {
+  const s = String(text ?? "").trim();
+  if (s === "") return null;
+  if (!/^[+-]?(\d+([.,]\d*)?|[.,]\d+)([eE][+-]?\d+)?$/.test(s)) return NaN;
+  return Number(s.replace(",", "."));
+}
+
+/** "at most 98.07 N/mm" and friends: a bound in words, in the unit shown. */
+export function boundText(kind, value, unit = "") {
+  const words = { max: "at most", min: "at least", xmax: "below", xmin: "above" }[kind];
+  return `${words} ${fmtSig(value)}${unit && unit !== "-" ? ` ${unit}` : ""}`;
+}
+
+/** Check a typed number against a rule; returns { value } or { error } (a short phrase, without the field name).
+ * rule: { required, integer, min, max, exclusiveMin, exclusiveMax, unit } (bounds in the unit shown). */
+export function checkNumber(text, rule = {}) {
+  const value = parseDecimal(text);
+  const { unit = "" } = rule;
+  const range = () => {
+    const lo = rule.min ?? rule.exclusiveMin;
+    const hi = rule.max ?? rule.exclusiveMax;
+    const u = unit && unit !== "-" ? ` ${unit}` : "";
+    if (rule.min !== undefined && rule.max !== undefined) return `from ${fmtSig(rule.min)} to ${fmtSig(rule.max)}${u}`;
+    const parts = [];
+    if (lo !== undefined) parts.push(boundText(rule.exclusiveMin !== undefined ? "xmin" : "min", lo, hi === undefined ? unit : ""));
+    if (hi !== undefined) parts.push(boundText(rule.exclusiveMax !== undefined ? "xmax" : "max", hi, unit));
+    return parts.join(" and ");
+  };
+  if (value === null) return rule.required === false ? { value: null } : { error: `required${range() ? ` (${range()})` : ""}` };
+  if (!Number.isFinite(value)) return { error: `not a number${range() ? `: type a number ${range()}` : ""}` };
+  if (rule.integer && !Number.isInteger(value)) return { error: "must be a whole number" };
+  const out = (rule.min !== undefined && value < rule.min) || (rule.max !== undefined && value > rule.max)
+    || (rule.exclusiveMin !== undefined && value <= rule.exclusiveMin) || (rule.exclusiveMax !== undefined && value >= rule.exclusiveMax);
+  return out ? { error: `must be ${range()}` } : { value };
+}
+
+/** Show `text` in a message line, styled as an error when `error`. */
+export function setMessage(node, text, error = false) {
+  node.textContent = text;
+  node.classList.toggle("error", Boolean(error) && Boolean(text));
+  node.classList.toggle("muted", !error);
+}
