@@ -35,6 +35,11 @@ LOAD_CELL_CAPACITY_N: float = LOAD_CELL_CAPACITY_KGF * STANDARD_GRAVITY_N_PER_KG
 SKETCH_FULL_SCALE_COUNTS: int = 16 * 1023
 #: Smallest count change accepted between tare and the known weight [counts].
 MIN_SPAN_COUNTS: float = 1.0
+#: A scale more than this factor from the sketches' nominal one (either way) is refused: a 2-count span once
+#: gave 1600x the nominal scale, and +-1 count of noise became +-10 N flipping sign every tick.
+MAX_SCALE_FACTOR: float = 10.0
+#: The weight's span must be at least this many standard deviations of the loaded readings.
+MIN_SPAN_TO_NOISE: float = 10.0
 
 
 @dataclass(frozen=True)
@@ -143,7 +148,18 @@ def scale_from_known_mass(
         raise ValueError(
             f"readings did not change with the weight on ({span:+.2f} counts); is it on the cell?"
         )
-    return Calibration(float(offset), mass_kg * STANDARD_GRAVITY_N_PER_KG / span)
+    noise = math.sqrt(math.fsum((float(v) - loaded) ** 2 for v in samples) / len(samples))
+    if abs(span) < MIN_SPAN_TO_NOISE * noise:
+        raise ValueError(f"the readings vary by {noise:.1f} counts (std) for a span of {span:+.1f} counts: too noisy "
+                         "to scale on; hold the weight still, or use a heavier one")
+    newtons_per_count = mass_kg * STANDARD_GRAVITY_N_PER_KG / span
+    nominal = Calibration.default().newtons_per_count
+    factor = abs(newtons_per_count) / nominal
+    if not 1.0 / MAX_SCALE_FACTOR <= factor <= MAX_SCALE_FACTOR:
+        raise ValueError(f"the scale comes out at {newtons_per_count:.3g} N/count, {factor:.3g}x the sketch's nominal "
+                         f"{nominal:.3g} (the weight moved the reading by {span:+.1f} counts); check the wiring, the "
+                         "amplifier gain and the weight's mass")
+    return Calibration(float(offset), newtons_per_count)
 
 
 def port_slug(port: str) -> str:

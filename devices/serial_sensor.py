@@ -85,6 +85,7 @@ class SerialSensorStats:
     checksum_errors: int = 0
     seq_gaps: int = 0
     reconnects: int = 0
+    stale_fragments: int = 0  # a line cut by a silence longer than stale_after_s, dropped with what follows
     last_error: str = ""
 
 
@@ -347,11 +348,19 @@ class SerialForceSensor:
         buffer = bytearray()
         discarding = False  # inside an overlong line, until the next terminator
         good_before = self._counters.get("good", 0)
+        t_last = time.monotonic()
         while not self._stop.is_set():
             chunk = port.read(max(1, min(port.in_waiting, 4096)))
             if not chunk:
                 continue
             t_now = time.monotonic()
+            if buffer and t_now - t_last > self.stale_after_s:
+                # A line's start, then silence: its end may follow, or a new line ("6" + "668" was read as 6668
+                # counts, 20 N, fresh). Neither can be told apart, so both are dropped, up to the next terminator.
+                self._count("stale_fragments")
+                buffer.clear()
+                discarding = True
+            t_last = t_now
             buffer += chunk
             while True:
                 cut = min((i for i in (buffer.find(b"\n"), buffer.find(b"\r")) if i >= 0), default=-1)

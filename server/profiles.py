@@ -40,6 +40,7 @@ _LINE_PROBLEMS = (
     ("expected numbers", "expected two numbers t,force"),
     ("non-finite", "a value is not finite"),
     ("is not after", "the time does not increase"),
+    ("is beyond", f"a force beyond +-{MAX_FORCE_N:g} N"),
     ("header must name", f"the header must name a time column ({', '.join(TIME_COLUMNS)}) and a force column "
                          f"({', '.join(FORCE_COLUMNS)})"),
 )
@@ -144,10 +145,9 @@ def save_uploaded(name: str, content: bytes, data_dir: Path) -> ProfileInfo:
         if t.size < 2:
             raise ProfileUnavailable(f"profile {name!r}: fewer than 2 samples")
         duration_s = float(t[-1] - t[0])
-        if float(abs(force).max()) > MAX_FORCE_N or not MIN_DURATION_S <= duration_s <= MAX_DURATION_S:
-            raise ProfileUnavailable(f"profile {name!r}: forces must stay within +-{MAX_FORCE_N:g} N and the "
-                                     f"duration within {MIN_DURATION_S:g}-{MAX_DURATION_S:g} s "
-                                     f"(it lasts {duration_s:.3g} s)")
+        if not MIN_DURATION_S <= duration_s <= MAX_DURATION_S:  # the forces are checked by the reader
+            raise ProfileUnavailable(f"profile {name!r}: the duration must be within "
+                                     f"{MIN_DURATION_S:g}-{MAX_DURATION_S:g} s (it lasts {duration_s:.3g} s)")
         os.replace(tmp, target)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

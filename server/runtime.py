@@ -298,7 +298,11 @@ class Runtime(RuntimeParams):
         slope = u_max * dt / self.config.ramp_s
         if kind:
             if kind != self._safety_kind:
-                self._allowed_n = min(self._allowed_n, abs(self._last_cmd_n))  # ramp starts from the output now
+                # The ramp down starts from the output now. A device gone stale has faded its output to zero by
+                # itself (its command watchdog, after a stalled loop): resuming at the last command would re-arm
+                # it with a step of up to u_max on the hand, so its ramp starts at zero, and so does the way back.
+                output_n = 0.0 if kind == "device_stale" else abs(self._last_cmd_n)
+                self._allowed_n = min(self._allowed_n, output_n)
             self._allowed_n = max(self._allowed_n - slope, 0.0)
         else:
             self._allowed_n = min(self._allowed_n + slope, u_max)
@@ -413,10 +417,15 @@ class Runtime(RuntimeParams):
             return self.store.get_trial(trial_id)
 
     def _start_refusal(self) -> str:
-        """Why no trial may start now ('' if one may): a device or force sensor in fault records nothing useful."""
+        """Why no trial may start now ('' if one may): a device or force sensor in fault records nothing useful,
+        and a sensor that sends no readings (none yet, or stale) would record 0 N for a trial that looks valid."""
         for what, status in (("device", self.device_status()), ("force sensor", self.sensor_status())):
             if status.state in (DeviceState.FAULT, DeviceState.DISCONNECTED):
                 return f"{what} {_status_text(status)}; fix it and try again"
+        sensor = self.sensor_status()
+        if sensor.state in (DeviceState.CONNECTING, DeviceState.STALE):
+            return (f"the force sensor sends no readings ({_status_text(sensor)}); check its cable, port and baud "
+                    "rate, then try again")
         return ""
 
     def _restart_from_rest(self) -> None:
@@ -465,16 +474,18 @@ class Runtime(RuntimeParams):
 
     def _close_trial(self, trial_id: int, state: str, kind: str, detail: str) -> TrialPublic:
         with self._trial_lock:
-            trial = self.store.get_trial(trial_id)
-            if trial.state == "pending" and state == "aborted":
-                return self.store.set_trial_state(trial_id, "aborted", ended_at=utc_now())
-            if trial.state != "running":
-                raise ConflictError(f"trial {trial_id} is {trial.state}, not running")
-            if trial.station != self.store.station:  # only that station records it; closing it here would not stop it
-                raise ConflictError(self.store.running_conflict(trial_id, trial.station))
-            active = self._call_in_loop(lambda: self._end(trial_id))
-            if active is None:  # already detached (fault) or never ours: just settle the record
-                active = _ActiveTrial(trial_id, time.perf_counter(), utc_now())
+            # The trial this rig records comes off the control loop before any database call: a database that
+            # does not answer must not keep a trial (and the simulated operator) running after a stop or abort.
+            active = self._call_in_loop(lambda: self._end(trial_id)) if self.active_trial_id == trial_id else None
+            if active is None:
+                trial = self.store.get_trial(trial_id)
+                if trial.state == "pending" and state == "aborted":
+                    return self.store.set_trial_state(trial_id, "aborted", ended_at=utc_now())
+                if trial.state != "running":
+                    raise ConflictError(f"trial {trial_id} is {trial.state}, not running")
+                if trial.station != self.store.station:  # only that station records it: closing it here would not stop it
+                    raise ConflictError(self.store.running_conflict(trial_id, trial.station))
+                active = _ActiveTrial(trial_id, time.perf_counter(), utc_now())  # detached already (a fault): settle
             self._event(kind, detail, trial=active, t_s=time.perf_counter())
             ended_at = utc_now()
             try:

@@ -129,6 +129,9 @@ def read_force_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
             raise ProfileError(f"{path}: line {line_no}: expected numbers t,force, got {','.join(row)!r}") from None
         if not (math.isfinite(t_s) and math.isfinite(force_n)):
             raise ProfileError(f"{path}: line {line_no}: non-finite value (t={t_s}, force={force_n})")
+        if abs(force_n) > MAX_FORCE_N:
+            raise ProfileError(f"{path}: line {line_no}: a force of {force_n:.3g} N is beyond +-{MAX_FORCE_N:g} N "
+                               "(the load cell's range)")
         if times and t_s <= times[-1]:
             raise ProfileError(f"{path}: line {line_no}: time {t_s} s is not after the previous {times[-1]} s")
         times.append(t_s)
@@ -151,9 +154,6 @@ def load_profile(source: str | Path) -> Profile:
     t, f = read_force_csv(path)
     if t.size < 2:
         raise ProfileError(f"{path}: fewer than 2 samples, so no duration")
-    if float(np.abs(f).max()) > MAX_FORCE_N:
-        raise ProfileError(f"{path}: a force of {float(np.abs(f).max()):.3g} N; a profile stays within "
-                           f"+-{MAX_FORCE_N:g} N (the load cell's range)")
     # Played from its first row, as the replay sensor plays it: a trace cut from a longer recording (first t of
     # 5 s) would otherwise hold its first force for 5 s and lose its last 5 s.
     return Profile(name, t - t[0], f)

@@ -42,6 +42,8 @@ MAX_PENDING = 60_000
 EVENT_SLACK = 1_000
 #: How long health reports rows the writer dropped [s].
 REPORT_DROPS_S = 60.0
+#: A write still in progress after this long is reported as a database that does not answer [s].
+ANSWER_WITHIN_S = 5.0
 
 
 class BatchSink(Protocol):
@@ -102,6 +104,7 @@ class SampleWriter:
         self.dropped_events = 0
         self._last_drop = ""  # why the latest were dropped
         self._last_drop_at = -math.inf  # time.monotonic() of it
+        self._busy_since = math.inf  # time.monotonic() when the write in progress began
 
     @property
     def pending(self) -> int:
@@ -112,6 +115,9 @@ class SampleWriter:
     def problem(self) -> str:
         """What health reports ('' when fine): the failure in progress, or rows dropped in the last REPORT_DROPS_S."""
         parts = [self.fault] if self.fault else []
+        waited = time.monotonic() - self._busy_since
+        if waited > ANSWER_WITHIN_S:  # a database that hangs raises nothing: say so while it lasts
+            parts.append(f"the database has not answered a write for {waited:.0f} s ({self.pending} samples waiting)")
         if self.dropped_events + self.dropped and time.monotonic() - self._last_drop_at <= REPORT_DROPS_S:
             parts.append(f"{self.dropped} samples and {self.dropped_events} events not recorded since start "
                          f"(latest: {self._last_drop})")
@@ -195,6 +201,7 @@ class SampleWriter:
             if not (self._samples or self._events) or time.monotonic() < self._retry_at:
                 return
             batch = {tid: (self._steps.get(tid, 0), rows) for tid, rows in self._samples.items()}
+            self._busy_since = time.monotonic()
             try:
                 self._store.add_batch(batch, self._events)
             except StorageError as exc:
@@ -209,6 +216,8 @@ class SampleWriter:
                     return
             else:
                 self._written(batch)
+            finally:
+                self._busy_since = math.inf
             self._samples, self._events, self._held = {}, [], 0
             if self._full and len(self._queue) < self._max_pending // 2:
                 self._full = False

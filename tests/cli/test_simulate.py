@@ -21,7 +21,7 @@ def run(*args):
         ("t,force\n0,1\n0.1,abc\n", "expected numbers"),
         ("t,force\n0,1\n", "fewer than 2"),
         ("t,force\n0,1\n0.001,2\n", "less than one control tick"),
-        ("t,force\n0,1\n0.5,1e300\n", "within +-50 N"),
+        ("t,force\n0,1\n0.5,1e300\n", "beyond +-50 N"),
     ],
 )
 def test_bad_profile_csv_is_a_one_line_error(tmp_path, content, needle):

@@ -51,6 +51,9 @@ def test_reversed_wiring_gives_negative_scale():
         ([100.0], 0.0, "mass_kg"),
         ([100.0], 6.0, "mass_kg"),
         ([100.3], 0.5, "did not change"),
+        ([102.0], 0.5, "x the sketch's nominal"),  # 2 counts for 4.9 N: 800x the nominal scale
+        ([100.0 + 20000.0], 0.1, "x the sketch's nominal"),  # 0.98 N over 20000 counts: 0.016x
+        ([600.0, 100.0, 1100.0], 0.5, "too noisy"),  # a span of 500 counts with a std of 408
     ],
 )
 def test_scale_rejects_bad_input(samples, mass_kg, match):

@@ -37,6 +37,8 @@ def _csv(tmp_path: Path, text: str) -> Path:
         ("t,force\n0,1\n0.1,nan\n", "line 3: non-finite"),
         ("t,force\n0,1\n0.1,abc\n", "line 3: expected numbers"),
         ("t,force\n0,1\n0.1\n", "line 3: expected numbers"),
+        ("t,force\n0,1\n0.1,1e308\n", "line 3: a force of 1e\\+308 N is beyond"),  # it once drove the plant to 1e303 m
+        ("t,force\n0,1\n0.1,1_0\n", "line 3: expected numbers"),
     ],
 )
 def test_validation_names_the_row(tmp_path, text, match):

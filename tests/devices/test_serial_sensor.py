@@ -132,6 +132,19 @@ def test_terminators_and_partial_lines(raw_pty, make_sensor):
     assert sensor.state.state is DeviceState.OK
 
 
+def test_a_fragment_before_a_silence_is_not_glued_to_the_next_line(raw_pty, make_sensor):
+    """'6', a pause longer than the stale limit, then '668': two pieces, not 6668 counts read as fresh."""
+    sensor = make_sensor(raw_pty.path, stale_after_s=0.05)
+    _wait_port_open(sensor)
+    raw_pty.write(b"100\n6")
+    _wait_stat(sensor, "good", 1)
+    time.sleep(0.2)
+    raw_pty.write(b"668\n250\n")
+    _wait_stat(sensor, "good", 2)
+    assert sensor.stats.stale_fragments == 1 and sensor.latest_raw().counts == 250
+    assert sensor.stats.good == 2  # 100 and 250: "6" + "668" is neither 6668 nor 668
+
+
 def test_overlong_line_split_across_reads(raw_pty, make_sensor):
     sensor = make_sensor(raw_pty.path, stale_after_s=10.0, max_line_bytes=16)
     _wait_port_open(sensor)

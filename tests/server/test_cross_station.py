@@ -173,3 +173,25 @@ def test_the_writer_thread_survives_a_bug_and_reports_it(caplog: pytest.LogCaptu
         writer._take_queue = lambda: None  # type: ignore[method-assign]
         writer.stop()
     assert sum("unexpected error" in r.getMessage() for r in caplog.records) == 1  # logged once, not per retry
+
+
+def test_a_database_that_does_not_answer_is_reported_while_it_lasts(monkeypatch: pytest.MonkeyPatch) -> None:
+    import sinusim.server.storage.writer as writer_module
+
+    release = threading.Event()
+
+    class Hung:
+        def add_batch(self, new_samples, new_events) -> None:  # type: ignore[no-untyped-def]
+            release.wait(10.0)
+
+    monkeypatch.setattr(writer_module, "ANSWER_WITHIN_S", 0.2)
+    writer = SampleWriter(Hung())  # type: ignore[arg-type]
+    writer.start()
+    try:
+        writer.append_event(EventCreate(trial_id=1, kind="note", detail="x", t=0.0))
+        assert wait_until(lambda: "has not answered a write" in writer.problem, 3.0)
+        release.set()
+        assert wait_until(lambda: writer.problem == "", 3.0)
+    finally:
+        release.set()
+        writer.stop()

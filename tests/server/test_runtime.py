@@ -42,6 +42,26 @@ class ControlledSensor:
         return s._replace(age_s=self.age_s) if self.age_s is not None else s
 
 
+class ControlledDevice:
+    """Wraps the sim haptic device; the test can make it report stale and sees every command."""
+
+    def __init__(self, inner) -> None:  # type: ignore[no-untyped-def]
+        self.inner = inner
+        self.status: DeviceStatus | None = None
+        self.commands: list[float] = []
+
+    @property
+    def state(self) -> DeviceStatus:
+        return self.status or self.inner.state
+
+    def __getattr__(self, name: str):  # type: ignore[no-untyped-def]
+        return getattr(self.inner, name)
+
+    def command_force(self, force_n: float) -> None:
+        self.commands.append(force_n)
+        self.inner.command_force(force_n)
+
+
 @pytest.fixture
 def runtime(tmp_path: Path) -> Iterator[Runtime]:
     params = RigParams(controller=ControllerParams(name="pd"))
@@ -221,3 +241,65 @@ def test_a_group_sent_back_unchanged_is_not_redesigned(runtime: Runtime) -> None
     before = runtime.redesign
     assert runtime.update_group("controller", runtime.params.controller) == "now"
     assert runtime.redesign is before
+
+
+def test_a_stop_takes_the_trial_off_the_loop_before_the_database_answers(runtime: Runtime,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    """A hung database (PostgreSQL frozen) once kept a stopped trial running for 20 s, until its task timeout."""
+    import threading
+
+    trial = runtime.store.create_trial(TrialCreate(), runtime.params)
+    runtime.start_trial(trial.id)
+    answer = threading.Event()
+    read = runtime.store.get_trial
+
+    def hung(trial_id: int):  # type: ignore[no-untyped-def]
+        answer.wait(10.0)
+        return read(trial_id)
+
+    monkeypatch.setattr(runtime.store, "get_trial", hung)
+    stopping = threading.Thread(target=runtime.stop_trial, args=(trial.id,))
+    stopping.start()
+    try:
+        assert wait_until(lambda: runtime.active_trial_id is None, 2.0)  # off the loop, the database still silent
+        assert stopping.is_alive()
+    finally:
+        answer.set()
+        stopping.join(10.0)
+    assert read(trial.id).state == "completed"
+
+
+def test_a_device_that_faded_by_itself_is_not_re_armed_at_full_force(runtime: Runtime) -> None:
+    """A Falcon's command watchdog fades its output to 0 after a stalled loop: the next commands must ramp up
+    from 0, not resume the 9.7 N commanded before the stall (a probe saw 0.01 -> 8 N within 3 ms)."""
+    device = ControlledDevice(runtime._device)
+    runtime._device = device  # type: ignore[assignment]
+    runtime.set_push(8.0)
+    assert wait_until(lambda: abs(runtime.snapshot().u_n) > 3.0, 3.0)  # type: ignore[union-attr]
+    stale_from = len(device.commands)
+    device.status = DeviceStatus(DeviceState.STALE, "no command for 60 ms: output faded")
+    time.sleep(0.2)
+    back_from = len(device.commands)
+    device.status = None
+    assert wait_until(lambda: abs(runtime.snapshot().u_n) > 3.0, 3.0)  # type: ignore[union-attr]
+    assert max(abs(c) for c in device.commands[stale_from + 1:back_from]) == 0.0  # held at the faded output
+    back = [abs(c) for c in device.commands[back_from:]]
+    assert back[0] < 1.0  # the first command after recovery is a ramp step, not the 8 N from before the stall
+    ramp_ticks = next(i for i, c in enumerate(back) if c > 3.0)
+    assert ramp_ticks * 0.005 >= 0.5 * 3.0 / runtime.params.controller.u_max_n * runtime.config.ramp_s
+
+
+def test_no_trial_starts_on_a_sensor_that_sends_no_readings(runtime: Runtime) -> None:
+    """A silent port once gave a trial of 0 N samples with metrics, and no safety event in it."""
+    sensor = ControlledSensor(runtime._sensor)
+    runtime._sensor = sensor  # type: ignore[assignment]
+    trial = runtime.store.create_trial(TrialCreate(), runtime.params)
+    for state in (DeviceState.CONNECTING, DeviceState.STALE):
+        sensor.status = DeviceStatus(state, "no good sample from /dev/pts/9 for 800 ms")
+        with pytest.raises(ConflictError, match="sends no readings"):
+            runtime.start_trial(trial.id)
+        assert runtime.store.get_trial(trial.id).state == "pending"
+    sensor.status = None
+    runtime.start_trial(trial.id)
+    assert runtime.active_trial_id == trial.id
+    runtime.stop_trial(trial.id)
