@@ -46,6 +46,7 @@ from sinusim.server.schemas import (
     ThresholdsPublic,
     TrialAssessmentPublic,
     TrialPublic,
+    same_person,
 )
 from sinusim.server.scores import NO_TRIALS, SubjectTrials, TrialScores
 from sinusim.server.storage import DuplicateError, StorageError, Store
@@ -63,11 +64,6 @@ class AssessmentSettings(Protocol):
     def expert_subject_ids(self) -> set[int]: ...
 
     def set_expert(self, subject_id: int, expert: bool) -> None: ...
-
-
-def same_person(a: str, b: str) -> bool:
-    """Whether two (normalised) names are one subject: they differ at most in letter case."""
-    return a.casefold() == b.casefold()
 
 
 def ensure_subject(store: Store, name: str) -> SubjectPublic | None:

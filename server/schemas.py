@@ -55,6 +55,11 @@ def person_name(value: str) -> str:
     return value
 
 
+def same_person(a: str, b: str) -> bool:
+    """Whether two (normalised) names are one subject: they differ at most in letter case."""
+    return a.casefold() == b.casefold()
+
+
 # -- events -----------------------------------------------------------------------
 class EventBase(_Strict):
     t: float = Field(description="Time since the trial started [s].")

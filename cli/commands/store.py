@@ -12,9 +12,17 @@ from sinusim.cli.commands import CliError
 def _migrate(args: argparse.Namespace) -> int:
     # Imported here: `sinusim --help` stays fast.
     from sinusim.server.storage import StorageError, default_station_name, open_store
+    from sinusim.server.storage.engine import parse_store_url
     from sinusim.server.storage.copy import RunningTrialError, copy_store
 
     station = args.station or default_station_name()
+    try:
+        source_file = parse_store_url(args.source).path
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    if source_file is not None and not source_file.is_file():  # opening it would make an empty store there
+        raise CliError(f"--from {args.source}: no SQLite store at {source_file} (sqlite:///relative/path, "
+                       "sqlite:////absolute/path)")
     try:
         src = open_store(args.source, station=station)
         dst = open_store(args.target, station=station)

@@ -24,7 +24,7 @@ from sinusim.server.routes.health import redesign_health
 from sinusim.server.routes.presets import active_preset
 from sinusim.server.runtime import Runtime
 from sinusim.server.schemas import CalibrationHealth, StatePublic, TrialSummary
-from sinusim.server.storage import NotFoundError, Store
+from sinusim.server.storage import NotFoundError, StorageError, Store
 
 router = APIRouter(tags=["state"])
 
@@ -55,15 +55,23 @@ def _current_trial(runtime: Runtime, store: Store) -> TrialSummary | None:
 
 
 def current_state(app_state: Any, runtime: Runtime, store: Store) -> StatePublic:
-    """The state document now."""
+    """The state document now.
+
+    While the database fails, the trial is the last one read: the page keeps its controls and says what is
+    wrong from ``/api/health`` (a 503 here once made it say the rig server was unreachable).
+    """
     snap = runtime.snapshot()
     params = runtime.params
     progress = runtime.calibration_progress
+    try:
+        trial = app_state.state_trial = _current_trial(runtime, store)
+    except StorageError:
+        trial = getattr(app_state, "state_trial", None)
     return StatePublic(
         boot_id=_boot_id(app_state),
         push_n=runtime.push_n,
         operator_mode=params.operator.mode,
-        trial=_current_trial(runtime, store),
+        trial=trial,
         phase=snap.phase if snap is not None else "no_contact",
         fracture=snap.fracture if snap is not None else False,
         calibration=CalibrationHealth(running=progress is not None, progress=progress or 0.0),

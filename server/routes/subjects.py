@@ -4,13 +4,17 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Response, status
 
-from sinusim.server.assessment import same_person
 from sinusim.server.calibration_workflow import apply_subject, calibrate_subject
 from sinusim.server.deps import InstructorDep, RowId, RuntimeDep, StoreDep
 from sinusim.server.routes.errors import as_http
 from sinusim.server.routes.strict import StrictJsonRoute
-from sinusim.server.schemas import ArmCalibrationPublic, CalibrationCreate, SubjectCreate, SubjectPublic, SubjectsPublic
-from sinusim.server.storage import DuplicateError
+from sinusim.server.schemas import (
+    ArmCalibrationPublic,
+    CalibrationCreate,
+    SubjectCreate,
+    SubjectPublic,
+    SubjectsPublic,
+)
 
 router = APIRouter(prefix="/api/subjects", tags=["subjects"], route_class=StrictJsonRoute)
 
@@ -18,14 +22,7 @@ router = APIRouter(prefix="/api/subjects", tags=["subjects"], route_class=Strict
 @router.post("", response_model=SubjectPublic, status_code=status.HTTP_201_CREATED)
 def create_subject(body: SubjectCreate, store: StoreDep, _: InstructorDep) -> SubjectPublic:
     """A subject without calibration (409 if the name exists, ignoring letter case)."""
-
-    def create() -> SubjectPublic:
-        clash = next((s for s in store.list_subjects() if same_person(s.name, body.name)), None)
-        if clash is not None:
-            raise DuplicateError(f"a subject named {clash.name!r} exists already (names are compared ignoring case)")
-        return store.create_subject(body)
-
-    return as_http(create)
+    return as_http(lambda: store.create_subject(body))
 
 
 @router.get("", response_model=SubjectsPublic)

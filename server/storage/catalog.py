@@ -11,15 +11,18 @@ from __future__ import annotations
 import logging
 from typing import Any
 
-from sqlalchemy import Connection, Row, insert, select, update
+from sqlalchemy import Connection, Row, insert, select, text, update
 from sqlalchemy import exc as sa_exc
 from sqlalchemy.dialects import postgresql, sqlite
 
 from sinusim.controller.params import RigParams
-from sinusim.server.schemas import ArmCalibrationPublic, PresetPublic, SubjectCreate, SubjectPublic
+from sinusim.server.schemas import ArmCalibrationPublic, PresetPublic, SubjectCreate, SubjectPublic, same_person
 from sinusim.server.storage.base import StoreBase, utc_now, valid_id, validated
 from sinusim.server.storage.errors import DuplicateError, NotFoundError, RecordError
 from sinusim.server.storage.tables import calibrations, presets, subjects
+
+#: The advisory lock key that serialises subject creation across the stations of a PostgreSQL store.
+_SUBJECT_NAMES_LOCK = 0x5115_0001
 
 log = logging.getLogger("sinusim.server.storage")
 
@@ -86,8 +89,20 @@ class CatalogRepo(StoreBase):
         return self._subject(row, self._latest_calibrations(conn, [row.id]).get(row.id))
 
     def create_subject(self, data: SubjectCreate) -> SubjectPublic:
+        """A new subject; DuplicateError if one of that name exists, ignoring letter case (``same_person``).
+
+        The check and the insert are one transaction, taken in turn by every station of a PostgreSQL store (a
+        transaction-scoped advisory lock): "Ana" on one station and "ana" on another at once make one subject.
+        """
         try:
             with self._write() as conn:
+                if self.url.engine == "postgresql":
+                    conn.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": _SUBJECT_NAMES_LOCK})
+                clash = next((n for n in conn.execute(select(subjects.c.name)).scalars() if same_person(n, data.name)),
+                             None)
+                if clash is not None:
+                    raise DuplicateError(f"a subject named {clash!r} exists already (names are compared ignoring "
+                                         "case)")
                 subject_id = conn.execute(insert(subjects).values(name=data.name).returning(subjects.c.id)).scalar_one()
                 return self._get_subject(conn, subject_id)
         except sa_exc.IntegrityError as exc:

@@ -4,7 +4,10 @@ Rows are matched by what identifies them in any store, not by their ids
 (which differ): a subject and a preset by name, a calibration by its
 subject, station and time, an expert mark by its subject, a proficiency
 setting by its name, a trial by its station and creation time (to the
-microsecond). What the target already has is left alone (a lab's own
+microsecond; two trials created in the same microsecond pair off in id
+order). A subject's name is normalised as the API does (``person_name``) and
+matched ignoring letter case (``same_person``), so "alice " joins the lab's
+"Alice", and the copied trials carry the lab's name. What the target already has is left alone (a lab's own
 proficiency rules are kept over a station's), so a second run
 copies nothing. Each trial is copied with its events and samples in one
 transaction: an interrupted copy leaves whole trials only. Afterwards every
@@ -18,7 +21,7 @@ from dataclasses import dataclass, field
 
 from sqlalchemy import func, insert, select
 
-from sinusim.server.schemas import SAMPLE_FIELDS, TrialPublic
+from sinusim.server.schemas import SAMPLE_FIELDS, TrialPublic, person_name, same_person
 from sinusim.server.storage.errors import RecordError
 from sinusim.server.storage.repository import Store
 from sinusim.server.storage.tables import (
@@ -58,16 +61,28 @@ class RunningTrialError(RuntimeError):
     """The source has a trial marked running: its server must settle it first."""
 
 
-def _trial_key(dst: Store, station: str, trial: TrialPublic) -> int | None:
+def _trial_key(dst: Store, station: str, trial: TrialPublic, taken: set[int]) -> int | None:
+    """The target's copy of ``trial``: the first trial of that station and creation time not paired yet."""
     with dst._read() as conn:  # noqa: SLF001 - a storage module of the same package
-        return conn.execute(select(trials.c.id).where(trials.c.station == station,
-                                                      trials.c.created_at == trial.created_at)).scalar()
+        ids = conn.execute(select(trials.c.id).where(trials.c.station == station,
+                                                     trials.c.created_at == trial.created_at)
+                           .order_by(trials.c.id)).scalars()
+        return next((int(i) for i in ids if int(i) not in taken), None)
 
 
-def _copy_trial(src: Store, dst: Store, trial: TrialPublic, station: str, report: CopyReport) -> int:
+def _name(name: str) -> str:
+    """A subject's name as the API would take it in; one it would refuse is kept as it is (nothing is lost)."""
+    try:
+        return person_name(name)
+    except ValueError:
+        return name
+
+
+def _copy_trial(src: Store, dst: Store, trial: TrialPublic, station: str, report: CopyReport,
+                subject_names: dict[str, str]) -> int:
     with dst._write() as conn:  # noqa: SLF001
         new_id = conn.execute(insert(trials).values(
-            subject=trial.subject, condition=trial.condition, notes=trial.notes, state=trial.state,
+            subject=subject_names.get(trial.subject, _name(trial.subject)), condition=trial.condition, notes=trial.notes, state=trial.state,
             created_at=trial.created_at, started_at=trial.started_at, ended_at=trial.ended_at,
             params=trial.params.model_dump(mode="json"),
             metrics=trial.metrics.model_dump(mode="json") if trial.metrics is not None else None,
@@ -105,7 +120,9 @@ def _copy_settings(src: Store, dst: Store, report: CopyReport) -> None:
             report.copied["settings"] += 1
 
 
-def _copy_catalog(src: Store, dst: Store, station: str, report: CopyReport) -> None:
+def _copy_catalog(src: Store, dst: Store, station: str, report: CopyReport) -> dict[str, str]:
+    """Presets, settings, subjects with their expert marks and calibrations; the target's name of each source
+    subject name."""
     for preset in src.list_presets():
         with dst._write() as conn:  # noqa: SLF001
             if conn.execute(select(presets.c.name).where(presets.c.name == preset.name)).first() is not None:
@@ -122,14 +139,19 @@ def _copy_catalog(src: Store, dst: Store, station: str, report: CopyReport) -> N
     _copy_settings(src, dst, report)
     with src._read() as conn:  # noqa: SLF001
         experts = {int(r.subject_id): r.marked_at for r in conn.execute(select(assessment_experts))}
+    names: dict[str, str] = {}
     for subject in src.list_subjects():
+        name = _name(subject.name)
         with dst._write() as conn:  # noqa: SLF001
-            dst_id = conn.execute(select(subjects.c.id).where(subjects.c.name == subject.name)).scalar()
-            if dst_id is None:
-                dst_id = conn.execute(insert(subjects).values(name=subject.name).returning(subjects.c.id)).scalar_one()
+            known = next((r for r in conn.execute(select(subjects.c.id, subjects.c.name))
+                          if same_person(r.name, name)), None)
+            if known is None:
+                dst_id = conn.execute(insert(subjects).values(name=name).returning(subjects.c.id)).scalar_one()
                 report.copied["subjects"] += 1
             else:
+                dst_id, name = known.id, known.name
                 report.present["subjects"] += 1
+            names[subject.name] = name
             if subject.id in experts:
                 if conn.execute(select(assessment_experts.c.subject_id).where(
                         assessment_experts.c.subject_id == dst_id)).first() is None:
@@ -149,6 +171,7 @@ def _copy_catalog(src: Store, dst: Store, station: str, report: CopyReport) -> N
                     subject_id=dst_id, station=cal_station, calibrated_at=cal.calibrated_at,
                     record=cal.model_dump(mode="json", exclude={"station"})))
                 report.copied["calibrations"] += 1
+    return names
 
 
 def copy_store(src: Store, dst: Store, *, station: str,
@@ -165,8 +188,9 @@ def copy_store(src: Store, dst: Store, *, station: str,
         raise RunningTrialError(f"trials {', '.join(map(str, running))} are marked running in the source: start "
                                 "its server once (it marks them aborted, keeping their samples), stop it, then copy")
     report = CopyReport()
-    _copy_catalog(src, dst, station, report)
+    subject_names = _copy_catalog(src, dst, station, report)
     pairs: list[tuple[TrialPublic, int]] = []
+    taken: set[int] = set()
     for n, trial_id in enumerate(ids, 1):
         try:
             trial = src.get_trial(trial_id)
@@ -174,12 +198,13 @@ def copy_store(src: Store, dst: Store, *, station: str,
             report.unreadable.append(str(exc))
             continue
         trial_station = trial.station or station
-        dst_id = _trial_key(dst, trial_station, trial)
+        dst_id = _trial_key(dst, trial_station, trial, taken)
         if dst_id is None:
-            dst_id = _copy_trial(src, dst, trial, trial_station, report)
+            dst_id = _copy_trial(src, dst, trial, trial_station, report, subject_names)
             report.copied["trials"] += 1
         else:
             report.present["trials"] += 1
+        taken.add(dst_id)
         pairs.append((trial, dst_id))
         if progress is not None:
             progress(n, len(ids))

@@ -91,3 +91,36 @@ def test_migrate_refuses_a_source_with_a_running_trial(tmp_path: Path, capsys: p
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "marked running" in err
     assert main(["store", "migrate", "--from", "mysql://x", "--to", source]) == 2
+
+
+def test_migrate_joins_case_and_spacing_twins_and_keeps_same_instant_trials(tmp_path: Path,
+                                                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """An old station's store may hold names the API now normalises; two trials may share a creation time."""
+    from sqlalchemy import insert, update
+
+    from sinusim.server.storage.tables import subjects, trials
+
+    source, target = f"sqlite:///{tmp_path}/old.db", f"sqlite:///{tmp_path}/lab.db"
+    lab = open_store(target, station="lab")
+    lab.create_subject(SubjectCreate(name="Alice"))
+    old = open_store(source, station="rig-1")
+    with old._write() as conn:  # noqa: SLF001 - names from before the API normalised them
+        conn.execute(insert(subjects), [{"name": "alice "}, {"name": "Zoe\u0308"}])
+    a = old.create_trial(TrialCreate(subject="x"), RigParams())
+    b = old.create_trial(TrialCreate(subject="y"), RigParams())
+    with old._write() as conn:  # noqa: SLF001
+        conn.execute(update(trials).where(trials.c.id.in_([a.id, b.id])).values(subject="alice ", created_at=a.created_at))
+    old.close()
+    first = _report(capsys, ["--from", source, "--to", target])
+    assert first["verified"] and first["copied"]["trials"] == 2 and first["copied"]["subjects"] == 1
+    assert sorted(s.name for s in lab.list_subjects()) == ["Alice", "Zoë"]
+    assert {t.subject for t in lab.list_trials(station="rig-1").items} == {"Alice"}
+    second = _report(capsys, ["--from", source, "--to", target])
+    assert second["copied"]["trials"] == 0 and second["present"]["trials"] == 2
+
+
+def test_migrate_from_a_missing_sqlite_file_is_an_error_not_an_empty_copy(tmp_path: Path,
+                                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    missing = tmp_path / "nope.db"
+    assert main(["store", "migrate", "--from", f"sqlite:///{missing}", "--to", f"sqlite:///{tmp_path}/t.db"]) == 2
+    assert "no SQLite store at" in capsys.readouterr().err and not missing.exists()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
 from sinusim.controller import paper
@@ -85,3 +86,22 @@ def test_every_parameter_has_a_label_for_people(client: TestClient) -> None:
         assert tissue[name]["x-display-factor"] == paper.GRAM_FORCE_N and tissue[name]["x-display-unit"].startswith("N")
         assert tissue[name]["x-source"] == "Table 1" and len(tissue[name]["x-terms"]) == len(tissue[name]["default"])
     assert schema["$defs"]["ControllerParams"]["properties"]["arm_source"]["x-read-only"] is True
+
+
+def test_the_state_keeps_flowing_while_the_database_fails(fresh_client: TestClient,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """A 503 from /api/state made the page say the rig server was unreachable during a database outage."""
+    from sinusim.server.storage import StorageError
+
+    c = fresh_client
+    trial = c.post("/api/trials", json={"subject": "outage"}).json()
+    assert c.get("/api/state").json()["trial"]["id"] == trial["id"]
+    store = c.app.state.store  # type: ignore[attr-defined]
+
+    def down(*_a, **_k):  # type: ignore[no-untyped-def]
+        raise StorageError("connection refused")
+
+    monkeypatch.setattr(store, "list_trials", down)
+    monkeypatch.setattr(store, "get_trial", down)
+    r = c.get("/api/state")
+    assert r.status_code == 200 and r.json()["trial"]["id"] == trial["id"]  # the last one read

@@ -292,3 +292,24 @@ def test_sample_rows_are_validated_before_they_are_written(store: Store) -> None
         store.add_samples(trial.id, 0, [_row(0.0), ("not", "a", "sample")])  # type: ignore[list-item]
     assert store.samples(trial.id) == [] and store.get_trial(trial.id).sample_count == 0
 
+
+
+def test_case_twins_created_at_once_on_two_stations_make_one_subject(store_url: str) -> None:
+    """The case-insensitive check and the insert are one turn per store: both stations once got a 201."""
+    import concurrent.futures
+
+    from sinusim.server.storage import DuplicateError
+
+    rigs = [open_store(store_url, station=f"rig-{i}") for i in range(2)]
+    for round_no in range(6):
+        names = (f"Race{round_no}", f"race{round_no}")
+        with concurrent.futures.ThreadPoolExecutor(2) as pool:
+            futures = [pool.submit(rig.create_subject, SubjectCreate(name=n)) for rig, n in zip(rigs, names)]
+        outcomes = []
+        for f in futures:
+            try:
+                outcomes.append(f.result().name)
+            except DuplicateError:
+                outcomes.append("409")
+        assert sorted(outcomes, key=str.lower).count("409") == 1, outcomes
+    assert len([s for s in rigs[0].list_subjects() if s.name.lower().startswith("race")]) == 6
