@@ -77,6 +77,10 @@ from sinusim.server.storage import (
 )
 
 log = logging.getLogger(__name__)
+#: After a stale spell the force returns only once the samples have been fresh for this many stale limits: a
+#: sensor slower than the limit (9 Hz against 100 ms) once flipped stale/ok every sample, the force ramping up and
+#: down between -4.4 and +2.6 N with 54 safety events in 3 s.
+SENSOR_RECOVERY_STALE_LIMITS = 3.0
 T = TypeVar("T")
 
 
@@ -137,6 +141,7 @@ class Runtime(RuntimeParams):
         self._last_t_s: float | None = None
         self._tick_t_s = 0.0
         self._safety_kind = "starting"
+        self._sensor_fresh_since: float | None = None  # tick time since which the force samples are fresh
         self._solve_ms = np.zeros(2048)
         self._snapshot: RuntimeSnapshot | None = None
         self._orbit_m = expected_orbit_m(config.params.tissue)
@@ -272,8 +277,16 @@ class Runtime(RuntimeParams):
         if sample.seq == 0:
             return "sensor_waiting", "force sensor: no sample yet"
         if sen.state is not DeviceState.OK or sample.age_s > self.config.stale_sensor_s:
+            self._sensor_fresh_since = None
             return "sensor_stale", (f"force sensor stale: sample {sample.age_s * 1e3:.0f} ms old "
                                     f"(limit {self.config.stale_sensor_s * 1e3:.0f} ms)")
+        if self._sensor_fresh_since is None:
+            self._sensor_fresh_since = self._tick_t_s
+        fresh_s = self._tick_t_s - self._sensor_fresh_since
+        recover_s = SENSOR_RECOVERY_STALE_LIMITS * self.config.stale_sensor_s
+        if self._safety_kind == "sensor_stale" and fresh_s < recover_s:  # hysteresis: see SENSOR_RECOVERY_STALE_LIMITS
+            return "sensor_stale", (f"force sensor back for {fresh_s * 1e3:.0f} ms: force returns after "
+                                    f"{recover_s * 1e3:.0f} ms of fresh samples")
         return "", ""
 
     def _require_stack(self) -> ControlStack:

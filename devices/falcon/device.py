@@ -304,7 +304,8 @@ class FalconDevice:
         force = np.asarray(force_n, dtype=float)
         if force.shape != (3,):
             raise ValueError(f"force_n must have 3 components, got shape {force.shape}")
-        self._request(np.where(np.isfinite(force), force, 0.0))
+        # A vector with a non-finite component has no direction: none of it is applied (as ForceLimiter does).
+        self._request(force if np.all(np.isfinite(force)) else np.zeros(3))
 
     @property
     def homed(self) -> bool:

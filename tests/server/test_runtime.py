@@ -303,3 +303,21 @@ def test_no_trial_starts_on_a_sensor_that_sends_no_readings(runtime: Runtime) ->
     runtime.start_trial(trial.id)
     assert runtime.active_trial_id == trial.id
     runtime.stop_trial(trial.id)
+
+
+def test_a_sensor_slower_than_the_stale_limit_holds_the_force_instead_of_chattering(runtime: Runtime) -> None:
+    """Fresh and stale in turn (a 9 Hz sensor against a 100 ms limit): the force stays held, one safety spell."""
+    sensor = ControlledSensor(runtime._sensor)
+    runtime._sensor = sensor  # type: ignore[assignment]
+    sensor.age_s = 0.5
+    assert wait_until(lambda: _motor_n(runtime) == 0.0, 1.0)
+    held: list[float] = []
+    for _ in range(12):  # 60 ms fresh, 60 ms stale: never fresh for 3 stale limits in a row
+        sensor.age_s = None
+        time.sleep(0.06)
+        held.append(abs(runtime.snapshot().u_n))  # type: ignore[union-attr]
+        sensor.age_s = 0.5
+        time.sleep(0.06)
+    assert max(held) == 0.0 and "sensor" in runtime.snapshot().safety  # type: ignore[union-attr]
+    sensor.age_s = None
+    assert wait_until(lambda: abs(runtime.snapshot().u_n) > 0.05, 2.0)  # type: ignore[union-attr]

@@ -64,3 +64,21 @@ def test_the_lab_card_lists_the_stations_with_links(browser: Any, lab: LabServer
         assert console.unexpected() == []
     finally:
         context.close()
+
+
+def test_the_console_shows_subjects_and_presets_another_station_made(browser: Any, lab: LabServer) -> None:
+    """The instructor view on rig-a once kept showing a subject list and presets without rig-b's changes."""
+    from sinusim.server.schemas import SubjectCreate
+
+    context, page, console = open_page(browser, lab, 1440, 900)
+    try:
+        sign_in(page, lab.token)
+        page.wait_for_selector("#subject-list", state="attached")
+        rig_b = open_store(lab.store, station="rig-b")
+        rig_b.create_subject(SubjectCreate(name="Made On B"))
+        rig_b.put_preset("b-soft", RigParams())
+        page.wait_for_selector('#subject-list :text("Made On B")', timeout=25_000)
+        page.wait_for_selector('#preset-list :text("b-soft")', timeout=25_000)
+        assert console.unexpected() == []
+    finally:
+        context.close()

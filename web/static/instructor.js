@@ -12,6 +12,9 @@ import { initTrials } from "./trials.js";
 import { $, checkNumber, confirmDialog, setMessage } from "./ui.js";
 import { initLab } from "./lab.js";
 
+/** How often the signed-in console re-reads the subjects and presets, which other stations may change [ms]. */
+const CATALOG_EVERY_MS = 10000;
+
 let paramPanel = null;
 let signedIn = false;
 
@@ -348,6 +351,12 @@ export async function initInstructor(ctx) {
     if (online && signedIn) refreshAll().catch(() => undefined);
   });
   initLab($("#lab-card"));
+  setInterval(() => { // what the other stations of a lab add or delete (nothing pushes it here)
+    const busy = ["#subject-list", "#preset-list"].some((sel) => $(sel).contains(document.activeElement));
+    if (!signedIn || document.hidden || $("#view-instructor").hidden || busy) return;
+    refreshSubjects();
+    presets.refresh();
+  }, CATALOG_EVERY_MS);
   const stored = token.get();
   const valid = Boolean(stored) && (await validToken(stored));
   if (stored && !valid) token.clear();

@@ -180,6 +180,8 @@ def test_three_axis_mode(make_device: Make) -> None:
     assert wait_for(lambda: np.allclose(fake.last_motor_force_n, [0, 3, 4], atol=0.05))
     dev.command_force_3d([0.0, 30.0, 40.0])
     assert wait_for(lambda: np.allclose(fake.last_motor_force_n, [0, 4.8, 6.4], atol=0.08))
+    dev.command_force_3d([float("nan"), 3.0, 4.0])  # one component undefined: no force at all, not (0, 3, 4)
+    assert wait_for(lambda: np.allclose(fake.last_motor_force_n, [0, 0, 0], atol=0.05))
     one_axis, _ = make_device(firmware_loaded=True, homed=True)
     with pytest.raises(FalconError, match="needs a FalconDevice made with axes=3"):
         one_axis.command_force_3d([1, 2, 3])
