@@ -432,10 +432,10 @@ class Runtime(RuntimeParams):
     def _start_refusal(self) -> str:
         """Why no trial may start now ('' if one may): a device or force sensor in fault records nothing useful,
         and a sensor that sends no readings (none yet, or stale) would record 0 N for a trial that looks valid."""
-        for what, status in (("device", self.device_status()), ("force sensor", self.sensor_status())):
+        sensor = self.sensor_status()  # read once: the checks below judge one state, not two
+        for what, status in (("device", self.device_status()), ("force sensor", sensor)):
             if status.state in (DeviceState.FAULT, DeviceState.DISCONNECTED):
                 return f"{what} {_status_text(status)}; fix it and try again"
-        sensor = self.sensor_status()
         if sensor.state in (DeviceState.CONNECTING, DeviceState.STALE):
             return (f"the force sensor sends no readings ({_status_text(sensor)}); check its cable, port and baud "
                     "rate, then try again")
