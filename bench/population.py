@@ -7,7 +7,13 @@ pushing into the travel stop), so the same seed redraws the same population
 and, since the runs are offline (no solver time limit, ``design_stack(offline=True)``)
 and the load cell is seeded per operator, the same table.
 
-Per controller and model set it reports, over the operators:
+Each operator meets its rig as one of ``PLANTS``: ``derived`` (its arm and eq (3)'s
+device, the default), ``device`` (its arm and a device drawn for it,
+``operators.draw_device``: damping and gain eq (3)'s +-30 %) or ``paper`` (the
+paper's eqs 35-37, whose arm is underdamped and whose device answers with half
+the derived set's high-frequency gain). No controller's model knows the plant.
+
+Per controller, model set and plant it reports, over the operators:
 
 * the RMSD [% of the reference span]: median, p95, max (and the worst operator);
 * the share of time the motor force is saturated (|u| >= u_max - 1e-6 N);
@@ -38,10 +44,11 @@ import numpy as np
 
 from sinusim.controller.params import CONTROLLER_NAMES, ControllerParams, RigParams
 from sinusim.controller.simulation.closed_loop import SimResult, metrics_of, simulate
-from sinusim.controller.simulation.operators import OperatorSpec, draw_population, operator_profile
+from sinusim.controller.simulation.operators import OperatorSpec, draw_device, draw_population, operator_profile
 from sinusim.controller.stack import StackDesign, design_stack
 
 MODELS: tuple[str, ...] = ("paper", "derived")
+PLANTS: tuple[str, ...] = ("derived", "device", "paper")
 SAT_TOL_N = 1e-6
 VIOLATION_TOL_N = 1e-9
 
@@ -68,10 +75,10 @@ def run_metrics(res: SimResult) -> dict[str, float | int]:
     }
 
 
-def _key(seed: int, i: int, controller: str, model: str, formulation: str, rate_hz: float) -> str:
+def _key(seed: int, i: int, controller: str, model: str, formulation: str, rate_hz: float, plant: str) -> str:
     # The whole design input (controller and observer tuning) is in the key, so a changed default never reuses a
-    # run made with the old one.
-    text = f"{seed}|{i}|{rate_hz:g}|{rig_of(controller, model, formulation).model_dump_json()}|v5"
+    # run made with the old one; the version moves when the design rule does (v6: the H2 disturbance observer).
+    text = f"{seed}|{i}|{rate_hz:g}|{plant}|{rig_of(controller, model, formulation).model_dump_json()}|v6"
     return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
@@ -99,9 +106,9 @@ def design_of(controller: str, model: str, formulation: str, rate_hz: float) -> 
     return design_stack(rig_of(controller, model, formulation), rate_hz=rate_hz, offline=True)
 
 
-def _one(job: tuple[int, int, int, str, str, str, float, str | None]) -> dict[str, Any]:
-    n, seed, i, controller, model, formulation, rate_hz, cache_dir = job
-    path = Path(cache_dir) / f"{_key(seed, i, controller, model, formulation, rate_hz)}.json" if cache_dir else None
+def _one(job: tuple[int, int, int, str, str, str, float, str, str | None]) -> dict[str, Any]:
+    n, seed, i, controller, model, formulation, rate_hz, plant, cache_dir = job
+    path = Path(cache_dir) / f"{_key(seed, i, controller, model, formulation, rate_hz, plant)}.json" if cache_dir else None
     if path is not None and path.exists():
         return json.loads(path.read_text())
     spec = population_of(n, seed)[i]
@@ -109,9 +116,10 @@ def _one(job: tuple[int, int, int, str, str, str, float, str | None]) -> dict[st
     design = design_of(controller, model, formulation, rate_hz)
     t0 = time.perf_counter()
     res = simulate(prof.force_at, prof.duration_s, params=spec.rig_params(controller=design.params.controller),
-                   rate_hz=rate_hz, design=design, seed=spec.seed)
+                   rate_hz=rate_hz, design=design, seed=spec.seed, plant="paper" if plant == "paper" else "derived",
+                   device=draw_device(spec.seed) if plant == "device" else None)
     row: dict[str, Any] = {"operator": i, "operator_seed": spec.seed, "tags": list(spec.tags), "controller": controller,
-                           "model": model, "formulation": formulation, **run_metrics(res),
+                           "model": model, "plant": plant, "formulation": formulation, **run_metrics(res),
                            "wall_s": time.perf_counter() - t0}
     if path is not None:
         tmp = path.with_suffix(".tmp")
@@ -121,17 +129,18 @@ def _one(job: tuple[int, int, int, str, str, str, float, str | None]) -> dict[st
 
 
 def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """The per-(controller, model) table of a list of run rows."""
+    """The per-(controller, model, plant) table of a list of run rows, keyed "controller/model" on the default
+    plant and "controller/model/plant" on the others."""
     out: dict[str, Any] = {}
-    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
     for r in rows:
-        groups.setdefault((r["controller"], r["model"]), []).append(r)
-    for (c, m), rs in sorted(groups.items()):
+        groups.setdefault((r["controller"], r["model"], r.get("plant", "derived")), []).append(r)
+    for (c, m, pl), rs in sorted(groups.items()):
         rmsd = np.array([r["rmsd_percent"] for r in rs])
         steps = sum(r["steps"] for r in rs)
         worst = max(rs, key=lambda r: r["rmsd_percent"])
-        out[f"{c}/{m}"] = {
-            "controller": c, "model": m, "operators": len(rs),
+        out[f"{c}/{m}" if pl == "derived" else f"{c}/{m}/{pl}"] = {
+            "controller": c, "model": m, "plant": pl, "operators": len(rs),
             "rmsd_median_percent": float(np.median(rmsd)),
             "rmsd_p95_percent": float(np.percentile(rmsd, 95)),
             "rmsd_max_percent": float(rmsd.max()),
@@ -152,6 +161,7 @@ def run_population(
     *,
     controllers: Sequence[str] = CONTROLLER_NAMES,
     models: Sequence[str] = MODELS,
+    plants: Sequence[str] = ("derived",),
     formulation: str = "offset-free",
     rate_hz: float = 200.0,
     workers: int = 1,
@@ -167,13 +177,16 @@ def run_population(
     for m in models:
         if m not in MODELS:
             raise ValueError(f"unknown model set {m!r}: expected paper or derived")
+    for pl in plants:
+        if pl not in PLANTS:
+            raise ValueError(f"unknown plant {pl!r}: expected one of {', '.join(PLANTS)}")
     if formulation not in ("offset-free", "paper"):
         raise ValueError(f"unknown formulation {formulation!r}: expected offset-free or paper")
     if cache_dir is not None:
         cache_dir.mkdir(parents=True, exist_ok=True)
     # Operator by operator, so that a run stopped part-way (its cache kept) has every controller on the same operators.
-    jobs = [(n, seed, i, c, m, formulation, float(rate_hz), str(cache_dir) if cache_dir else None)
-            for i in range(n) for c in controllers for m in models]
+    jobs = [(n, seed, i, c, m, formulation, float(rate_hz), pl, str(cache_dir) if cache_dir else None)
+            for i in range(n) for pl in plants for c in controllers for m in models]
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
     if workers <= 1:
@@ -181,17 +194,17 @@ def run_population(
         for k, r in enumerate(results, 1):
             rows.append(r)
             if progress is not None:
-                progress(f"{k}/{len(jobs)} {r['controller']}/{r['model']} op{r['operator']}: {r['rmsd_percent']:.2f} %")
+                progress(f"{k}/{len(jobs)} {r['controller']}/{r['model']}/{r['plant']} op{r['operator']}: {r['rmsd_percent']:.2f} %")
     else:
         with ProcessPoolExecutor(max_workers=workers) as ex:
             for k, r in enumerate(ex.map(_one, jobs), 1):
                 rows.append(r)
                 if progress is not None:
-                    progress(f"{k}/{len(jobs)} {r['controller']}/{r['model']} op{r['operator']}: {r['rmsd_percent']:.2f} %")
+                    progress(f"{k}/{len(jobs)} {r['controller']}/{r['model']}/{r['plant']} op{r['operator']}: {r['rmsd_percent']:.2f} %")
     ops = population_of(n, seed)
     return {
-        "population": n, "seed": seed, "formulation": formulation, "rate_hz": rate_hz,
-        "command": f"sinusim bench --population {n} --seed {seed}",
+        "population": n, "seed": seed, "formulation": formulation, "rate_hz": rate_hz, "plants": list(plants),
+        "command": f"sinusim bench --population {n} --seed {seed}" + (f" --plants {','.join(plants)}" if tuple(plants) != ("derived",) else ""),
         "operators_keep_pushing": int(sum("keeps-pushing" in o.tags for o in ops)),
         "wall_s": time.perf_counter() - t0,
         "table": summarise(rows),
@@ -203,10 +216,10 @@ def format_population(res: dict[str, Any]) -> str:
     """The table as Markdown (the form docs/BENCHMARKS.md shows)."""
     lines = [f"population {res['population']}, seed {res['seed']}, formulation {res['formulation']}, {res['rate_hz']:g} Hz "
              f"({res['operators_keep_pushing']} keep pushing after the fracture); {res['wall_s']:.0f} s",
-             "", "| controller | model | RMSD median % | p95 % | max % (op) | saturated % | force variation N/s | "
-             "fallbacks /1000 | violations | TV at switches N |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "", "| controller | model | plant | RMSD median % | p95 % | max % (op) | saturated % | force variation N/s | "
+             "fallbacks /1000 | violations | TV at switches N |", "|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in res["table"].values():
-        lines.append(f"| {row['controller']} | {row['model']} | {row['rmsd_median_percent']:.2f} | {row['rmsd_p95_percent']:.2f} | "
+        lines.append(f"| {row['controller']} | {row['model']} | {row['plant']} | {row['rmsd_median_percent']:.2f} | {row['rmsd_p95_percent']:.2f} | "
                      f"{row['rmsd_max_percent']:.2f} ({row['worst_operator']}) | {100 * row['saturated_share']:.1f} | "
                      f"{row['force_variation_n_per_s']:.1f} | {row['fallbacks_per_1000_steps']:.2f} | "
                      f"{row['constraint_violations']} | {row['tv_at_switches_median_n']:.2f} |")

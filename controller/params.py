@@ -70,15 +70,17 @@ class ObserverParams(BaseModel):
     )
     # 0.945, not 0.95: with the paper's set d must follow a feed-forward error that grows with the reference rate
     # (its ramp force is 3.1x the plant's), and 0.945 is the fastest rate before the gain jumps (d gain 6 -> 8 -> 51
-    # N/mm at 0.95 / 0.945 / 0.94; at 0.94 the exact MPC limit-cycles). The derived set certifies 0.975 either way.
+    # N/mm at 0.95 / 0.945 / 0.94; at 0.94 the exact MPC limit-cycles). The derived set certifies only ~0.975 either
+    # way, and takes the least-H2 gain 0.01 slower than its edge (docs/CONTROLLER.md, section 9.1).
     disturbance_decay_rate: float = Field(
         0.945, gt=0.05, le=0.9999, title="Decay rate with the disturbance state",
         description="Requested decay rate rho per 5 ms of the observer augmented with the input disturbance "
-                    "(formulation offset-free), certified by the same LMI; 0.05-0.9999, dimensionless. Where it cannot be "
-                    "certified, the fastest certified rate on a 0.005 grid up to 0.05 above it is used (further: the design fails): "
-                    "0.945 with the paper's set (the fastest before the gain grows sharply; 0.95 before, tuned on the "
-                    "population benchmark, docs/BENCHMARKS.md), 0.975 with the derived one (the arm's slow mode is nearly "
-                    "unobservable).",
+                    "(formulation offset-free), certified by the same LMI; 0.05-0.9999, dimensionless. 0.945 is certified "
+                    "with the paper's set (the fastest before the gain grows sharply; 0.95 before, tuned on the "
+                    "population benchmark, docs/BENCHMARKS.md). Where it cannot be certified (the derived set, whose arm's "
+                    "slow mode is nearly unobservable, certifies ~0.975), the fastest certified rate on a 0.005 grid up to "
+                    "0.05 above it is found (further: the design fails) and the gain of least guaranteed H2 cost 0.01 "
+                    "slower than that is used (docs/CONTROLLER.md, section 9.1).",
         json_schema_extra=ui(order=2, level="expert"),
     )
     disturbance_limit_n: float = Field(

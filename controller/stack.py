@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sinusim.controller import paper
 from sinusim.controller.estimation.observer import ObserverDesign, decay_rate_at, design_observer
 from sinusim.controller.models.plant import model_set
 from sinusim.controller.models.tissue import TissuePhase
@@ -122,12 +123,29 @@ RHO_STEP = 0.005
 RHO_SEARCH = 0.05
 #: The slowest rate searched: nearer 1 the LMI's margin makes it numerically infeasible (0.9999 per 5 ms failed at 1 kHz).
 RHO_TOP = 0.995
+#: Where the requested rate cannot be certified, the design asks for the fastest certified grid rate plus this (per
+#: 5 ms): at the edge itself every gain explodes (the H2 bound is 573 at the derived set's edge 0.975, 77 at 0.985,
+#: 56 with no rate asked), and off it the H2 gain changes little with the rate (d gain 2.33 / 1.65 N/mm at 0.985 /
+#: 0.995, the smallest-trace gain 11.3 / 1.2; docs/CONTROLLER.md, section 9.1).
+RHO_EDGE_MARGIN = 0.01
+#: Noise of the H2 objective, per 5 ms tick (random walks: scaled by sqrt(ts / 5 ms) at other rates). Force the model
+#: does not predict [N] (the load cell, the operator between ticks); step of the disturbance [N], the "about 0.02 N
+#: per tick" of issue #15's measured fix; position noise [mm], the order of the encoder's resolution.
+H2_FORCE_NOISE_N = 0.3
+H2_DISTURBANCE_STEP_N = 0.02
+H2_POSITION_NOISE_MM = 0.01
 
 
 def design_disturbance_observer(est: EstimatorModel, rho_per_5ms: float, ts: float) -> ObserverDesign:
-    """The certified observer with the disturbance state at the requested decay rate, or the fastest certified one
-    on a 0.005 grid up to 0.05 above it (per 5 ms; further is an error): the arm's slow, nearly unobservable mode bounds how fast the augmented
-    error can be certified to decay (the paper's set certifies 0.945, the derived one only 0.975)."""
+    """The certified observer with the disturbance state (offline; raises ValueError).
+
+    At the requested decay rate if it can be certified there: the smallest-trace gain, as for the position
+    observer (the paper's set, 0.945). Otherwise (the derived set: the arm's slow, nearly unobservable mode
+    bounds the rate near 0.975) the fastest certified rate on a 0.005 grid up to 0.05 above the request is found
+    (further is an error), and the gain is the one of least guaranteed H2 cost certified ``RHO_EDGE_MARGIN`` slower:
+    the smallest-trace gains near that edge are erratic (d gain 8.0 / 2.3 / 11.3 / 4.8 N/mm at 0.975-0.99) and, at
+    the edge, limit-cycle on a plant whose gain differs from the model's (docs/CONTROLLER.md, section 9.1).
+    """
     def design(rho: float) -> ObserverDesign:
         return design_observer(list(est.A), list(est.C), rho=decay_rate_at(rho, ts))
 
@@ -137,15 +155,21 @@ def design_disturbance_observer(est: EstimatorModel, rho_per_5ms: float, ts: flo
         pass
     steps = round(RHO_SEARCH / RHO_STEP)
     grid = [min(rho_per_5ms + k * RHO_STEP, RHO_TOP) for k in range(1, steps + 1)]
-    best = design(grid[-1])  # raises if even the top of the search cannot be certified
+    design(grid[-1])  # raises if even the top of the search cannot be certified
     lo, hi = 0, len(grid) - 1  # bisection: grid[hi] certified, everything below grid[lo] not
     while lo < hi:
         mid = (lo + hi) // 2
         try:
-            best, hi = design(grid[mid]), mid
+            design(grid[mid])
+            hi = mid
         except ValueError:
             lo = mid + 1
-    return best
+    rho = min(grid[hi] + RHO_EDGE_MARGIN, RHO_TOP)
+    walk = math.sqrt(ts / paper.SAMPLE_TIME_S)
+    n = est.n_states
+    noise = [np.hstack([H2_FORCE_NOISE_N * walk * b, H2_DISTURBANCE_STEP_N * walk * np.eye(n)[:, [n - 1]]]) for b in est.B]
+    return design_observer(list(est.A), list(est.C), rho=decay_rate_at(rho, ts), objective="h2",
+                           process_noise=noise, measurement_noise=H2_POSITION_NOISE_MM)
 
 
 class ControlStack:

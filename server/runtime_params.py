@@ -67,7 +67,8 @@ class RuntimeParams:
         self._call_in_loop(lambda: self._swap(design, design_s))
         self.redesign = RedesignStatus("done", 1.0, "", f"{target.controller.name} designed in {design_s:.2f} s")
         radii = ", ".join(f"{r:.3f}" for r in design.observer.spectral_radius_per_region)
-        return (f"applied: observer certified at rho {design.observer.rho:.4f} per tick (spectral radii {radii}), "
+        gain = ", its least-H2 gain" if design.observer.objective == "h2" else ""
+        return (f"applied: observer certified at rho {design.observer.rho:.4f} per tick{gain} (spectral radii {radii}), "
                 f"{target.controller.name} designed in {design_s:.2f} s")
 
     # -- parameters -------------------------------------------------------------------

@@ -27,7 +27,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.population is not None:
         try:
             pop = run_population(args.population, args.seed, controllers=args.controllers.split(",") if args.controllers else
-                                 CONTROLLER_NAMES, models=args.models.split(","),
+                                 CONTROLLER_NAMES, models=args.models.split(","), plants=args.plants.split(","),
                                  formulation=args.formulation, workers=args.workers,
                                  cache_dir=Path(args.cache) if args.cache else None, progress=progress)
         except ValueError as exc:
@@ -84,6 +84,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
     p.add_argument("--seed", type=int, default=0, help="Seed of the population (default 0).")
     p.add_argument("--controllers", default=None, help="Comma-separated controllers for --population (default: all).")
     p.add_argument("--models", default="paper,derived", help="Comma-separated model sets for --population.")
+    p.add_argument("--plants", default="derived",
+                   help="Comma-separated true plants for --population: derived (the operator's arm, eq 3's device; "
+                        "default), device (a device drawn per operator, eq 3 +-30 %%), paper (eqs 35-37).")
     p.add_argument("--formulation", choices=["offset-free", "paper"], default="offset-free",
                    help="Controller formulation for --population (docs/CONTROLLER.md section 9).")
     p.add_argument("--workers", type=int, default=1, help="Worker processes for --population (default 1).")

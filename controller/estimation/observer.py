@@ -14,10 +14,21 @@ With Y = P L this is the LMI (Schur complement)
 which is what eq (6) should read (see SPEC-NOTES and docs/REPRODUCTION.md).
 ``design_observer`` solves it with cvxpy + Clarabel; ``certify`` checks the
 result with numpy eigenvalues and does not trust the solver.
+
+Among the gains the LMI admits, ``objective`` picks the smallest trace(P),
+the smallest |L|, or ("h2") the smallest guaranteed H2 cost of the error for
+given process and measurement noise: with the same P and Y, for every j,
+
+    [[P - I, (P A_j - Y C_j)^T], [P A_j - Y C_j, P]] >= 0,  [[Z, s_y Y^T], [s_y Y, P]] >= 0,
+
+so that trace(G_j^T P G_j) + trace(Z) bounds the steady error variance
+sum_k |e(k)|^2 under unit white noise through G_j and s_y for any switching
+(a robust Kalman gain; docs/CONTROLLER.md, section 9.1).
 """
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -49,6 +60,8 @@ class ObserverDesign:
         ``certify(L, P, ...)`` held at ``rho`` (checked with numpy, not the solver).
     spectral_radius_per_region : tuple of float
         max |eig(A_j - L C_j)| for each vertex.
+    objective : {"trace", "gain", "h2"}
+        Which gain among the certified ones was chosen (``design_observer``).
     """
 
     L: NDArray[np.float64]
@@ -56,6 +69,7 @@ class ObserverDesign:
     rho: float
     certified: bool
     spectral_radius_per_region: tuple[float, ...]
+    objective: str = "trace"
 
 
 def _vertices(
@@ -108,7 +122,12 @@ def certify(
 
 
 def _solve_lmi(
-    a: list[NDArray[np.float64]], c: list[NDArray[np.float64]], rho: float, margin: float, objective: str
+    a: list[NDArray[np.float64]],
+    c: list[NDArray[np.float64]],
+    rho: float,
+    margin: float,
+    objective: str,
+    noise: tuple[list[NDArray[np.float64]], float] | None,
 ) -> tuple[NDArray[np.float64], NDArray[np.float64]] | None:
     n, p_out = a[0].shape[0], c[0].shape[0]
     P = cp.Variable((n, n), symmetric=True)
@@ -122,8 +141,21 @@ def _solve_lmi(
         m = P @ aj - Y @ cj
         blk = cp.bmat([[rho**2 * P, m.T], [m, P]])
         cons.append(0.5 * (blk + blk.T) >> margin * np.eye(2 * n))
-    # "trace": the smallest P keeps the certificate well scaled; "gain": the smallest gain.
-    prob = cp.Problem(cp.Minimize(cp.trace(P) if objective == "trace" else gain2), cons)
+    if objective == "h2" and noise is not None:
+        g_list, s_y = noise
+        Z = cp.Variable((p_out, p_out), symmetric=True)
+        for aj, cj, gj in zip(a, c, g_list):
+            m = P @ aj - Y @ cj
+            gram = cp.bmat([[P - np.eye(n), m.T], [m, P]])  # P >= A_cl' P A_cl + I: P bounds the error's Gramian
+            cons.append(0.5 * (gram + gram.T) >> 0)
+            cons.append(cp.trace(gj.T @ P @ gj) <= gain2)
+        meas = cp.bmat([[Z, s_y * Y.T], [s_y * Y, P]])  # Z >= s_y^2 L' P L, the measurement noise's share
+        cons.append(0.5 * (meas + meas.T) >> 0)
+        cost = gain2 + cp.trace(Z)
+    else:
+        # "trace": the smallest P keeps the certificate well scaled; "gain": the smallest gain.
+        cost = cp.trace(P) if objective == "trace" else gain2
+    prob = cp.Problem(cp.Minimize(cost), cons)
     try:
         with warnings.catch_warnings():
             # An inaccurate solution is fine here: certify() checks it with numpy.
@@ -144,6 +176,8 @@ def design_observer(
     rho: float = paper.OBSERVER_DECAY_RATE,
     margin: float = 1e-3,
     objective: str = "trace",
+    process_noise: Sequence[NDArray[np.float64]] | None = None,
+    measurement_noise: float = 0.0,
 ) -> ObserverDesign:
     """Solve the corrected eq (6) for one gain L at decay rate ``rho``.
 
@@ -158,23 +192,36 @@ def design_observer(
         Decay rate, 0 < rho <= 1 (default sqrt(0.7), Section 4.1).
     margin : float
         Strictness of the LMI (times the identity), relative to P >= I.
-    objective : {"trace", "gain"}
-        Among feasible designs, the smallest trace(P) or the smallest |L|.
+    objective : {"trace", "gain", "h2"}
+        Among feasible designs, the smallest trace(P), the smallest |L|, or the smallest guaranteed H2 cost of the
+        error (module docstring) for ``process_noise`` and ``measurement_noise``.
+    process_noise : sequence of ndarray, optional
+        For "h2": per vertex, G_j (n x q), the unit white noise's entry into the state.
+    measurement_noise : float
+        For "h2": standard deviation of the measurement noise, in the output's unit.
     """
-    if objective not in ("trace", "gain"):
-        raise ValueError(f"objective must be 'trace' or 'gain', got {objective!r}")
+    if objective not in ("trace", "gain", "h2"):
+        raise ValueError(f"objective must be 'trace', 'gain' or 'h2', got {objective!r}")
     rho = positive("rho", rho)
     if rho > 1.0:
         raise ValueError(f"rho must be <= 1 for a converging observer, got {rho}")
     a, c = _vertices(a_list, c_list)
-    sol = _solve_lmi(a, c, rho, margin, objective)
+    noise = None
+    if objective == "h2":
+        if process_noise is None or len(process_noise) != len(a):
+            raise ValueError(f"objective 'h2' needs one process_noise matrix per vertex ({len(a)})")
+        g_list = [finite_matrix(f"process_noise[{j}]", g, shape=(a[0].shape[0], None)) for j, g in enumerate(process_noise)]
+        if not (math.isfinite(measurement_noise) and measurement_noise > 0):
+            raise ValueError(f"objective 'h2' needs measurement_noise > 0, got {measurement_noise}")
+        noise = (g_list, float(measurement_noise))
+    sol = _solve_lmi(a, c, rho, margin, objective, noise)
     if sol is None:
         raise ValueError(f"observer LMI infeasible at rho = {rho:.6g}")
     L, P = sol
     ok = certify(L, P, a, c, rho)
     if not ok:
         raise ValueError(f"observer LMI solved at rho = {rho:.6g} but the numpy certificate failed")
-    return ObserverDesign(L, P, rho, True, spectral_radii(L, a, c))
+    return ObserverDesign(L, P, rho, True, spectral_radii(L, a, c), objective)
 
 
 def smallest_certified_rho(

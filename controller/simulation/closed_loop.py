@@ -171,18 +171,20 @@ def simulate(
     design: StackDesign | None = None,
     seed: int = 0,
     plant: str = "derived",
+    device: DeviceParams | None = None,
     progress: Callable[[float], None] | None = None,
 ) -> SimResult:
     """Run the closed loop for ``duration_s`` [s] under ``operator_force(t)`` [N].
 
     ``design`` (from ``design_stack``) may be passed to reuse an offline design;
-    ``plant`` chooses the true plant (see ``TruePlant``).
+    ``plant`` chooses the true plant (see ``TruePlant``), and ``device`` its device
+    (the ``derived`` plant; default eq (3)'s), which the controller's model does not know.
     """
     params = params if params is not None else RigParams()
     design = design if design is not None else design_stack(params, rate_hz=rate_hz, offline=True)
     ts = design.ts
     n_sub = substeps_per_tick(ts)
-    true_plant = TruePlant(params.operator.arm, substep_s=ts / n_sub, model=plant,
+    true_plant = TruePlant(params.operator.arm, substep_s=ts / n_sub, device=device, model=plant,
                            travel_limit_m=params.virtual_tool.travel_limit_m)
     start = params.operator.start_position_m
     true_plant.reset(start)

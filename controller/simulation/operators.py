@@ -40,7 +40,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from sinusim.controller.models.plant import ArmParams
+from sinusim.controller.models.plant import ArmParams, DeviceParams
 from sinusim.controller.models.tissue import (
     TissueParams,
     TissuePhase,
@@ -58,6 +58,9 @@ from sinusim.controller.simulation.profiles import Profile
 RATE_RANGE_MM_MIN: tuple[float, float] = (40.0, 100.0)
 #: Each arm parameter is Table 3's times a factor in 1 -/+ this.
 ARM_SPREAD = 0.3
+#: A drawn device's damping a_i and gain b_i are eq (3)'s times a factor in 1 -/+ this (one factor for the three a_i,
+#: one for the three b_i): a rig whose Falcon differs from the one the paper identified.
+DEVICE_SPREAD = 0.3
 #: Gain of the operator's rate-tracking push [N/m per s]: force rate per velocity error.
 PUSH_GAIN_N_PER_M = 600.0
 #: Longest profile [s]; an operator who never fractures the tissue is an error.
@@ -353,3 +356,17 @@ def skill_profile(
     spec = draw_operator(seed, skill=skill, arm_factors=arm_factors, indentation_rate_mm_min=indentation_rate_mm_min,
                          start_depth_mm=start_depth_mm)
     return spec, operator_profile(spec, ts=ts)
+
+
+def draw_device(seed: int) -> DeviceParams:
+    """A device that differs from eq (3)'s, drawn from ``seed`` (an operator's seed gives that operator's rig).
+
+    Drawn from its own stream (the seed pair (seed, 0xDE)), so the operators of a population are the same with or
+    without it.
+    """
+    rng = np.random.default_rng([int(seed), 0xDE])
+    fa, fb = (float(f) for f in rng.uniform(1 - DEVICE_SPREAD, 1 + DEVICE_SPREAD, 2))
+    nominal = DeviceParams()
+    return DeviceParams(damping_per_s=tuple(fa * a for a in nominal.damping_per_s),  # type: ignore[arg-type]
+                        gain_per_kg=tuple(fb * b for b in nominal.gain_per_kg),  # type: ignore[arg-type]
+                        region_bounds_m=nominal.region_bounds_m)

@@ -24,6 +24,25 @@ def test_population_is_reproducible_for_a_seed(tmp_path) -> None:  # type: ignor
     assert "| pd | derived |" in format_population(a)
 
 
+def test_plants_the_model_does_not_know_are_reported_apart() -> None:
+    """Each plant is its own row; the same operators meet a drawn device and the paper's plant, and the rows differ
+    from the default plant's."""
+    kw = {"controllers": ("qmm-du-rt",), "models": ("derived",)}
+    res = run_population(2, 5, plants=("derived", "device", "paper"), **kw)  # type: ignore[arg-type]
+    assert set(res["table"]) == {"qmm-du-rt/derived", "qmm-du-rt/derived/device", "qmm-du-rt/derived/paper"}
+    assert res["command"].endswith("--plants derived,device,paper")
+    by_plant = {r["plant"]: [] for r in res["runs"]}
+    for r in res["runs"]:
+        by_plant[r["plant"]].append(r)
+    assert [r["operator_seed"] for r in by_plant["device"]] == [r["operator_seed"] for r in by_plant["derived"]]
+    rmsd = {p: [r["rmsd_percent"] for r in rs] for p, rs in by_plant.items()}
+    assert rmsd["device"] != rmsd["derived"] and rmsd["paper"] != rmsd["derived"]
+    assert res["table"]["qmm-du-rt/derived"] == run_population(2, 5, **kw)["table"]["qmm-du-rt/derived"]  # type: ignore[arg-type]
+    assert "| qmm-du-rt | derived | paper |" in format_population(res)
+    with pytest.raises(ValueError, match="unknown plant"):
+        run_population(2, 5, plants=("falcon",), **kw)  # type: ignore[arg-type]
+
+
 def test_bad_arguments_are_refused() -> None:
     with pytest.raises(ValueError, match="unknown controller"):
         run_population(2, 1, controllers=("lqg",))

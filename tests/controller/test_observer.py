@@ -87,3 +87,41 @@ def test_bad_observer_inputs_raise():
         design_observer(a, c[:2])
     with pytest.raises(ValueError, match=r"A\[1\] contains NaN"):
         design_observer([a[0], np.full((3, 3), np.nan), a[2]], c)
+
+
+def _h2_cost(L, a, g, s_y):
+    """The exact steady error variance sum |e|^2 of e+ = (A - L C) e + G w - s_y L v for one vertex (numpy)."""
+    import scipy.linalg
+
+    a_cl, b_w = a[0] - L @ a[1], np.hstack([g, -s_y * L])
+    x = scipy.linalg.solve_discrete_lyapunov(a_cl, b_w @ b_w.T)
+    return float(np.trace(x))
+
+
+def test_h2_objective_is_the_kalman_gain_on_one_vertex_and_bounds_the_cost_on_every_vertex():
+    """On one vertex with a rate that does not bind, the least guaranteed H2 cost is the steady Kalman predictor's;
+    on the polytope, the certified gain's exact cost at every vertex is at most the bound the LMI guarantees."""
+    import scipy.linalg
+
+    tm = build_tracking_model(model_set("derived"))
+    a_list, c_list = list(tm.A), list(tm.C)
+    g_list = [np.hstack([0.3 * b, 0.05 * np.eye(tm.n_states)[:, [0]]]) for b in tm.B]
+    s_y = 0.01
+    one = design_observer(a_list[1:2], c_list[1:2], rho=0.9999, objective="h2", process_noise=g_list[1:2],
+                          measurement_noise=s_y)
+    a, c, g = a_list[1], c_list[1], g_list[1]
+    x = scipy.linalg.solve_discrete_are(a.T, c.T, g @ g.T, np.array([[s_y**2]]))
+    kalman = a @ x @ c.T / (c @ x @ c.T + s_y**2).item()
+    # The cost is flat near its minimum (the arm's nearly unobservable mode), so compare costs, not gains.
+    assert _h2_cost(one.L, (a, c), g, s_y) <= _h2_cost(kalman, (a, c), g, s_y) * 1.01
+    np.testing.assert_allclose(one.L[0], kalman[0], rtol=5e-2)
+    assert one.objective == "h2"
+    poly = design_observer(a_list, c_list, rho=0.99, objective="h2", process_noise=g_list, measurement_noise=s_y)
+    assert poly.certified and certify(poly.L, poly.P, a_list, c_list, 0.99)
+    bound = max(float(np.trace(gj.T @ poly.P @ gj)) for gj in g_list) + s_y**2 * (poly.L.T @ poly.P @ poly.L).item()
+    for aj, cj, gj in zip(a_list, c_list, g_list):
+        assert _h2_cost(poly.L, (aj, cj), gj, s_y) <= bound * (1 + 1e-6)
+    with pytest.raises(ValueError, match="process_noise"):
+        design_observer(a_list, c_list, rho=0.99, objective="h2", measurement_noise=s_y)
+    with pytest.raises(ValueError, match="measurement_noise"):
+        design_observer(a_list, c_list, rho=0.99, objective="h2", process_noise=g_list, measurement_noise=float("nan"))

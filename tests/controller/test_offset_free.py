@@ -9,14 +9,23 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from sinusim.controller.estimation.observer import certify
+from sinusim.controller.estimation.observer import certify, decay_rate_at, design_observer
 from sinusim.controller.models.plant import model_set
 from sinusim.controller.models.tracking import build_tracking_model, estimator_model
 from sinusim.controller.mpc.ipm_qmm import design_ipm_qmm
 from sinusim.controller.mpc.qmm import MpcParams, QmmController, design_qmm
 from sinusim.controller.mpc.rt_qmm import design_rt_qmm
 from sinusim.controller.params import ObserverParams
-from sinusim.controller.stack import design_disturbance_observer
+from sinusim.controller.simulation.closed_loop import metrics_of, simulate
+from sinusim.controller.simulation.profiles import load_profile, rig_params_for
+from sinusim.controller.stack import (
+    H2_DISTURBANCE_STEP_N,
+    H2_FORCE_NOISE_N,
+    H2_POSITION_NOISE_MM,
+    RHO_EDGE_MARGIN,
+    RHO_STEP,
+    design_disturbance_observer,
+)
 from tests.controller.recorded_states import capture_solves, recorded_run, worst_lmi_eig
 
 TS = 0.005
@@ -62,20 +71,57 @@ def test_augmented_observer_is_certified_and_estimates_the_disturbance(model: st
     assert xh[-1] == pytest.approx(d, abs=1e-3)
 
 
-def test_default_disturbance_rate_is_the_paper_sets_knee_and_leaves_the_derived_set_alone() -> None:
+def test_default_disturbance_rate_is_the_paper_sets_knee_and_the_derived_set_stays_off_its_edge() -> None:
     """The default request is certified as asked with the paper's set, with a disturbance gain of the order of the
-    next slower grid rate's (past the knee it multiplies, and the exact MPC limit-cycles, docs/BENCHMARKS.md); the
-    derived set cannot be certified that fast, so its observer is the one its own fastest certified rate gives."""
+    next slower grid rate's (past the knee it multiplies, and the exact MPC limit-cycles, docs/BENCHMARKS.md). The
+    derived set cannot be certified that fast: its gain is the least-H2 one RHO_EDGE_MARGIN slower than its fastest
+    certified rate, which hardly depends on the rate there (the smallest-trace gains at the edge reach 520 mm/s per
+    mm and vary 5x in d between neighbouring rates)."""
     default = ObserverParams().disturbance_decay_rate
     paper_est = estimator_model(build_tracking_model(model_set("paper")), disturbance=True)
     obs = design_disturbance_observer(paper_est, default, TS)
     slower = design_disturbance_observer(paper_est, default + 0.005, TS)
-    assert obs.rho == pytest.approx(default)
+    assert obs.rho == pytest.approx(default) and obs.objective == "trace"
     assert abs(obs.L[-1, 0]) <= 2.0 * abs(slower.L[-1, 0])
     derived_est = estimator_model(build_tracking_model(model_set("derived")), disturbance=True)
     derived = design_disturbance_observer(derived_est, default, TS)
-    assert derived.rho > default + 0.02
-    np.testing.assert_array_equal(derived.L, design_disturbance_observer(derived_est, derived.rho, TS).L)
+    edge = min(r for r in np.arange(0.95, 1.0, RHO_STEP) if _certifiable(derived_est, r))
+    assert derived.objective == "h2" and derived.certified
+    assert derived.rho == pytest.approx(decay_rate_at(edge + RHO_EDGE_MARGIN, TS))
+    assert certify(derived.L, derived.P, derived_est.A, derived_est.C, derived.rho)
+    # Off the edge the H2 gain is mostly a property of the noise, not of the rate asked (the disturbance gain
+    # within 35 % from one margin to two); the smallest-trace gains at the same two rates differ 9x in d.
+    n = derived_est.n_states
+    noise = [np.hstack([H2_FORCE_NOISE_N * b, H2_DISTURBANCE_STEP_N * np.eye(n)[:, [n - 1]]]) for b in derived_est.B]
+    slower_rho = edge + 2 * RHO_EDGE_MARGIN
+    other = design_observer(list(derived_est.A), list(derived_est.C), rho=slower_rho, objective="h2",
+                            process_noise=noise, measurement_noise=H2_POSITION_NOISE_MM)
+    np.testing.assert_allclose(other.L, derived.L, rtol=0.35)
+    trace_d = [abs(design_observer(list(derived_est.A), list(derived_est.C), rho=r).L[-1, 0])
+               for r in (edge + RHO_EDGE_MARGIN, slower_rho)]
+    assert max(trace_d) > 2.0 * min(trace_d)
+    assert float(np.max(np.abs(derived.L))) < 300.0
+
+
+def _certifiable(est, rho: float) -> bool:
+    try:
+        design_observer(list(est.A), list(est.C), rho=float(rho))
+    except ValueError:
+        return False
+    return True
+
+
+def test_offset_free_holds_on_the_papers_plant_with_the_derived_model() -> None:
+    """The derived model on the paper's plant (half the device's high-frequency gain, an underdamped arm): the
+    offset-free loop tracks instead of limit-cycling between the force limits (3.4 % and 37 % of the time at
+    +-10 N with the smallest-trace gain at the edge; the paper's formulation gets 0.3 %)."""
+    prof = load_profile("medium")
+    params = rig_params_for("medium", controller="qmm-du-rt", model="derived", formulation="offset-free")
+    res = simulate(prof.force_at, prof.duration_s, params=params, plant="paper")
+    m = metrics_of(res)
+    saturated = float(np.mean(np.abs(res.u_n) >= res.u_max_n - 1e-9))
+    assert m.rmsd_percent < 1.0, m.rmsd_percent
+    assert saturated < 0.05, saturated
 
 
 def test_tail_bound_stays_feasible_under_a_large_feed_forward() -> None:

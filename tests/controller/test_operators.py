@@ -5,12 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from sinusim.controller.models.plant import DeviceParams
 from sinusim.controller.models.virtual_env import VirtualEnvironment
 from sinusim.controller.simulation.operators import (
+    DEVICE_SPREAD,
     EXPERT,
     NOVICE,
     RATE_RANGE_MM_MIN,
     OperatorSkill,
+    draw_device,
     draw_operator,
     draw_population,
     operator_profile,
@@ -34,6 +37,21 @@ def test_population_spans_arms_rates_and_shapes() -> None:
     tags = {t for o in ops for t in o.tags}
     assert {"hesitation", "overshoot", "hold", "keeps-pushing", "early-reaction", "late-reaction"} <= tags
     assert sum("keeps-pushing" in o.tags for o in ops) >= 4
+
+
+def test_a_drawn_device_is_seeded_within_its_spread_and_leaves_the_operators_alone() -> None:
+    nominal = DeviceParams()
+    devices = [draw_device(o.seed) for o in draw_population(20, 3)]
+    assert draw_device(7) == draw_device(7) and draw_device(7) != draw_device(8)
+    fa = np.array([[d.damping_per_s[i] / nominal.damping_per_s[i] for i in range(3)] for d in devices])
+    fb = np.array([[d.gain_per_kg[i] / nominal.gain_per_kg[i] for i in range(3)] for d in devices])
+    for f in (fa, fb):
+        # One factor per rig for the three regions, spread over 1 -/+ DEVICE_SPREAD.
+        np.testing.assert_allclose(f, f[:, :1] * np.ones((1, 3)), rtol=1e-12)
+        assert f.min() >= 1 - DEVICE_SPREAD and f.max() <= 1 + DEVICE_SPREAD and f[:, 0].std() > 0.1
+    assert all(d.region_bounds_m == nominal.region_bounds_m for d in devices)
+    # Its own random stream: the operators are the same whether or not their devices are drawn.
+    assert draw_population(20, 3) == draw_population(20, 3)
 
 
 def test_an_operator_who_keeps_pushing_reaches_the_travel_stop() -> None:
