@@ -295,3 +295,42 @@ def test_phone_layout_puts_the_session_and_push_first(browser: Any, rig: Server)
         assert console.unexpected() == []
     finally:
         context.close()
+
+
+def test_the_orbit_cue_judges_the_plunge_by_the_score_cards_threshold(wide: tuple[Any, Console], rig: Server) -> None:
+    """The live cue agrees with the score card: a plunge within the plunge threshold in force is not called "in the
+    orbit" (before, any plunge past 0.05 mm was, in red, next to a PASS); one past it is, in the bad colour."""
+    page, console = wide
+    rules = rig.request("GET", "/api/assessment/rules")
+    page.select_option("#session-subject", "__new__")  # its own subject: the tests above count the trainee's trials
+    page.fill("#new-subject-name", "Orbit Cue")
+    page.keyboard.press("Enter")
+    page.wait_for_function("() => document.querySelector('#session-subject').value === 'Orbit Cue'")
+    seen: set[str] = set()
+    try:
+        for limit_mm in (45.0, 0.06):
+            rig.request("PUT", "/api/assessment/rules", {**rules, "manual": {"plunge_depth_mm": {"upper": limit_mm}}}, auth=True)
+            trial = keyboard_trial(page, rig, quick_release=False)
+            plunge = trial["metrics"]["trainee"]["plunge_depth_mm"]
+            cue, level = page.text_content("#cue-orbit"), page.get_attribute("#cue-orbit", "data-level")
+            card = rig.request("GET", f"/api/assessment/trials/{trial['id']}")
+            verdict = next(m for m in card["metrics"] if m["key"] == "plunge_depth_mm")
+            # The finished trial's cue shows the plunge it was scored on.
+            if plunge <= 0.05:
+                assert "Not past" in cue and level == "ok", cue
+            elif plunge <= limit_mm:
+                assert f"{plunge:.1f} mm past the floor" in cue, (cue, plunge)
+                assert "In the orbit" not in cue and f"within the {limit_mm:.1f} mm limit" in cue and level == "warn", cue
+                assert verdict["passed"] is True
+                seen.add("within")
+            else:
+                assert f"{plunge:.1f} mm past the floor" in cue, (cue, plunge)
+                assert cue.startswith("In the orbit:") and f"limit {limit_mm:.1f} mm" in cue and level == "bad", cue
+                assert verdict["passed"] is False
+                seen.add("past")
+            page.keyboard.press("n")
+            page.wait_for_selector('#trial-info[data-state="pending"]')
+    finally:
+        rig.request("PUT", "/api/assessment/rules", rules, auth=True)
+    assert seen == {"within", "past"}, seen  # the keyboard's push goes past the floor: both sides were shown
+    assert console.unexpected() == []

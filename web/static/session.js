@@ -17,6 +17,8 @@ const state = {
   subjects: [],
   calibrating: false,
   fractureShown: null, // the trial id whose fracture cue was raised
+  plungeLimitMm: null, // the plunge threshold in force (the score card's), null: none set
+  deepestMm: 0, // the deepest plunge of the shown trial: the frames' so far, then the scored figure
   lastPhase: "",
   onFinished: () => undefined,
   onStarted: () => undefined,
@@ -35,6 +37,26 @@ async function loadTask() {
   } catch (error) {
     $("#task-instructions").textContent = `The task could not be loaded: ${errorText(error)}`;
   }
+}
+
+/** The plunge threshold the score card will judge by, so that the live cue agrees with it. */
+async function loadPlungeLimit() {
+  try {
+    const th = await api("/api/assessment/thresholds");
+    state.plungeLimitMm = th.items.find((t) => t.key === "plunge_depth_mm")?.upper ?? null;
+  } catch {
+    state.plungeLimitMm = null; // the cue then shows the depth without judging it
+  }
+}
+
+/** The orbit cue: the deepest plunge past the floor, judged against the score card's plunge threshold when there is one. */
+function orbitCue(plunge) {
+  if (plunge <= 0.05) return { text: "Not past the floor", level: "ok" };
+  const depth = `went ${plunge.toFixed(1)} mm past the floor`;
+  const limit = state.plungeLimitMm;
+  if (limit == null) return { text: `Tool ${depth}`, level: "warn" };
+  if (plunge <= limit) return { text: `Tool ${depth} (within the ${limit.toFixed(1)} mm limit)`, level: "warn" };
+  return { text: `In the orbit: ${depth} (limit ${limit.toFixed(1)} mm)`, level: "bad" };
 }
 
 function renderSteps(phase) {
@@ -71,18 +93,32 @@ function renderCue(frame) {
   if (frame.trial_id == null) return; // the cue of the last trial stays until the next one starts
   if (frame.fracture_t != null && state.fractureShown !== frame.trial_id) {
     state.fractureShown = frame.trial_id;
+    state.deepestMm = 0;
     cue.hidden = false;
     cue.dataset.level = "alarm";
     announce("Fracture: stop and release.");
     beep();
   }
   if (cue.hidden) return;
-  const plunge = frame.plunge_mm ?? 0;
+  state.deepestMm = Math.max(state.deepestMm, frame.plunge_mm ?? 0);
   const released = phase === "stop" || phase === "done";
   cue.dataset.level = released ? "done" : "alarm";
   $("#cue-text").textContent = released ? "Released" : "Fracture — stop and release!";
-  $("#cue-orbit").textContent = plunge > 0.05 ? `In the orbit: ${plunge.toFixed(1)} mm past the floor` : "Not past the floor";
-  $("#cue-orbit").dataset.level = plunge > 0.05 ? "bad" : "ok";
+  renderOrbit();
+}
+
+function renderOrbit() {
+  const orbit = orbitCue(state.deepestMm);
+  $("#cue-orbit").textContent = orbit.text;
+  $("#cue-orbit").dataset.level = orbit.level;
+}
+
+/** A finished trial's cue shows the plunge it was scored on (the whole record's, not the frames' sample of it). */
+function showScoredPlunge(trial) {
+  const scored = trial.metrics?.trainee?.plunge_depth_mm;
+  if (scored == null || state.fractureShown !== trial.id || $("#fracture-cue").hidden) return;
+  state.deepestMm = scored;
+  renderOrbit();
 }
 
 function clearStale() {
@@ -225,10 +261,14 @@ function setTrial(trial) {
   renderTrial();
   const changed = previous?.id !== trial.id || previous?.state !== trial.state;
   if (changed && trial.state === "running") {
+    loadPlungeLimit(); // the instructor may have changed it since the last trial
     announce(`Trial ${trial.id} started.`);
     state.onStarted(trial);
   }
-  if (changed && (trial.state === "completed" || trial.state === "aborted") && trial.metrics) state.onFinished(trial);
+  if (changed && (trial.state === "completed" || trial.state === "aborted") && trial.metrics) {
+    showScoredPlunge(trial);
+    state.onFinished(trial);
+  }
 }
 
 async function createTrial() {
@@ -336,6 +376,7 @@ export function initSession({ onStarted, onFinished }) {
   onState((server) => followState(server));
   onConnection(() => renderTrial());
   loadTask();
+  loadPlungeLimit();
   loadSubjects().then(subjectChanged);
   setInterval(loadSubjects, SUBJECTS_EVERY_MS);
   renderSteps("");
