@@ -125,13 +125,15 @@ RHO_SEARCH = 0.05
 RHO_TOP = 0.995
 #: Where the requested rate cannot be certified, the design asks for the fastest certified grid rate plus this (per
 #: 5 ms): at the edge itself every gain explodes (the H2 bound is 573 at the derived set's edge 0.975, 77 at 0.985,
-#: 56 with no rate asked), and off it the H2 gain changes little with the rate (d gain 2.33 / 1.65 N/mm at 0.985 /
-#: 0.995, the smallest-trace gain 11.3 / 1.2; docs/CONTROLLER.md, section 9.1).
+#: 56 with no rate asked, at 0.3 N of force noise), and off it the H2 gain falls smoothly as the rate loosens
+#: (docs/CONTROLLER.md, section 9.1).
 RHO_EDGE_MARGIN = 0.01
 #: Noise of the H2 objective, per 5 ms tick (random walks: scaled by sqrt(ts / 5 ms) at other rates). Force the model
-#: does not predict [N] (the load cell, the operator between ticks); step of the disturbance [N], the "about 0.02 N
-#: per tick" of issue #15's measured fix; position noise [mm], the order of the encoder's resolution.
-H2_FORCE_NOISE_N = 0.3
+#: does not predict [N] (the arm and device it does not know, the operator between ticks): 1 N, chosen on the
+#: population's tuning seed 1 over three plants (0.1 / 0.3 / 1 / 3 N screened with qmm-du-rt) and held out on seeds 3
+#: and 5 (docs/BENCHMARKS.md); step of the disturbance [N], the "about 0.02 N per tick" of issue #15's measured fix
+#: (0.005-0.05 made no difference); position noise [mm], the order of the encoder's resolution.
+H2_FORCE_NOISE_N = 1.0
 H2_DISTURBANCE_STEP_N = 0.02
 H2_POSITION_NOISE_MM = 0.01
 

@@ -75,8 +75,7 @@ def test_default_disturbance_rate_is_the_paper_sets_knee_and_the_derived_set_sta
     """The default request is certified as asked with the paper's set, with a disturbance gain of the order of the
     next slower grid rate's (past the knee it multiplies, and the exact MPC limit-cycles, docs/BENCHMARKS.md). The
     derived set cannot be certified that fast: its gain is the least-H2 one RHO_EDGE_MARGIN slower than its fastest
-    certified rate, which hardly depends on the rate there (the smallest-trace gains at the edge reach 520 mm/s per
-    mm and vary 5x in d between neighbouring rates)."""
+    certified rate (docs/CONTROLLER.md 9.1)."""
     default = ObserverParams().disturbance_decay_rate
     paper_est = estimator_model(build_tracking_model(model_set("paper")), disturbance=True)
     obs = design_disturbance_observer(paper_est, default, TS)
@@ -89,18 +88,18 @@ def test_default_disturbance_rate_is_the_paper_sets_knee_and_the_derived_set_sta
     assert derived.objective == "h2" and derived.certified
     assert derived.rho == pytest.approx(decay_rate_at(edge + RHO_EDGE_MARGIN, TS))
     assert certify(derived.L, derived.P, derived_est.A, derived_est.C, derived.rho)
-    # Off the edge the H2 gain is mostly a property of the noise, not of the rate asked (the disturbance gain
-    # within 35 % from one margin to two); the smallest-trace gains at the same two rates differ 9x in d.
+    # The rate asked shapes the H2 gain smoothly: its disturbance gain falls as the rate loosens. At the edge, the
+    # smallest-trace gain (the rule before) passes about twice the disturbance gain, the one that swung d_hat by
+    # +-9 N at ~5 Hz on the paper's plant.
     n = derived_est.n_states
     noise = [np.hstack([H2_FORCE_NOISE_N * b, H2_DISTURBANCE_STEP_N * np.eye(n)[:, [n - 1]]]) for b in derived_est.B]
-    slower_rho = edge + 2 * RHO_EDGE_MARGIN
-    other = design_observer(list(derived_est.A), list(derived_est.C), rho=slower_rho, objective="h2",
-                            process_noise=noise, measurement_noise=H2_POSITION_NOISE_MM)
-    np.testing.assert_allclose(other.L, derived.L, rtol=0.35)
-    trace_d = [abs(design_observer(list(derived_est.A), list(derived_est.C), rho=r).L[-1, 0])
-               for r in (edge + RHO_EDGE_MARGIN, slower_rho)]
-    assert max(trace_d) > 2.0 * min(trace_d)
-    assert float(np.max(np.abs(derived.L))) < 300.0
+    d_gains = [abs(design_observer(list(derived_est.A), list(derived_est.C), rho=r, objective="h2", process_noise=noise,
+                                   measurement_noise=H2_POSITION_NOISE_MM).L[-1, 0])
+               for r in (edge + RHO_EDGE_MARGIN, edge + RHO_EDGE_MARGIN + RHO_STEP, edge + RHO_EDGE_MARGIN + 2 * RHO_STEP)]
+    assert d_gains[0] == pytest.approx(abs(derived.L[-1, 0]), rel=1e-3)
+    assert d_gains[0] > d_gains[1] > d_gains[2]
+    at_edge = design_observer(list(derived_est.A), list(derived_est.C), rho=edge)
+    assert abs(at_edge.L[-1, 0]) > 1.5 * abs(derived.L[-1, 0])
 
 
 def _certifiable(est, rho: float) -> bool:
