@@ -45,7 +45,14 @@ import numpy as np
 from sinusim.controller.params import CONTROLLER_NAMES, ControllerParams, RigParams
 from sinusim.controller.simulation.closed_loop import SimResult, metrics_of, simulate
 from sinusim.controller.simulation.operators import OperatorSpec, draw_device, draw_population, operator_profile
-from sinusim.controller.stack import StackDesign, design_stack
+from sinusim.controller.stack import (
+    H2_DISTURBANCE_STEP_N,
+    H2_FORCE_NOISE_N,
+    H2_POSITION_NOISE_MM,
+    RHO_EDGE_MARGIN,
+    StackDesign,
+    design_stack,
+)
 
 MODELS: tuple[str, ...] = ("paper", "derived")
 PLANTS: tuple[str, ...] = ("derived", "device", "paper")
@@ -76,9 +83,10 @@ def run_metrics(res: SimResult) -> dict[str, float | int]:
 
 
 def _key(seed: int, i: int, controller: str, model: str, formulation: str, rate_hz: float, plant: str) -> str:
-    # The whole design input (controller and observer tuning) is in the key, so a changed default never reuses a
-    # run made with the old one; the version moves when the design rule does (v6: the H2 disturbance observer).
-    text = f"{seed}|{i}|{rate_hz:g}|{plant}|{rig_of(controller, model, formulation).model_dump_json()}|v6"
+    # The whole design input (controller and observer tuning, the disturbance observer's design constants) is in the
+    # key, so a changed default never reuses a run made with the old one; the version moves when a rule does.
+    design = f"{H2_FORCE_NOISE_N}|{H2_DISTURBANCE_STEP_N}|{H2_POSITION_NOISE_MM}|{RHO_EDGE_MARGIN}"
+    text = f"{seed}|{i}|{rate_hz:g}|{plant}|{rig_of(controller, model, formulation).model_dump_json()}|{design}|v6"
     return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 

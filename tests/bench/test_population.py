@@ -48,3 +48,13 @@ def test_bad_arguments_are_refused() -> None:
         run_population(2, 1, controllers=("lqg",))
     with pytest.raises(ValueError, match="population"):
         run_population(0, 1)
+
+
+def test_the_cache_key_follows_the_disturbance_observers_design_constants(monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    """A cached run made with other noise in the H2 objective is not reused (they are module constants, not params)."""
+    from sinusim.bench import population
+
+    key = population._key(5, 0, "qmm-du-rt", "derived", "offset-free", 200.0, "derived")
+    monkeypatch.setattr(population, "H2_FORCE_NOISE_N", population.H2_FORCE_NOISE_N * 2)
+    assert population._key(5, 0, "qmm-du-rt", "derived", "offset-free", 200.0, "derived") != key
+    assert population._key(5, 0, "qmm-du-rt", "derived", "offset-free", 200.0, "device") != key
