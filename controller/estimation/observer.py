@@ -132,7 +132,7 @@ def _solve_lmi(
     n, p_out = a[0].shape[0], c[0].shape[0]
     P = cp.Variable((n, n), symmetric=True)
     Y = cp.Variable((n, p_out))
-    gain2 = cp.Variable()
+    gain2 = cp.Variable()  # "gain": the bound on |Y|^2; "h2": the bound on the process noise's share
     cons = [P >> np.eye(n)]
     if objective == "gain":
         # |L| <= |Y| because P >= I: bound Y to keep the gain (and the noise it passes) small.
