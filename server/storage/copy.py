@@ -5,7 +5,8 @@ Rows are matched by what identifies them in any store, not by their ids
 subject, station and time, an expert mark by its subject, a proficiency
 setting by its name, a trial by its station and creation time (to the
 microsecond; two trials created in the same microsecond pair off in id
-order). A subject's name is normalised as the API does (``person_name``) and
+order), or, for a pending trial that a lab station has run since it was
+copied, by its creation time, subject and condition. A subject's name is normalised as the API does (``person_name``) and
 matched ignoring letter case (``same_person``), so "alice " joins the lab's
 "Alice", and the copied trials carry the lab's name. What the target already has is left alone (a lab's own
 proficiency rules are kept over a station's), so a second run
@@ -61,13 +62,23 @@ class RunningTrialError(RuntimeError):
     """The source has a trial marked running: its server must settle it first."""
 
 
-def _trial_key(dst: Store, station: str, trial: TrialPublic, taken: set[int]) -> int | None:
-    """The target's copy of ``trial``: the first trial of that station and creation time not paired yet."""
+def _trial_key(dst: Store, station: str, trial: TrialPublic, taken: set[int], subject: str) -> tuple[int | None, bool]:
+    """The target's copy of ``trial``, and whether it was run there since: the first trial of that station and
+    creation time not paired yet.
+
+    A pending trial is copied as pending, and any station of the lab may run it, which makes it that station's
+    (``Store.claim_trial``). So a pending source trial also matches a trial of another station with its creation
+    time, subject and condition, which is that copy, run.
+    """
     with dst._read() as conn:  # noqa: SLF001 - a storage module of the same package
-        ids = conn.execute(select(trials.c.id).where(trials.c.station == station,
-                                                     trials.c.created_at == trial.created_at)
-                           .order_by(trials.c.id)).scalars()
-        return next((int(i) for i in ids if int(i) not in taken), None)
+        rows = conn.execute(select(trials.c.id, trials.c.station, trials.c.subject, trials.c.condition)
+                            .where(trials.c.created_at == trial.created_at).order_by(trials.c.id)).all()
+    free = [r for r in rows if int(r.id) not in taken]
+    own = next((int(r.id) for r in free if r.station == station), None)
+    if own is not None or trial.state != "pending":
+        return own, False
+    run = next((int(r.id) for r in free if r.subject == subject and r.condition == trial.condition), None)
+    return run, run is not None
 
 
 def _name(name: str) -> str:
@@ -78,11 +89,10 @@ def _name(name: str) -> str:
         return name
 
 
-def _copy_trial(src: Store, dst: Store, trial: TrialPublic, station: str, report: CopyReport,
-                subject_names: dict[str, str]) -> int:
+def _copy_trial(src: Store, dst: Store, trial: TrialPublic, station: str, report: CopyReport, subject: str) -> int:
     with dst._write() as conn:  # noqa: SLF001
         new_id = conn.execute(insert(trials).values(
-            subject=subject_names.get(trial.subject, _name(trial.subject)), condition=trial.condition, notes=trial.notes, state=trial.state,
+            subject=subject, condition=trial.condition, notes=trial.notes, state=trial.state,
             created_at=trial.created_at, started_at=trial.started_at, ended_at=trial.ended_at,
             params=trial.params.model_dump(mode="json"),
             metrics=trial.metrics.model_dump(mode="json") if trial.metrics is not None else None,
@@ -198,14 +208,16 @@ def copy_store(src: Store, dst: Store, *, station: str,
             report.unreadable.append(str(exc))
             continue
         trial_station = trial.station or station
-        dst_id = _trial_key(dst, trial_station, trial, taken)
+        subject = subject_names.get(trial.subject, _name(trial.subject))
+        dst_id, run_since = _trial_key(dst, trial_station, trial, taken, subject)
         if dst_id is None:
-            dst_id = _copy_trial(src, dst, trial, trial_station, report, subject_names)
+            dst_id = _copy_trial(src, dst, trial, trial_station, report, subject)
             report.copied["trials"] += 1
         else:
             report.present["trials"] += 1
         taken.add(dst_id)
-        pairs.append((trial, dst_id))
+        if not run_since:  # a copy run since holds the run's samples, which the pending source never had
+            pairs.append((trial, dst_id))
         if progress is not None:
             progress(n, len(ids))
     _verify(src, dst, pairs, report)

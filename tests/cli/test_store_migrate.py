@@ -124,3 +124,27 @@ def test_migrate_from_a_missing_sqlite_file_is_an_error_not_an_empty_copy(tmp_pa
     missing = tmp_path / "nope.db"
     assert main(["store", "migrate", "--from", f"sqlite:///{missing}", "--to", f"sqlite:///{tmp_path}/t.db"]) == 2
     assert "no SQLite store at" in capsys.readouterr().err and not missing.exists()
+
+
+def test_migrate_does_not_copy_again_a_pending_trial_that_a_lab_station_has_run(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """A pending trial copied to the lab and run there by another station is that station's now."""
+    source, target = f"sqlite:///{tmp_path}/rig-1.db", f"sqlite:///{tmp_path}/lab.db"
+    old = open_store(source, station="rig-1")
+    pending = old.create_trial(TrialCreate(subject="ann", condition="soft floor"), RigParams())
+    old.create_trial(TrialCreate(subject="bob"), RigParams())
+    old.close()
+    first = _report(capsys, ["--from", source, "--to", target])
+    assert first["copied"]["trials"] == 2
+    lab = open_store(target, station="rig-2")
+    copy = next(t for t in lab.list_trials(station="rig-1").items if t.created_at == pending.created_at)
+    lab.claim_trial(copy.id)
+    lab.add_batch({copy.id: (0, [_row(k * 0.005) for k in range(50)])}, [])
+    lab.set_trial_state(copy.id, "completed", ended_at=utc_now())
+    second = _report(capsys, ["--from", source, "--to", target])
+    assert second["copied"]["trials"] == 0 and second["present"]["trials"] == 2
+    assert second["verified"] and second["mismatches"] == []
+    assert lab.list_trials().total == 2
+    run = lab.get_trial(copy.id)
+    assert run.station == "rig-2" and run.state == "completed" and run.sample_count == 50
+    assert [t.subject for t in lab.list_trials(station="rig-1").items] == ["bob"]  # still pending at rig-1
