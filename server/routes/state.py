@@ -14,7 +14,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hashlib
+import threading
+import time
 import uuid
+from concurrent.futures import Future, wait
 from typing import Any
 
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
@@ -30,6 +33,8 @@ router = APIRouter(tags=["state"])
 
 #: How often a state socket checks for a change [s].
 STATE_PERIOD_S = 0.25
+#: How long the state document waits for the database's answer before it shows the trial last read [s].
+STATE_READ_WAIT_S = 0.5
 
 
 def _boot_id(app_state: Any) -> str:
@@ -54,6 +59,36 @@ def _current_trial(runtime: Runtime, store: Store) -> TrialSummary | None:
                         sample_count=trial.sample_count)
 
 
+def _trial_read(app_state: Any, runtime: Runtime, store: Store) -> TrialSummary | None:
+    """The current trial, or the one last read while the database fails or has not answered in STATE_READ_WAIT_S.
+
+    Each read runs in a daemon thread of its own, and while one is unanswered no other starts: a database that
+    hangs (a lab server that stopped answering; TCP does not notice for minutes) holds that one thread, not
+    every caller of the state. A read still in flight may predate what the caller has just written, so the
+    caller waits for it and then reads again.
+    """
+    deadline = time.monotonic() + STATE_READ_WAIT_S
+    last = getattr(app_state, "state_trial", None)
+    earlier: Future[TrialSummary | None] | None = getattr(app_state, "state_read", None)
+    if earlier is not None and not wait([earlier], timeout=STATE_READ_WAIT_S).done:
+        return last
+    read: Future[TrialSummary | None] = Future()
+    app_state.state_read = read
+
+    def run() -> None:
+        try:
+            read.set_result(_current_trial(runtime, store))
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller, which decides
+            read.set_exception(exc)
+
+    threading.Thread(target=run, name="state-read", daemon=True).start()
+    try:
+        trial = app_state.state_trial = read.result(timeout=max(deadline - time.monotonic(), 0.0))
+    except (StorageError, TimeoutError):
+        return last
+    return trial
+
+
 def current_state(app_state: Any, runtime: Runtime, store: Store) -> StatePublic:
     """The state document now.
 
@@ -63,10 +98,7 @@ def current_state(app_state: Any, runtime: Runtime, store: Store) -> StatePublic
     snap = runtime.snapshot()
     params = runtime.params
     progress = runtime.calibration_progress
-    try:
-        trial = app_state.state_trial = _current_trial(runtime, store)
-    except StorageError:
-        trial = getattr(app_state, "state_trial", None)
+    trial = _trial_read(app_state, runtime, store)
     return StatePublic(
         boot_id=_boot_id(app_state),
         push_n=runtime.push_n,

@@ -127,11 +127,19 @@ def _sqlite_engine(path: Path, *, busy_timeout_s: float) -> Engine:
     return engine
 
 
+#: libpq's TCP settings for a lab server across a network: a peer gone silent (a cable pulled, a switch down)
+#: fails the connection after ~10 s (unacknowledged data, or 5 s idle + 3 unanswered probes 2 s apart) instead
+#: of the kernel's default of minutes to hours, and the store's failure handling takes over. Unix sockets
+#: ignore them.
+_TCP_LIVENESS = {"keepalives": 1, "keepalives_idle": 5, "keepalives_interval": 2, "keepalives_count": 3,
+                 "tcp_user_timeout": 10_000}
+
+
 def _postgres_engine(url: str, *, busy_timeout_s: float) -> Engine:
     timeout_ms = int(busy_timeout_s * 1000)
     return create_engine(
         url, pool_size=5, max_overflow=20, pool_pre_ping=True, pool_timeout=30, json_serializer=_JSON,
-        connect_args={"connect_timeout": max(1, round(busy_timeout_s)),
+        connect_args={"connect_timeout": max(1, round(busy_timeout_s)), **_TCP_LIVENESS,
                       "options": f"-c lock_timeout={timeout_ms} -c idle_in_transaction_session_timeout=60000"},
     )
 

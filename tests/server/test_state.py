@@ -105,3 +105,42 @@ def test_the_state_keeps_flowing_while_the_database_fails(fresh_client: TestClie
     monkeypatch.setattr(store, "get_trial", down)
     r = c.get("/api/state")
     assert r.status_code == 200 and r.json()["trial"]["id"] == trial["id"]  # the last one read
+
+
+def test_the_state_answers_while_the_database_hangs(fresh_client: TestClient,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """A lab database that stops answering (no error, no reply) once hung /api/state and the state socket."""
+    import threading
+    import time
+
+    from sinusim.server.routes.state import STATE_READ_WAIT_S
+
+    c = fresh_client
+    trial = c.post("/api/trials", json={"subject": "hang"}).json()
+    assert c.get("/api/state").json()["trial"]["id"] == trial["id"]
+    store = c.app.state.store  # type: ignore[attr-defined]
+    release = threading.Event()
+    calls: list[float] = []
+    real = store.list_trials
+
+    def hung(*a, **k):  # type: ignore[no-untyped-def]
+        calls.append(time.monotonic())
+        release.wait(30)
+        return real(*a, **k)
+
+    monkeypatch.setattr(store, "list_trials", hung)
+    try:
+        for _ in range(3):
+            t0 = time.monotonic()
+            r = c.get("/api/state")
+            waited = time.monotonic() - t0
+            assert r.status_code == 200 and r.json()["trial"]["id"] == trial["id"]  # the last one read
+            assert waited < STATE_READ_WAIT_S + 2.0
+        assert len(calls) == 1  # the hung read is not started again by every caller
+        with c.websocket_connect("/ws/state") as ws:
+            assert ws.receive_json()["trial"]["id"] == trial["id"]
+    finally:
+        release.set()
+    monkeypatch.setattr(store, "list_trials", real)
+    newer = c.post("/api/trials", json={"subject": "after"}).json()
+    assert wait_until(lambda: c.get("/api/state").json()["trial"]["id"] == newer["id"], timeout_s=5)

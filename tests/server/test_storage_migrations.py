@@ -224,3 +224,19 @@ def test_0005_backfills_the_scores_of_existing_trials(store_url: str) -> None:
     assert changes.rows[1].values == tuple(getattr(want, k) for k in METRIC_KEYS)
     assert changes.rows[1].created_at == store.get_trial(1).created_at
     assert store.score_changes(2) is None
+
+
+def test_a_lab_database_connection_notices_a_silent_peer(pg_cluster) -> None:  # type: ignore[no-untyped-def]
+    """Over TCP, a lab server gone silent would otherwise hang every query for the kernel's minutes to hours."""
+    from sinusim.server.storage.engine import make_engine, parse_store_url
+
+    engine, _ = make_engine(parse_store_url(pg_cluster.create_database()))
+    try:
+        with engine.connect() as conn:
+            params = conn.connection.dbapi_connection.info.get_parameters()  # type: ignore[union-attr]
+    finally:
+        engine.dispose()
+    assert {k: params.get(k) for k in ("keepalives", "keepalives_idle", "keepalives_interval", "keepalives_count",
+                                        "tcp_user_timeout")} == {
+        "keepalives": "1", "keepalives_idle": "5", "keepalives_interval": "2", "keepalives_count": "3",
+        "tcp_user_timeout": "10000"}
