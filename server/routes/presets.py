@@ -11,8 +11,7 @@ from sinusim.server import profiles
 from sinusim.server.deps import InstructorDep, RuntimeDep, StoreDep
 from sinusim.server.routes.errors import as_http
 from sinusim.server.routes.strict import StrictJsonRoute
-from sinusim.server.runtime import Runtime
-from sinusim.server.schemas import PresetPublic, PresetState
+from sinusim.server.schemas import PresetPublic
 
 router = APIRouter(prefix="/api/presets", tags=["presets"], route_class=StrictJsonRoute)
 
@@ -27,16 +26,15 @@ PresetRef = Annotated[str, Path(min_length=1, max_length=100, pattern=r"^[A-Za-z
                                  description="Preset name: letters, digits, space, _ . -")]
 
 
-def active_preset(app_state: Any, runtime: Runtime) -> PresetState | None:
-    """The preset last loaded or saved here (kept in ``app.state``), and whether the params applied now differ."""
-    active: tuple[str, RigParams] | None = getattr(app_state, "active_preset", None)
-    if active is None:
-        return None
-    return PresetState(name=active[0], modified=runtime.params != active[1])
+def active_preset_name(app_state: Any) -> str | None:
+    """The preset last loaded or saved on this server (kept in ``app.state``)."""
+    return getattr(app_state, "active_preset", None)
 
 
-def _remember(request: Request, name: str | None, params: RigParams | None = None) -> None:
-    request.app.state.active_preset = (name, params) if name is not None else None
+def forget_preset(app_state: Any, name: str) -> None:
+    """No preset is active any more if ``name`` was (it was deleted, here or by another station)."""
+    if active_preset_name(app_state) == name:
+        app_state.active_preset = None
 
 
 @router.get("", response_model=list[PresetPublic])
@@ -50,7 +48,7 @@ def save_preset(name: PresetName, request: Request, runtime: RuntimeDep, store: 
     """Save the parameters applied now under ``name`` (replaces an existing preset); it becomes the active one."""
     params = runtime.params
     saved = store.put_preset(name, params)
-    _remember(request, name, params)
+    request.app.state.active_preset = name
     return saved
 
 
@@ -69,13 +67,12 @@ def load_preset(name: PresetRef, request: Request, runtime: RuntimeDep, store: S
         raise HTTPException(status.HTTP_409_CONFLICT, f"preset {name!r} replays a profile that is gone: "
                                                       f"{profiles.unavailable_message(profile)}")
     applied = as_http(lambda: runtime.apply_params(params))
-    _remember(request, name, params)
+    request.app.state.active_preset = name
     return {"name": name, "applied": applied, "params": params.model_dump(mode="json")}
 
 
 @router.delete("/{name}", status_code=status.HTTP_204_NO_CONTENT)
 def delete_preset(name: PresetRef, request: Request, store: StoreDep, _: InstructorDep) -> Response:
     as_http(lambda: store.delete_preset(name))
-    if (getattr(request.app.state, "active_preset", None) or ("",))[0] == name:
-        _remember(request, None)
+    forget_preset(request.app.state, name)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

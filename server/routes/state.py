@@ -18,15 +18,17 @@ import threading
 import time
 import uuid
 from concurrent.futures import Future, wait
+from dataclasses import dataclass
 from typing import Any
 
 from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
 
+from sinusim.controller.params import RigParams
 from sinusim.server.deps import RuntimeDep, StoreDep
 from sinusim.server.routes.health import redesign_health
-from sinusim.server.routes.presets import active_preset
+from sinusim.server.routes.presets import active_preset_name, forget_preset
 from sinusim.server.runtime import Runtime
-from sinusim.server.schemas import CalibrationHealth, StatePublic, TrialSummary
+from sinusim.server.schemas import CalibrationHealth, PresetState, StatePublic, TrialSummary
 from sinusim.server.storage import NotFoundError, StorageError, Store
 
 router = APIRouter(tags=["state"])
@@ -59,8 +61,29 @@ def _current_trial(runtime: Runtime, store: Store) -> TrialSummary | None:
                         sample_count=trial.sample_count)
 
 
-def _trial_read(app_state: Any, runtime: Runtime, store: Store) -> TrialSummary | None:
-    """The current trial, or the one last read while the database fails or has not answered in STATE_READ_WAIT_S.
+@dataclass(frozen=True)
+class _Stored:
+    """What the state document reads from the database: the current trial, and the active preset as stored."""
+
+    trial: TrialSummary | None = None
+    preset: tuple[str, RigParams] | None = None
+
+
+def _read_stored(app_state: Any, runtime: Runtime, store: Store) -> _Stored:
+    """The current trial, and the active preset as the store has it now: another station may have replaced
+    it (then ``modified`` compares with its new parameters) or deleted it (then it is forgotten)."""
+    preset = None
+    if (name := active_preset_name(app_state)) is not None:
+        try:
+            preset = (name, store.get_preset(name))
+        except NotFoundError:
+            forget_preset(app_state, name)
+    return _Stored(_current_trial(runtime, store), preset)
+
+
+def _stored(app_state: Any, runtime: Runtime, store: Store) -> _Stored:
+    """:func:`_read_stored`, or what it last read while the database fails or has not answered in
+    STATE_READ_WAIT_S.
 
     Each read runs in a daemon thread of its own, and while one is unanswered no other starts: a database that
     hangs (a lab server that stopped answering; TCP does not notice for minutes) holds that one thread, not
@@ -68,46 +91,47 @@ def _trial_read(app_state: Any, runtime: Runtime, store: Store) -> TrialSummary 
     caller waits for it and then reads again.
     """
     deadline = time.monotonic() + STATE_READ_WAIT_S
-    last = getattr(app_state, "state_trial", None)
-    earlier: Future[TrialSummary | None] | None = getattr(app_state, "state_read", None)
+    last: _Stored = getattr(app_state, "state_stored", None) or _Stored()
+    earlier: Future[_Stored] | None = getattr(app_state, "state_read", None)
     if earlier is not None and not wait([earlier], timeout=STATE_READ_WAIT_S).done:
         return last
-    read: Future[TrialSummary | None] = Future()
+    read: Future[_Stored] = Future()
     app_state.state_read = read
 
     def run() -> None:
         try:
-            read.set_result(_current_trial(runtime, store))
+            read.set_result(_read_stored(app_state, runtime, store))
         except BaseException as exc:  # noqa: BLE001 - handed to the caller, which decides
             read.set_exception(exc)
 
     threading.Thread(target=run, name="state-read", daemon=True).start()
     try:
-        trial = app_state.state_trial = read.result(timeout=max(deadline - time.monotonic(), 0.0))
+        stored = app_state.state_stored = read.result(timeout=max(deadline - time.monotonic(), 0.0))
     except (StorageError, TimeoutError):
         return last
-    return trial
+    return stored
 
 
 def current_state(app_state: Any, runtime: Runtime, store: Store) -> StatePublic:
     """The state document now.
 
-    While the database fails, the trial is the last one read: the page keeps its controls and says what is
+    While the database fails, the trial and the preset are the last ones read: the page keeps its controls and says what is
     wrong from ``/api/health`` (a 503 here once made it say the rig server was unreachable).
     """
     snap = runtime.snapshot()
     params = runtime.params
     progress = runtime.calibration_progress
-    trial = _trial_read(app_state, runtime, store)
+    stored = _stored(app_state, runtime, store)
     return StatePublic(
         boot_id=_boot_id(app_state),
         push_n=runtime.push_n,
         operator_mode=params.operator.mode,
-        trial=trial,
+        trial=stored.trial,
         phase=snap.phase if snap is not None else "no_contact",
         fracture=snap.fracture if snap is not None else False,
         calibration=CalibrationHealth(running=progress is not None, progress=progress or 0.0),
-        preset=active_preset(app_state, runtime),
+        preset=(PresetState(name=stored.preset[0], modified=params != stored.preset[1])
+                if stored.preset is not None else None),
         redesign=redesign_health(runtime),
         params_version=hashlib.sha1(params.model_dump_json().encode()).hexdigest()[:16],
         safety=snap.safety if snap is not None else "starting",

@@ -144,3 +144,24 @@ def test_the_state_answers_while_the_database_hangs(fresh_client: TestClient,
     monkeypatch.setattr(store, "list_trials", real)
     newer = c.post("/api/trials", json={"subject": "after"}).json()
     assert wait_until(lambda: c.get("/api/state").json()["trial"]["id"] == newer["id"], timeout_s=5)
+
+
+def test_the_active_preset_follows_another_stations_replace_and_delete(store_url: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """In a lab the presets are shared: another station's change of the active preset once went unseen here."""
+    from sinusim.server.app import create_app
+    from sinusim.server.storage import open_store
+    from tests.server.conftest import make_settings
+
+    other = open_store(store_url, station="rig-b")
+    with TestClient(create_app(make_settings(tmp_path, store=store_url, station="rig-a"))) as c:
+        assert c.put("/api/presets/shared", headers=AUTH).status_code == 200
+        assert state(c)["preset"] == {"name": "shared", "modified": False}
+        mine = other.get_preset("shared")
+        other.put_preset("shared", mine.model_copy(update={"tissue": mine.tissue.model_copy(
+            update={"surface_position_mm": mine.tissue.surface_position_mm - 2.0})}))
+        assert state(c)["preset"] == {"name": "shared", "modified": True}  # this station's params are not it now
+        other.delete_preset("shared")
+        assert state(c)["preset"] is None
+        other.put_preset("shared", mine)  # saved again later: not active here until loaded
+        assert state(c)["preset"] is None
+    other.close()
