@@ -68,6 +68,11 @@ class HapticDevice(Protocol):
 
     def command_force(self, newtons: float) -> None: ...
 
+    @property
+    def force_limit_n(self) -> float:
+        """The largest force magnitude the device outputs, whatever it is asked for [N]."""
+        ...
+
 
 @runtime_checkable
 class ForceSensor(Protocol):

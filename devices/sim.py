@@ -212,6 +212,10 @@ class SimHapticDevice(_RigView):
     def output_force_n(self) -> float:
         return self._rig._motor_n
 
+    @property
+    def force_limit_n(self) -> float:
+        return self._rig.limiter.limit_n
+
 
 class SimForceSensor(_RigView):
     """``ForceSensor`` view of a ``SimRig``."""

@@ -305,7 +305,9 @@ class Runtime(RuntimeParams):
         dev_status, sen_status = device.state, sensor.state
         kind, reason = self._safety(dev_status, sen_status, sample)
         out = stack.step(reading.position_m, sample.force_n if kind in ("", "watchdog", "stopping") else 0.0)
-        u_max = stack.design.params.controller.u_max_n
+        # The device clamps to its own limit too (the Falcon 8 N, the simulated rig 10 N): applied here as well,
+        # the record holds the force the device outputs, not a larger one it was asked for.
+        u_max = min(stack.design.params.controller.u_max_n, device.force_limit_n)
         dt = min(t_s - self._last_t_s, 0.1) if self._last_t_s is not None else 0.0
         self._last_t_s = t_s
         slope = u_max * dt / self.config.ramp_s

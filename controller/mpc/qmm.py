@@ -71,7 +71,8 @@ class MpcParams(BaseModel):
                            json_schema_extra=ui(order=23, level="expert", source="eq 13"))
     u_max_n: float = Field(paper.FORCE_LIMIT_N, gt=0, le=20, title="Motor force limit",
                            description="The largest force the motor may apply to the trainee's hand, |u| <= u_max "
-                                       "[N] (eq 8).",
+                                       "[N] (eq 8); the device's own limit applies too (the Falcon 8 N, the "
+                                       "simulated rig 10 N).",
                            json_schema_extra=ui(order=3, unit="N", source="Section 4.2"))
     tail_bound_min_n: float = Field(
         0.2, gt=0, le=20, title="Smallest tail bound",

@@ -313,6 +313,11 @@ class FalconDevice:
             return self._homed
 
     @property
+    def force_limit_n(self) -> float:
+        """The limiter's bound on the force of each cycle [N]."""
+        return self._limiter.limit_n
+
+    @property
     def output_force_n(self) -> NDArray[np.float64]:
         """Force sent in the last cycle, after spring, clamp and ramp [N]."""
         with self._lock:

@@ -321,3 +321,22 @@ def test_a_sensor_slower_than_the_stale_limit_holds_the_force_instead_of_chatter
     assert max(held) == 0.0 and "sensor" in runtime.snapshot().safety  # type: ignore[union-attr]
     sensor.age_s = None
     assert wait_until(lambda: abs(runtime.snapshot().u_n) > 0.05, 2.0)  # type: ignore[union-attr]
+
+
+def test_the_command_and_its_record_stay_within_the_devices_own_limit(runtime: Runtime) -> None:
+    """A controller limit above the device's (10 N against the Falcon's 8 N) recorded forces never applied."""
+
+    class Limited(ControlledDevice):
+        force_limit_n = 1.5  # below the controller's 10 N
+
+    device = Limited(runtime._device)
+    runtime._device = device  # type: ignore[assignment]
+    runtime.set_push(8.0)
+    trial = runtime.store.create_trial(TrialCreate(subject="limit"), runtime.params)
+    runtime.start_trial(trial.id)
+    assert wait_until(lambda: len(device.commands) > 300, 5.0)
+    runtime.stop_trial(trial.id)
+    assert max(abs(c) for c in device.commands[50:]) == pytest.approx(1.5)  # it was asked for more
+    recorded = [row[4] for row in runtime.store.samples(trial.id)]
+    assert recorded and max(abs(u) for u in recorded) <= 1.5
+    assert max(abs(u) for u in recorded) == pytest.approx(1.5)
