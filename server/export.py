@@ -127,7 +127,8 @@ def _sample_schema() -> dict[str, Any]:
     props: dict[str, Any] = {}
     for name, unit in zip(SAMPLE_FIELDS, SAMPLE_UNITS):
         kind = "integer" if name == "region" else _JSON_TYPES.get(unit, "string")
-        props[name] = {"type": kind, "description": f"[{unit}]" if unit != "-" else name}
+        # Only the time is always there; force_n is null while the sensor had no fresh reading.
+        props[name] = {"type": kind if name == "t" else [kind, "null"], "description": f"[{unit}]" if unit != "-" else name}
     return {"type": "object", "title": "sinusim.Sample", "properties": props}
 
 

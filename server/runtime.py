@@ -27,6 +27,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import logging
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -263,6 +264,10 @@ class Runtime(RuntimeParams):
         self._watchdog_reason = reason
         self._event("watchdog", reason)
 
+    def _sensor_fresh(self, sen: DeviceStatus, sample: ForceSample) -> bool:
+        """Whether ``sample`` is a reading of the force now: the sensor is OK and the sample within the stale limit."""
+        return sen.state is DeviceState.OK and sample.seq > 0 and sample.age_s <= self.config.stale_sensor_s
+
     def _safety(self, dev: DeviceStatus, sen: DeviceStatus, sample: ForceSample) -> tuple[str, str]:
         """(kind, text) of the reason to hold zero force, ('', '') if force is allowed."""
         if self._stopping:
@@ -276,7 +281,7 @@ class Runtime(RuntimeParams):
             return "sensor_fault", f"force sensor {_status_text(sen)}"
         if sample.seq == 0:
             return "sensor_waiting", "force sensor: no sample yet"
-        if sen.state is not DeviceState.OK or sample.age_s > self.config.stale_sensor_s:
+        if not self._sensor_fresh(sen, sample):
             self._sensor_fresh_since = None
             return "sensor_stale", (f"force sensor stale: sample {sample.age_s * 1e3:.0f} ms old "
                                     f"(limit {self.config.stale_sensor_s * 1e3:.0f} ms)")
@@ -333,8 +338,12 @@ class Runtime(RuntimeParams):
         trial = self._trial
         t_rel = t_s - trial.t0_s if trial is not None else None
         self._solve_ms[index % self._solve_ms.shape[0]] = out.solve_ms
+        # The record holds the operator's force as measured: none (NULL) while the sensor has no fresh reading,
+        # not the 0 N the stack was given then, which would read as a release.
+        measured_n = sample.force_n if self._sensor_fresh(sen_status, sample) and math.isfinite(sample.force_n) else None
         task = trial.task if trial is not None else None
-        step = (task.step(t_rel, float(out.position_m), float(out.force_n), out.phase.value)
+        step = (task.step(t_rel, float(out.position_m), measured_n if measured_n is not None else math.nan,
+                          out.phase.value)
                 if task is not None and t_rel is not None else None)
         fracture_m = task.fracture_m if task is not None else None
         self._snapshot = RuntimeSnapshot(
@@ -351,7 +360,7 @@ class Runtime(RuntimeParams):
         )
         if trial is not None and t_rel is not None:
             self.writer.append_sample(trial.id, (
-                t_rel, float(out.position_m), float(out.reference_m), float(out.force_n), cmd,
+                t_rel, float(out.position_m), float(out.reference_m), measured_n, cmd,
                 float(out.u_requested_n), int(out.region), out.phase.value, float(out.tissue_force_n),
                 float(out.solve_ms), out.status,
             ))

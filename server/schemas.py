@@ -33,7 +33,8 @@ SAMPLE_FIELDS: tuple[str, ...] = (
 #: Unit of each ``SAMPLE_FIELDS`` column ("-" = dimensionless or text).
 SAMPLE_UNITS: tuple[str, ...] = ("s", "m", "m", "N", "N", "N", "-", "-", "N", "ms", "-")
 
-SampleRow = tuple[float, float, float, float, float, float, int, str, float, float, str]
+#: One recorded tick, as ``SAMPLE_FIELDS``; ``force_n`` is None while the sensor had no fresh reading.
+SampleRow = tuple[float, float, float, float | None, float, float, int, str, float, float, str]
 
 
 class _Strict(BaseModel):
@@ -122,7 +123,7 @@ class TrialMetrics(BaseModel):
     fracture_time_s: float | None = Field(description="Time of the first fractured sample [s].")
     fracture_force_n: float | None = Field(description="Operator force at the first fractured sample [N].")
     plunge_depth_mm: float | None = Field(description="Tool travel in the 300 ms after fracture [mm].")
-    peak_force_n: float = Field(description="Largest operator force [N].")
+    peak_force_n: float | None = Field(description="Largest operator force measured [N].")
     solve_ms_median: float | None = Field(description="Median controller solve time [ms].")
     solve_ms_p99: float | None = Field(description="99th percentile controller solve time [ms].")
     fallbacks: int = Field(description="Steps where the MPC fell back to the last feasible law.")

@@ -102,7 +102,7 @@ def compute_metrics(
         fracture_time_s=t_f,
         fracture_force_n=f_f,
         plunge_depth_mm=plunge,
-        peak_force_n=float(np.max(f)),
+        peak_force_n=float(np.nanmax(f)) if np.isfinite(f).any() else math.nan,  # NaN: no fresh reading
         solve_ms_median=float(np.median(finite_sm)) if finite_sm.size else math.nan,
         solve_ms_p99=float(np.percentile(finite_sm, 99)) if finite_sm.size else math.nan,
         fallbacks=int(sum(1 for s in status if s.startswith("fallback"))),

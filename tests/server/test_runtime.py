@@ -340,3 +340,32 @@ def test_the_command_and_its_record_stay_within_the_devices_own_limit(runtime: R
     recorded = [row[4] for row in runtime.store.samples(trial.id)]
     assert recorded and max(abs(u) for u in recorded) <= 1.5
     assert max(abs(u) for u in recorded) == pytest.approx(1.5)
+
+
+def test_a_stale_sensor_is_recorded_as_no_reading_not_as_zero_newtons(runtime: Runtime) -> None:
+    """A stale spell recorded 0 N measured, which reads as the trainee letting go."""
+    from sinusim.server.export import iter_csv
+
+    sensor = ControlledSensor(runtime._sensor)
+    runtime._sensor = sensor  # type: ignore[assignment]
+    runtime.set_push(3.0)
+    trial = runtime.store.create_trial(TrialCreate(subject="stale"), runtime.params)
+    runtime.start_trial(trial.id)
+    time.sleep(0.4)
+    sensor.age_s = 0.5
+    assert wait_until(lambda: "stale" in runtime.snapshot().safety, 1.0)  # type: ignore[union-attr]
+    time.sleep(0.2)
+    sensor.age_s = None
+    time.sleep(0.4)
+    runtime.stop_trial(trial.id)
+    rows = runtime.store.samples(trial.id)
+    force = [r[3] for r in rows]
+    missing = [i for i, f in enumerate(force) if f is None]
+    assert len(missing) >= 20  # ~40 ticks at 200 Hz
+    assert missing == list(range(missing[0], missing[-1] + 1))  # one stretch, the stale one
+    assert all(f is not None and f > 1.0 for f in force[missing[-1] + 1:][-20:])  # the push, read again
+    record = runtime.store.get_trial(trial.id)
+    assert record.metrics is not None and record.metrics.peak_force_n is not None and record.metrics.peak_force_n > 1.0
+    assert record.metrics.trainee is not None
+    lines = b"".join(iter_csv(rows)).decode().splitlines()
+    assert lines[2 + missing[0]].split(",")[3] == ""  # an empty cell in the export, not 0
