@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -93,8 +94,10 @@ def read_force_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     The header names a time column [s] (``TIME_COLUMNS``) and a force column [N] (``FORCE_COLUMNS``) in any
     order, case-insensitive; other columns, blank lines and ``#`` comment lines before the header (a trial
     export's units line) are ignored, as is a UTF-8 byte-order mark. A header split by ``;`` and not ``,``
-    (a spreadsheet in a decimal-comma locale) reads ``;`` as the separator and ``,`` as the decimal mark.
-    Values must be finite and the time strictly increasing. ``ProfileError`` names the file and line.
+    (a spreadsheet in a decimal-comma locale) reads ``;`` as the separator and ``,`` as the decimal mark, and
+    so does Excel's ``sep=;`` first line (``sep=X`` makes X the separator).
+    A row whose force cell is empty (a trial export's tick without a fresh sensor reading) is skipped. Values
+    must be finite and the time strictly increasing. ``ProfileError`` names the file and line.
     """
     path = Path(path)
     try:
@@ -107,8 +110,15 @@ def read_force_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     first = next((i for i, line in enumerate(lines) if line.strip() and not line.lstrip().startswith("#")), None)
     if first is None:
         raise ProfileError(f"{path}: empty file (expected a 't,force' header and rows)")
-    semicolon = ";" in lines[first] and "," not in lines[first]
-    reader = csv.reader(lines[first:], delimiter=";" if semicolon else ",")
+    # Excel's separator hint ("sep=;" as the first line, quoted or not) names the separator outright.
+    hint = re.fullmatch(r'"?sep=(.)"?', lines[first].strip(" "), flags=re.IGNORECASE)  # not strip(): sep=<tab>
+    if hint is not None:
+        first = next((i for i in range(first + 1, len(lines)) if lines[i].strip()), None)
+        if first is None:
+            raise ProfileError(f"{path}: only a 'sep=' line (expected a 't,force' header and rows)")
+    separator = hint.group(1) if hint is not None else None
+    semicolon = separator == ";" or (separator is None and ";" in lines[first] and "," not in lines[first])
+    reader = csv.reader(lines[first:], delimiter=separator or (";" if semicolon else ","))
     header = next(reader)
     names = [h.strip().lower() for h in header]
     t_col = next((names.index(n) for n in TIME_COLUMNS if n in names), None)
@@ -122,6 +132,8 @@ def read_force_csv(path: Path) -> tuple[NDArray[np.float64], NDArray[np.float64]
     for line_no, row in enumerate(reader, start=first + 2):
         if not row or all(not cell.strip() for cell in row):
             continue
+        if f_col < len(row) and not row[f_col].strip() and row[t_col:t_col + 1] and row[t_col].strip():
+            continue  # a trial export's tick without a fresh sensor reading: the replay holds the force before it
         try:
             cells = (row[t_col], row[f_col])
             t_s, force_n = (_number(c.replace(",", ".") if semicolon else c) for c in cells)

@@ -63,6 +63,10 @@ def test_extra_columns_and_blank_lines_are_accepted(tmp_path):
         "# units: s, N\n# another comment\nt,force\n0,1.5\n0.5,2.5\n",  # a trial export's units line
         "Time_s,Force_N,phase\n0,1.5,loading\n0.5,2.5,loading\n",
         "t;force\n0;1,5\n0,5;2,5\n",  # a decimal-comma locale
+        "\ufeffsep=;\nt;force;note\n0;1,5;a, b\n0,5;2,5;c\n",  # Excel's separator line, decimal commas
+        '"sep=,"\nt,force\n0,1.5\n0.5,2.5\n',  # the line quoted
+        "sep=\t\nt\tforce\n0\t1.5\n0.5\t2.5\n",  # tab-separated
+        "t,force_n\n0,1.5\n0.25,\n0.5,2.5\n",  # a trial export's tick without a fresh sensor reading
     ],
 )
 def test_spreadsheet_and_export_spellings_are_read(tmp_path, text):
