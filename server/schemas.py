@@ -377,6 +377,9 @@ class StorageHealth(BaseModel):
     url: str = Field(description="The store URL, without its password.")
     station: str = Field(description="This station's name.")
     pending_samples: int = Field(description="Samples queued or waiting for a retry.")
+    dropped_samples: int = Field(0, description="Samples not recorded since the server started (unwritable, or "
+                                                "the queue full while the database did not answer).")
+    dropped_events: int = Field(0, description="Trial events not recorded since the server started.")
 
 
 class TrialRef(BaseModel):

@@ -49,7 +49,8 @@ async def health(request: Request, runtime: RuntimeDep, store: StoreDep) -> Heal
                             reason=writer_problem if stored.reason and writer_problem.startswith(stored.reason)
                             else "; ".join(r for r in (stored.reason, writer_problem) if r),
                             engine=stored.engine,  # type: ignore[arg-type]
-                            url=stored.url, station=stored.station, pending_samples=runtime.writer.pending)
+                            url=stored.url, station=stored.station, pending_samples=runtime.writer.pending,
+                            dropped_samples=runtime.writer.dropped, dropped_events=runtime.writer.dropped_events)
     if tripped or faults or storage.state == "fault":
         overall = "fault"
     elif safety or runtime.redesign.state == "failed":

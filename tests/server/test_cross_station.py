@@ -80,6 +80,7 @@ def test_a_trial_deleted_under_the_writer_is_ended_and_the_next_one_records(stor
             assert "not recorded" in health["storage"]["reason"]
             assert runtime.writer._thread.is_alive()
             assert runtime.writer.dropped > 0
+            assert health["storage"]["dropped_samples"] == runtime.writer.dropped  # counted where a monitor reads
             assert runtime.snapshot().u_n is not None  # the loop runs on
             nxt = b.post("/api/trials", json={"subject": "next"}).json()["id"]
             assert b.post(f"/api/trials/{nxt}/start").status_code == 200
