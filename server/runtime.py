@@ -59,7 +59,7 @@ from sinusim.devices.sim import SensorDrivenRig, SimRig
 from sinusim.server.calibration import CalibrationFailed, CalibrationRecorder, arm_mismatch
 from sinusim.server.loop import ControlLoop, LoopStats
 from sinusim.server.profiles import ProfileUnavailable, load_operator_profile
-from sinusim.server.runtime_params import RuntimeParams
+from sinusim.server.runtime_params import RuntimeParams, check_step_time
 from sinusim.server.runtime_types import (
     ConflictError,
     RedesignStatus,
@@ -152,6 +152,7 @@ class Runtime(RuntimeParams):
         """Open the devices, design the stack (slow) and start the loop; raises on bad devices."""
         cfg = self.config
         design = design_stack(self._params, rate_hz=cfg.rate_hz)
+        check_step_time(design, cfg.rate_hz)
         haptic = make_haptic_device(cfg.device)
         external = make_force_sensor(cfg.force_sensor, data_dir=cfg.data_dir, stale_after_s=cfg.stale_sensor_s)
         if haptic is None:

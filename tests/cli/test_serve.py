@@ -94,3 +94,16 @@ def test_missing_falcon_exits_2_naming_the_fix(tmp_path: Path) -> None:
     errors = [line for line in proc.stderr.splitlines() if "ERROR" in line]
     assert len(errors) == 1 and "no Novint Falcon found" in errors[0] and "udev" in errors[0]
     assert "Traceback" not in proc.stderr
+
+
+def test_a_controller_too_slow_for_the_rate_exits_2_naming_the_fix(tmp_path: Path) -> None:
+    """The cvxpy reference takes tens of ms a step: at 1 kHz the rig would only ever hold the force at zero."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "sinusim.cli", "serve", "--rate", "1000", "--controller", "qmm-du",
+         "--port", str(free_port()), "--viser-port", "0", "--data-dir", str(tmp_path)],
+        capture_output=True, text=True, timeout=120, env={**os.environ, "SINUSIM_INSTRUCTOR_TOKEN": "t"},
+    )
+    assert proc.returncode == 2
+    errors = [line for line in proc.stderr.splitlines() if "ERROR" in line]
+    assert len(errors) == 1 and "qmm-du takes" in errors[0] and "1 ms tick of the 1000 Hz loop" in errors[0]
+    assert "--rate 200" in errors[0] and "Traceback" not in proc.stderr

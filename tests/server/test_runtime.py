@@ -369,3 +369,39 @@ def test_a_stale_sensor_is_recorded_as_no_reading_not_as_zero_newtons(runtime: R
     assert record.metrics.trainee is not None
     lines = b"".join(iter_csv(rows)).decode().splitlines()
     assert lines[2 + missing[0]].split(",")[3] == ""  # an empty cell in the export, not 0
+
+
+def test_a_design_too_slow_for_the_tick_is_refused_before_it_goes_online(runtime: Runtime,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """qmm-du-ipm at 1 kHz (2-3 ms a step here) was swapped in, the watchdog tripped and the force went to 0."""
+    import sinusim.server.runtime_params as rp
+    from sinusim.controller.stack import design_stack
+
+    def slow_design(params: RigParams, *, rate_hz: float) -> object:
+        design = design_stack(params, rate_hz=rate_hz)
+        fast_step = design.controller.step
+
+        def step(*a, **k):  # type: ignore[no-untyped-def]
+            time.sleep(0.006)  # longer than the 5 ms tick of the 200 Hz loop
+            return fast_step(*a, **k)
+
+        design.controller.step = step  # type: ignore[method-assign]
+        return design
+
+    monkeypatch.setattr(rp, "design_stack", slow_design)
+    trial = runtime.store.create_trial(TrialCreate(subject="slow"), runtime.params)
+    runtime.start_trial(trial.id)
+    assert runtime.update_group("controller", runtime.params.controller.model_copy(update={"u_max_n": 6.0})) == "redesigning"
+    assert wait_until(lambda: runtime.redesign.state == "failed", 10.0)
+    error = runtime.redesign.error
+    assert "pd takes 6." in error and "5 ms tick of the 200 Hz loop" in error and "qmm-du-rt" in error
+    assert runtime.params.controller.u_max_n == ControllerParams(name="pd").u_max_n  # the old design kept
+    time.sleep(0.2)
+    assert not runtime.loop_stats().watchdog_tripped and abs(runtime.snapshot().u_n) > 0.05  # type: ignore[union-attr]
+    done = runtime.stop_trial(trial.id)
+    assert any(e.kind == "redesign_failed" and "too long" in e.detail for e in done.events)
+    monkeypatch.undo()
+    # the same check at start: the rig refuses to start rather than hold the force at zero
+    with pytest.raises(ValueError, match="too long for the 5 ms tick"):
+        rp.check_step_time(slow_design(runtime.params, rate_hz=200.0), 200.0)  # type: ignore[arg-type]
+    rp.check_step_time(design_stack(runtime.params, rate_hz=200.0), 200.0)
