@@ -45,7 +45,6 @@ from sinusim.controller.stack import ControlStack, design_stack
 from sinusim.devices.base import (
     DeviceState,
     DeviceStatus,
-    ForceSample,
     ForceSensor,
     HapticDevice,
 )
@@ -60,6 +59,7 @@ from sinusim.server.calibration import CalibrationFailed, CalibrationRecorder, a
 from sinusim.server.loop import ControlLoop, LoopStats
 from sinusim.server.profiles import ProfileUnavailable, load_operator_profile
 from sinusim.server.runtime_params import RuntimeParams, check_step_time
+from sinusim.server.runtime_safety import RuntimeSafety, status_text
 from sinusim.server.runtime_types import (
     ConflictError,
     RedesignStatus,
@@ -78,10 +78,6 @@ from sinusim.server.storage import (
 )
 
 log = logging.getLogger(__name__)
-#: After a stale spell the force returns only once the samples have been fresh for this many stale limits: a
-#: sensor slower than the limit (9 Hz against 100 ms) once flipped stale/ok every sample, the force ramping up and
-#: down between -4.4 and +2.6 N with 54 safety events in 3 s.
-SENSOR_RECOVERY_STALE_LIMITS = 3.0
 T = TypeVar("T")
 
 
@@ -93,11 +89,7 @@ class _ActiveTrial:
     task: TaskProtocol | None = None  # followed in the loop thread only
 
 
-def _status_text(status: DeviceStatus) -> str:
-    return f"{status.state.value}" + (f" ({status.reason})" if status.reason else "")
-
-
-class Runtime(RuntimeParams):
+class Runtime(RuntimeParams, RuntimeSafety):
     """Owns the devices, the stack, the control loop and the trial being recorded.
 
     Parameters
@@ -265,36 +257,6 @@ class Runtime(RuntimeParams):
         self._watchdog_reason = reason
         self._event("watchdog", reason)
 
-    def _sensor_fresh(self, sen: DeviceStatus, sample: ForceSample) -> bool:
-        """Whether ``sample`` is a reading of the force now: the sensor is OK and the sample within the stale limit."""
-        return sen.state is DeviceState.OK and sample.seq > 0 and sample.age_s <= self.config.stale_sensor_s
-
-    def _safety(self, dev: DeviceStatus, sen: DeviceStatus, sample: ForceSample) -> tuple[str, str]:
-        """(kind, text) of the reason to hold zero force, ('', '') if force is allowed."""
-        if self._stopping:
-            return "stopping", "server stopping"
-        if self._watchdog_reason:
-            return "watchdog", f"watchdog: {self._watchdog_reason}"
-        if dev.state is not DeviceState.OK:
-            kind = "device_fault" if dev.state in (DeviceState.FAULT, DeviceState.DISCONNECTED) else "device_stale"
-            return kind, f"device {_status_text(dev)}"
-        if sen.state is DeviceState.FAULT:
-            return "sensor_fault", f"force sensor {_status_text(sen)}"
-        if sample.seq == 0:
-            return "sensor_waiting", "force sensor: no sample yet"
-        if not self._sensor_fresh(sen, sample):
-            self._sensor_fresh_since = None
-            return "sensor_stale", (f"force sensor stale: sample {sample.age_s * 1e3:.0f} ms old "
-                                    f"(limit {self.config.stale_sensor_s * 1e3:.0f} ms)")
-        if self._sensor_fresh_since is None:
-            self._sensor_fresh_since = self._tick_t_s
-        fresh_s = self._tick_t_s - self._sensor_fresh_since
-        recover_s = SENSOR_RECOVERY_STALE_LIMITS * self.config.stale_sensor_s
-        if self._safety_kind == "sensor_stale" and fresh_s < recover_s:  # hysteresis: see SENSOR_RECOVERY_STALE_LIMITS
-            return "sensor_stale", (f"force sensor back for {fresh_s * 1e3:.0f} ms: force returns after "
-                                    f"{recover_s * 1e3:.0f} ms of fresh samples")
-        return "", ""
-
     def _require_stack(self) -> ControlStack:
         """The stack, which exists from ``start()`` on (loop-thread callers only)."""
         if self._stack is None or self._device is None or self._sensor is None:
@@ -447,9 +409,9 @@ class Runtime(RuntimeParams):
         sensor = self.sensor_status()  # read once: the checks below judge one state, not two
         for what, status in (("device", self.device_status()), ("force sensor", sensor)):
             if status.state in (DeviceState.FAULT, DeviceState.DISCONNECTED):
-                return f"{what} {_status_text(status)}; fix it and try again"
+                return f"{what} {status_text(status)}; fix it and try again"
         if sensor.state in (DeviceState.CONNECTING, DeviceState.STALE):
-            return (f"the force sensor sends no readings ({_status_text(sensor)}); check its cable, port and baud "
+            return (f"the force sensor sends no readings ({status_text(sensor)}); check its cable, port and baud "
                     "rate, then try again")
         return ""
 

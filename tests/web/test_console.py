@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import DOCS_IMG, REPO, Console, Server, ServeProcess, pixels, set_operator
+from tests.web.conftest import DOCS_IMG, REPO, Console, Server, ServeProcess, pixels
 
 pytestmark = pytest.mark.browser
 
