@@ -170,7 +170,9 @@ class RuntimeParams:
         except Exception as exc:  # noqa: BLE001 - any design failure keeps the old design
             if gen == self._redesign_gen:
                 self._redesign_target = None
-                self.redesign = RedesignStatus("failed", 1.0, f"{type(exc).__name__}: {exc}"[:500])
+                # A ValueError is a design's own refusal, written for people; anything else is named by its type.
+                text = str(exc) if isinstance(exc, ValueError) else f"{type(exc).__name__}: {exc}"
+                self.redesign = RedesignStatus("failed", 1.0, text[:500])
                 self._event("redesign_failed", f"{exc}; kept controller {self._params.controller.name}")
                 log.warning("redesign failed, old design kept: %s", exc)
             return
