@@ -29,7 +29,7 @@ from sinusim.server.routes.health import redesign_health
 from sinusim.server.routes.presets import active_preset_name, forget_preset
 from sinusim.server.runtime import Runtime
 from sinusim.server.schemas import CalibrationHealth, PresetState, StatePublic, TrialSummary
-from sinusim.server.storage import NotFoundError, StorageError, Store
+from sinusim.server.storage import NotFoundError, RecordError, StorageError, Store
 
 router = APIRouter(tags=["state"])
 
@@ -78,6 +78,8 @@ def _read_stored(app_state: Any, runtime: Runtime, store: Store) -> _Stored:
             preset = (name, store.get_preset(name))
         except NotFoundError:
             forget_preset(app_state, name)
+        except RecordError:  # stored by a newer SinuSim, say: nothing to compare with, so not shown as active
+            pass
     return _Stored(_current_trial(runtime, store), preset)
 
 
@@ -115,8 +117,8 @@ def _stored(app_state: Any, runtime: Runtime, store: Store) -> _Stored:
 def current_state(app_state: Any, runtime: Runtime, store: Store) -> StatePublic:
     """The state document now.
 
-    While the database fails, the trial and the preset are the last ones read: the page keeps its controls and says what is
-    wrong from ``/api/health`` (a 503 here once made it say the rig server was unreachable).
+    While the database fails, the trial and the preset are the last ones read: the page keeps its controls and
+    says what is wrong from ``/api/health`` (a 503 here once made it say the rig server was unreachable).
     """
     snap = runtime.snapshot()
     params = runtime.params
@@ -131,7 +133,7 @@ def current_state(app_state: Any, runtime: Runtime, store: Store) -> StatePublic
         fracture=snap.fracture if snap is not None else False,
         calibration=CalibrationHealth(running=progress is not None, progress=progress or 0.0),
         preset=(PresetState(name=stored.preset[0], modified=params != stored.preset[1])
-                if stored.preset is not None else None),
+                if stored.preset is not None and stored.preset[0] == active_preset_name(app_state) else None),
         redesign=redesign_health(runtime),
         params_version=hashlib.sha1(params.model_dump_json().encode()).hexdigest()[:16],
         safety=snap.safety if snap is not None else "starting",

@@ -148,8 +148,11 @@ def test_the_state_answers_while_the_database_hangs(fresh_client: TestClient,
 
 def test_the_active_preset_follows_another_stations_replace_and_delete(store_url: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
     """In a lab the presets are shared: another station's change of the active preset once went unseen here."""
+    from sqlalchemy import update
+
     from sinusim.server.app import create_app
     from sinusim.server.storage import open_store
+    from sinusim.server.storage.tables import presets
     from tests.server.conftest import make_settings
 
     other = open_store(store_url, station="rig-b")
@@ -164,4 +167,9 @@ def test_the_active_preset_follows_another_stations_replace_and_delete(store_url
         assert state(c)["preset"] is None
         other.put_preset("shared", mine)  # saved again later: not active here until loaded
         assert state(c)["preset"] is None
+        assert c.post("/api/presets/shared/load", headers=AUTH).status_code == 200
+        with other.engine.begin() as conn:  # a record this version cannot read (a newer station's, say)
+            conn.execute(update(presets).where(presets.c.name == "shared").values(params={"tissue": "?"}))
+        r = c.get("/api/state")
+        assert r.status_code == 200 and r.json()["preset"] is None
     other.close()
