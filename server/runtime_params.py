@@ -19,13 +19,12 @@ from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import numpy as np
-from numpy.typing import NDArray
 from pydantic import BaseModel
 
 from sinusim.controller.assessment.protocol import expected_orbit_m
 from sinusim.controller.models.plant import ArmParams
 from sinusim.controller.params import REDESIGN_GROUPS, RigParams
-from sinusim.controller.simulation.closed_loop import TruePlant, substeps_per_tick
+from sinusim.controller.simulation.closed_loop import simulate
 from sinusim.controller.stack import ControlStack, StackDesign, design_stack
 from sinusim.devices.sim import SimRig
 from sinusim.server.runtime_types import ConflictError, RedesignStatus, RuntimeConfig
@@ -33,35 +32,19 @@ from sinusim.server.runtime_types import ConflictError, RedesignStatus, RuntimeC
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-#: A new design first runs this many ticks in simulation (the arm it assumes, a steady push), each
-#: ``ControlStack.step`` timed on this machine; the first STEP_TEST_WARMUP (cold starts, caches) are not judged.
+#: A new design first runs this many ticks in simulation (a steady push), each ``ControlStack.step`` timed on
+#: this machine; the first STEP_TEST_WARMUP (cold starts, caches) are not judged.
 STEP_TEST_TICKS, STEP_TEST_WARMUP = 30, 5
 STEP_TEST_PUSH_N = 3.0
-#: The share of the tick its median solve may take: beyond it the loop misses most deadlines, the watchdog trips
+#: The share of the tick its median step may take: beyond it the loop misses most deadlines, the watchdog trips
 #: after 20 in a row and the force is held at zero, so such a design is refused before it goes online.
 STEP_TEST_SHARE = 0.8
 
 
-def stack_step_ms(design: StackDesign) -> NDArray[np.float64]:
-    """Wall time of each ``ControlStack.step`` of ``design`` in STEP_TEST_TICKS simulated ticks [ms]."""
-    params = design.params
-    n_sub = substeps_per_tick(design.ts)
-    plant = TruePlant(params.controller.arm, substep_s=design.ts / n_sub)
-    plant.reset(params.operator.start_position_m)
-    stack = ControlStack(design, start_m=params.operator.start_position_m)
-    out = np.empty(STEP_TEST_TICKS)
-    for k in range(STEP_TEST_TICKS):
-        t0 = time.perf_counter()
-        u_n = stack.step(plant.position_m, STEP_TEST_PUSH_N).u_n
-        out[k] = (time.perf_counter() - t0) * 1e3
-        for _ in range(n_sub):
-            plant.substep(u_n + STEP_TEST_PUSH_N)
-    return out
-
-
 def check_step_time(design: StackDesign, rate_hz: float) -> None:
     """ValueError, naming the figures and the way out, if ``design`` cannot keep the ``rate_hz`` loop's ticks."""
-    median_ms = float(np.median(stack_step_ms(design)[STEP_TEST_WARMUP:]))
+    run = simulate(lambda _t: STEP_TEST_PUSH_N, STEP_TEST_TICKS * design.ts, params=design.params, design=design)
+    median_ms = float(np.median(run.step_ms[STEP_TEST_WARMUP:]))
     tick_ms = 1e3 / rate_hz
     if median_ms > STEP_TEST_SHARE * tick_ms:
         name = design.params.controller.name

@@ -12,6 +12,7 @@ held between samples. The control stack runs at Ts on what it measures.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -157,6 +158,7 @@ class SimResult:
     solve_ms: NDArray[np.float64]
     status: tuple[str, ...]
     cost_bound: NDArray[np.float64]
+    step_ms: NDArray[np.float64]  # wall time of each ControlStack.step, the controller's solve included [ms]
 
 
 ForceFn = Callable[[float], float]
@@ -191,7 +193,7 @@ def simulate(
     cell = LoadCell(params.operator, seed=seed)
     stack = ControlStack(design, start_m=start)
     steps = int(math.floor(duration_s / ts + 1e-9))
-    out = {k: np.zeros(steps) for k in ("t", "y", "r", "fm", "ft", "u", "ureq", "tf", "solve", "cost")}
+    out = {k: np.zeros(steps) for k in ("t", "y", "r", "fm", "ft", "u", "ureq", "tf", "solve", "cost", "step")}
     region = np.zeros(steps, dtype=np.int64)
     phase: list[str] = []
     status: list[str] = []
@@ -199,7 +201,9 @@ def simulate(
         t = k * ts
         f_true = operator_force(t)
         f_meas = cell.read(t, f_true)
+        t0 = time.perf_counter()
         s = stack.step(true_plant.position_m, f_meas)
+        out["step"][k] = (time.perf_counter() - t0) * 1e3
         for i in range(n_sub):
             true_plant.substep(s.u_n + operator_force(t + i * true_plant.h))
         out["t"][k], out["y"][k], out["r"][k] = t, s.position_m, s.reference_m
@@ -229,6 +233,7 @@ def simulate(
         solve_ms=out["solve"],
         status=tuple(status),
         cost_bound=out["cost"],
+        step_ms=out["step"],
     )
 
 
