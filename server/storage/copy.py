@@ -6,13 +6,15 @@ subject, station and time, an expert mark by its subject, a proficiency
 setting by its name, a trial by its station and creation time (to the
 microsecond; two trials created in the same microsecond pair off in id
 order), or, for a pending trial that a lab station has run since it was
-copied, by its creation time, subject and condition. A subject's name is normalised as the API does (``person_name``) and
-matched ignoring letter case (``same_person``), so "alice " joins the lab's
-"Alice", and the copied trials carry the lab's name. What the target already has is left alone (a lab's own
-proficiency rules are kept over a station's), so a second run
+copied, by its creation time, subject and condition. A subject's name is
+normalised as the API does (``person_name``) and matched ignoring letter
+case (``same_person``), so "alice " joins the lab's "Alice", and the copied
+trials carry the lab's name. What the target already has is left alone (a
+lab's own proficiency rules are kept over a station's), so a second run
 copies nothing. Each trial is copied with its events and samples in one
 transaction: an interrupted copy leaves whole trials only. Afterwards every
-trial's samples and events are counted on both sides.
+trial's samples and events are counted on both sides (not those of a pending
+trial run in the lab since: its samples are the run's).
 """
 
 from __future__ import annotations
