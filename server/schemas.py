@@ -116,6 +116,9 @@ class TrialMetrics(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     rmsd_percent: float | None = Field(description="100 RMS(position - reference) / reference range [%].")
+    rms_error_mm: float | None = Field(None, description="RMS(position - reference), the RMSD's numerator [mm].")
+    reference_span_mm: float | None = Field(
+        None, description="Range of the reference, the RMSD's denominator: a small one makes a large RMSD [mm].")
     max_abs_u: float = Field(description="Largest |u| commanded [N].")
     u_max: float = Field(description="Motor force bound u_max [N].")
     constraint_violations: int = Field(description="Steps with |u_requested| > u_max.")

@@ -1,7 +1,8 @@
 """Trial metrics, defined once for simulations, the server and the report.
 
 ``rmsd_percent`` = 100 * RMS(y - r) / (max r - min r) (our definition of the
-paper's Table 4 RMSD; see docs/REPRODUCTION.md).
+paper's Table 4 RMSD; see docs/REPRODUCTION.md); ``rms_error_mm`` and
+``reference_span_mm`` are its numerator and denominator.
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ class TrialMetrics:
     """Every metric of one run; NaN where undefined (e.g. no fracture)."""
 
     rmsd_percent: float
+    rms_error_mm: float
+    reference_span_mm: float
     max_abs_u: float
     u_max: float
     constraint_violations: int
@@ -95,6 +98,9 @@ def compute_metrics(
     finite_sm = sm[np.isfinite(sm)]
     return TrialMetrics(
         rmsd_percent=rmsd_percent(y, r),
+        # The RMSD's two parts: a trial that barely moved (a span of 0.05 mm) has a large RMSD from a tiny error.
+        rms_error_mm=float(np.sqrt(np.mean((y - r) ** 2)) * 1000.0),
+        reference_span_mm=float((np.max(r) - np.min(r)) * 1000.0),
         max_abs_u=float(np.max(np.abs(u))),
         u_max=float(u_max),
         constraint_violations=int(np.sum(np.abs(ureq) > u_max + VIOLATION_TOL_N)),

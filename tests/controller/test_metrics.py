@@ -55,3 +55,24 @@ def test_length_mismatch_raises():
     tr["phase"] = tr["phase"][:-1]
     with pytest.raises(ValueError, match="same length"):
         compute_metrics(**tr)
+
+
+def test_the_rmsd_comes_with_its_error_and_span_so_a_trial_that_barely_moved_reads_right():
+    m = compute_metrics(**_traces())  # 1 mm off a reference that spans 9.9 mm (20 mm/s for 0.495 s)
+    assert m.rms_error_mm == pytest.approx(1.0) and m.reference_span_mm == pytest.approx(9.9)
+    assert m.rmsd_percent == pytest.approx(100 * 1.0 / 9.9)
+    tr = _traces()
+    tr["reference_m"] = 5e-5 * np.sin(np.arange(200) / 10.0)  # a push too small to move the tool: 0.1 mm span
+    tr["position_m"] = tr["reference_m"] + 2e-6
+    still = compute_metrics(**tr)
+    assert still.rmsd_percent > 1.0 and still.rms_error_mm == pytest.approx(0.002)
+    assert still.reference_span_mm == pytest.approx(0.1, rel=0.01)
+
+
+def test_a_tick_without_a_force_reading_is_left_out_of_the_peak():
+    tr = _traces()
+    tr["force_n"] = tr["force_n"].copy()
+    tr["force_n"][60:80] = np.nan  # a stale sensor spell
+    assert compute_metrics(**tr).peak_force_n == 6.5
+    tr["force_n"][:] = np.nan
+    assert compute_metrics(**tr).to_dict()["peak_force_n"] is None
