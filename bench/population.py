@@ -44,7 +44,7 @@ import numpy as np
 
 from sinusim.controller.params import CONTROLLER_NAMES, ControllerParams, RigParams
 from sinusim.controller.simulation.closed_loop import SimResult, metrics_of, simulate
-from sinusim.controller.simulation.operators import OperatorSpec, draw_device, draw_population, operator_profile
+from sinusim.controller.simulation.operators import ARM_SPREAD, OperatorSpec, draw_device, draw_population, operator_profile
 from sinusim.controller.stack import (
     H2_DISTURBANCE_STEP_N,
     H2_FORCE_NOISE_N,
@@ -82,24 +82,26 @@ def run_metrics(res: SimResult) -> dict[str, float | int]:
     }
 
 
-def _key(seed: int, i: int, controller: str, model: str, formulation: str, rate_hz: float, plant: str) -> str:
+def _key(seed: int, i: int, controller: str, model: str, formulation: str, rate_hz: float, plant: str,
+         arm_spread: float = ARM_SPREAD) -> str:
     # The whole design input (controller and observer tuning, the disturbance observer's design constants) is in the
     # key, so a changed default never reuses a run made with the old one; the version moves when a rule does.
     design = f"{H2_FORCE_NOISE_N}|{H2_DISTURBANCE_STEP_N}|{H2_POSITION_NOISE_MM}|{RHO_EDGE_MARGIN}"
-    text = f"{seed}|{i}|{rate_hz:g}|{plant}|{rig_of(controller, model, formulation).model_dump_json()}|{design}|v6"
+    spread = f"|spread {arm_spread:g}" if arm_spread != ARM_SPREAD else ""  # the issue's population keeps its keys
+    text = f"{seed}|{i}|{rate_hz:g}|{plant}|{rig_of(controller, model, formulation).model_dump_json()}|{design}{spread}|v6"
     return hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
 @cache
-def population_of(n: int, seed: int) -> tuple[OperatorSpec, ...]:
+def population_of(n: int, seed: int, arm_spread: float = ARM_SPREAD) -> tuple[OperatorSpec, ...]:
     """The N operators of ``seed`` (cached per process)."""
-    return draw_population(n, seed)
+    return draw_population(n, seed, arm_spread=arm_spread)
 
 
 @cache
-def profile_of(n: int, seed: int, i: int):  # type: ignore[no-untyped-def]
+def profile_of(n: int, seed: int, i: int, arm_spread: float = ARM_SPREAD):  # type: ignore[no-untyped-def]
     """Operator ``i``'s force profile (cached per process)."""
-    return operator_profile(population_of(n, seed)[i])
+    return operator_profile(population_of(n, seed, arm_spread)[i])
 
 
 def rig_of(controller: str, model: str, formulation: str) -> RigParams:
@@ -114,13 +116,14 @@ def design_of(controller: str, model: str, formulation: str, rate_hz: float) -> 
     return design_stack(rig_of(controller, model, formulation), rate_hz=rate_hz, offline=True)
 
 
-def _one(job: tuple[int, int, int, str, str, str, float, str, str | None]) -> dict[str, Any]:
-    n, seed, i, controller, model, formulation, rate_hz, plant, cache_dir = job
-    path = Path(cache_dir) / f"{_key(seed, i, controller, model, formulation, rate_hz, plant)}.json" if cache_dir else None
+def _one(job: tuple[int, int, int, str, str, str, float, str, str | None, float]) -> dict[str, Any]:
+    n, seed, i, controller, model, formulation, rate_hz, plant, cache_dir, spread = job
+    key = _key(seed, i, controller, model, formulation, rate_hz, plant, spread)
+    path = Path(cache_dir) / f"{key}.json" if cache_dir else None
     if path is not None and path.exists():
         return json.loads(path.read_text())
-    spec = population_of(n, seed)[i]
-    prof = profile_of(n, seed, i)
+    spec = population_of(n, seed, spread)[i]
+    prof = profile_of(n, seed, i, spread)
     design = design_of(controller, model, formulation, rate_hz)
     t0 = time.perf_counter()
     res = simulate(prof.force_at, prof.duration_s, params=spec.rig_params(controller=design.params.controller),
@@ -174,9 +177,13 @@ def run_population(
     rate_hz: float = 200.0,
     workers: int = 1,
     cache_dir: Path | None = None,
+    arm_spread: float = ARM_SPREAD,
     progress: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Run the population benchmark; the result is JSON-ready (``table``, ``runs``, the settings)."""
+    """Run the population benchmark; the result is JSON-ready (``table``, ``runs``, the settings).
+
+    ``arm_spread`` draws the arms in 1 -/+ it around Table 3 instead of the issue's 0.3 (a robustness probe).
+    """
     if not (isinstance(n, int) and 1 <= n <= 10000):
         raise ValueError(f"population must be an integer within 1-10000, got {n!r}")
     for c in controllers:
@@ -193,7 +200,8 @@ def run_population(
     if cache_dir is not None:
         cache_dir.mkdir(parents=True, exist_ok=True)
     # Operator by operator, so that a run stopped part-way (its cache kept) has every controller on the same operators.
-    jobs = [(n, seed, i, c, m, formulation, float(rate_hz), pl, str(cache_dir) if cache_dir else None)
+    population_of(n, seed, arm_spread)  # a bad spread is refused here, before any worker starts
+    jobs = [(n, seed, i, c, m, formulation, float(rate_hz), pl, str(cache_dir) if cache_dir else None, float(arm_spread))
             for i in range(n) for pl in plants for c in controllers for m in models]
     t0 = time.perf_counter()
     rows: list[dict[str, Any]] = []
@@ -209,10 +217,12 @@ def run_population(
                 rows.append(r)
                 if progress is not None:
                     progress(f"{k}/{len(jobs)} {r['controller']}/{r['model']}/{r['plant']} op{r['operator']}: {r['rmsd_percent']:.2f} %")
-    ops = population_of(n, seed)
+    ops = population_of(n, seed, arm_spread)
     return {
         "population": n, "seed": seed, "formulation": formulation, "rate_hz": rate_hz, "plants": list(plants),
-        "command": f"sinusim bench --population {n} --seed {seed}" + (f" --plants {','.join(plants)}" if tuple(plants) != ("derived",) else ""),
+        "arm_spread": arm_spread,
+        "command": f"sinusim bench --population {n} --seed {seed}" + (f" --plants {','.join(plants)}" if tuple(plants) != ("derived",) else "")
+                   + (f" --arm-spread {arm_spread:g}" if arm_spread != ARM_SPREAD else ""),
         "operators_keep_pushing": int(sum("keeps-pushing" in o.tags for o in ops)),
         "wall_s": time.perf_counter() - t0,
         "table": summarise(rows),
@@ -222,7 +232,8 @@ def run_population(
 
 def format_population(res: dict[str, Any]) -> str:
     """The table as Markdown (the form docs/BENCHMARKS.md shows)."""
-    lines = [f"population {res['population']}, seed {res['seed']}, formulation {res['formulation']}, {res['rate_hz']:g} Hz "
+    lines = [f"population {res['population']}, seed {res['seed']}, arms 1 -/+ {res.get('arm_spread', ARM_SPREAD):g}, "
+             f"formulation {res['formulation']}, {res['rate_hz']:g} Hz "
              f"({res['operators_keep_pushing']} keep pushing after the fracture); {res['wall_s']:.0f} s",
              "", "| controller | model | plant | RMSD median % | p95 % | max % (op) | saturated % | force variation N/s | "
              "fallbacks /1000 | violations | TV at switches N |", "|---|---|---|---|---|---|---|---|---|---|---|"]

@@ -10,6 +10,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from sinusim.bench.population import format_population, run_population
+from sinusim.controller.simulation.operators import ARM_SPREAD
 from sinusim.bench.run import format_report, run, run_floor
 from sinusim.controller.params import CONTROLLER_NAMES
 
@@ -29,7 +30,8 @@ def _run(args: argparse.Namespace) -> int:
             pop = run_population(args.population, args.seed, controllers=args.controllers.split(",") if args.controllers else
                                  CONTROLLER_NAMES, models=args.models.split(","), plants=args.plants.split(","),
                                  formulation=args.formulation, workers=args.workers,
-                                 cache_dir=Path(args.cache) if args.cache else None, progress=progress)
+                                 cache_dir=Path(args.cache) if args.cache else None, arm_spread=args.arm_spread,
+                                 progress=progress)
         except ValueError as exc:
             print(f"sinusim bench: {exc}", file=sys.stderr)
             return 2
@@ -63,6 +65,8 @@ def _bound(args: argparse.Namespace, progress: Callable[[str], None]) -> int:
             raise ValueError("--bound needs --population N (and --seed S)")
         if len(controllers) != 1 or len(models) != 1:
             raise ValueError("--bound takes one controller (--controllers) and one model set (--models)")
+        if args.arm_spread != ARM_SPREAD:
+            raise ValueError("--bound runs the issue's population only: leave out --arm-spread")
         ops = [int(v) for v in args.bound.split(",")]
         res = run_bounds(args.population, args.seed, ops, controller=controllers[0], model=models[0],
                          formulation=args.formulation, progress=progress)
@@ -89,6 +93,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[ty
                         "default), device (a device drawn per operator, eq 3 +-30 %%), paper (eqs 35-37).")
     p.add_argument("--formulation", choices=["offset-free", "paper"], default="offset-free",
                    help="Controller formulation for --population (docs/CONTROLLER.md section 9).")
+    p.add_argument("--arm-spread", type=float, default=ARM_SPREAD, metavar="S",
+                   help=f"With --population: each arm parameter is Table 3's times a factor in 1 -/+ S (0-0.9; "
+                        f"default {ARM_SPREAD:g}, the issue's population; wider probes operators beyond it).")
     p.add_argument("--workers", type=int, default=1, help="Worker processes for --population (default 1).")
     p.add_argument("--cache", default=None, metavar="DIR", help="Store each --population run here and reuse it.")
     p.add_argument("--bound", default=None, metavar="OPS",

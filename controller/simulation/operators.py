@@ -164,20 +164,26 @@ def draw_operator(
     arm_factors: tuple[float, float, float, float, float] | None = None,
     indentation_rate_mm_min: float | None = None,
     start_depth_mm: float | None = None,
+    arm_spread: float = ARM_SPREAD,
 ) -> OperatorSpec:
     """One operator from ``seed``; any of skill, arm, rate and start may be given instead of drawn.
+
+    Each arm factor is drawn in 1 -/+ ``arm_spread`` (in [0, 0.9]); the same seed with another spread draws the
+    same operator otherwise.
 
     A drawn skill is uniform over reaction 0.05-0.35 s, rate CV 0-0.3 and
     firmness 0-1. A drawn start is pre-indented so that 1.5-3 s of loading
     remain before the fracture at the drawn rate.
     """
+    if not (isinstance(arm_spread, (int, float)) and 0.0 <= arm_spread <= 0.9):
+        raise ValueError(f"arm_spread must be within 0-0.9 (each arm parameter times 1 -/+ it), got {arm_spread!r}")
     rng = np.random.default_rng([int(seed), 0x5E1])
     if skill is None:
         skill = OperatorSkill(reaction_delay_s=float(rng.uniform(0.05, 0.35)), push_rate_cv=float(rng.uniform(0.0, 0.3)),
                               stop_firmness=float(rng.uniform(0.0, 1.0)), tremor_n=float(rng.uniform(0.005, 0.04)))
     else:
         rng.uniform(size=4)  # keep the rest of the draw the same whether or not the skill is given
-    factors = tuple(float(f) for f in rng.uniform(1 - ARM_SPREAD, 1 + ARM_SPREAD, 5))
+    factors = tuple(float(f) for f in rng.uniform(1 - arm_spread, 1 + arm_spread, 5))
     if arm_factors is not None:
         factors = tuple(float(f) for f in arm_factors)
         if len(factors) != 5:
@@ -227,15 +233,17 @@ def draw_operator(
                         cut_s=float(rng.uniform(0.3, 0.8)), tags=tuple(tags))
 
 
-def draw_population(n: int, seed: int, *, skill: OperatorSkill | None = None) -> tuple[OperatorSpec, ...]:
+def draw_population(n: int, seed: int, *, skill: OperatorSkill | None = None,
+                    arm_spread: float = ARM_SPREAD) -> tuple[OperatorSpec, ...]:
     """``n`` operators drawn from ``seed`` (operator i from the seed pair (seed, i)); same seed, same operators.
+    ``arm_spread`` widens or narrows the arms around Table 3 (``draw_operator``).
 
     At least a fifth of any population of five or more keeps pushing after the
     fracture (into the travel stop): the draws of the most infirm are made so.
     """
     if not (isinstance(n, int) and 1 <= n <= 10000):
         raise ValueError(f"n must be an integer within 1-10000, got {n!r}")
-    ops = [draw_operator(int(seed) * 100003 + i, skill=skill) for i in range(n)]
+    ops = [draw_operator(int(seed) * 100003 + i, skill=skill, arm_spread=arm_spread) for i in range(n)]
     need = n // 5 - sum("keeps-pushing" in o.tags for o in ops)
     if need > 0 and skill is None:
         rng = np.random.default_rng([int(seed), 0xF1])

@@ -43,6 +43,20 @@ def test_plants_the_model_does_not_know_are_reported_apart() -> None:
         run_population(2, 5, plants=("falcon",), **kw)  # type: ignore[arg-type]
 
 
+def test_a_wider_arm_spread_is_its_own_population_and_its_own_cache_entry(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    from sinusim.bench import population
+
+    kw = {"controllers": ("qmm-du-rt",), "models": ("derived",), "cache_dir": tmp_path}
+    base, wide = run_population(2, 5, **kw), run_population(2, 5, arm_spread=0.5, **kw)  # type: ignore[arg-type]
+    assert wide["arm_spread"] == 0.5 and wide["command"].endswith("--arm-spread 0.5")
+    assert wide["table"] != base["table"] and len(list(tmp_path.iterdir())) == 4  # not read from the narrow runs
+    assert "arms 1 -/+ 0.5" in format_population(wide)
+    assert population._key(5, 0, "qmm-du-rt", "derived", "offset-free", 200.0, "derived", 0.3) == \
+        population._key(5, 0, "qmm-du-rt", "derived", "offset-free", 200.0, "derived")  # the keys unchanged
+    with pytest.raises(ValueError, match="arm_spread"):
+        run_population(2, 5, arm_spread=1.0, **kw)  # type: ignore[arg-type]
+
+
 def test_bad_arguments_are_refused() -> None:
     with pytest.raises(ValueError, match="unknown controller"):
         run_population(2, 1, controllers=("lqg",))

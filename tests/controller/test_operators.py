@@ -39,6 +39,20 @@ def test_population_spans_arms_rates_and_shapes() -> None:
     assert sum("keeps-pushing" in o.tags for o in ops) >= 4
 
 
+def test_a_wider_arm_spread_draws_the_same_operators_with_wider_arms() -> None:
+    narrow, wide = draw_population(30, 3), draw_population(30, 3, arm_spread=0.5)
+    f = np.array([o.arm_factors for o in wide])
+    assert f.min() >= 0.5 and f.max() <= 1.5 and (f < 0.7).any() and (f > 1.3).any()
+    # the same draw scaled: factor - 1 grows by 0.5 / 0.3, and nothing else about the operators changes
+    g = np.array([o.arm_factors for o in narrow])
+    np.testing.assert_allclose(f - 1, (g - 1) * 0.5 / 0.3, atol=1e-12)
+    assert [o.indentation_rate_mm_min for o in wide] == [o.indentation_rate_mm_min for o in narrow]
+    assert [o.tags for o in wide] == [o.tags for o in narrow]
+    for bad in (-0.1, 0.95, float("nan")):
+        with pytest.raises(ValueError, match="arm_spread"):
+            draw_population(3, 3, arm_spread=bad)
+
+
 def test_a_drawn_device_is_seeded_within_its_spread_and_leaves_the_operators_alone() -> None:
     nominal = DeviceParams()
     devices = [draw_device(o.seed) for o in draw_population(20, 3)]
