@@ -23,6 +23,16 @@ Dropped lines, each counted in :class:`SerialSensorStats`: unparsable or
 non-ASCII (``garbage``), longer than ``max_line_bytes`` (``overlong``), NaN, inf
 or beyond ``max_abs_force_n`` (``out_of_range``), framed checksum mismatch
 (``checksum_errors``).
+
+A reading more than ``max_jump_n`` away from the last published one is held
+back until the next reading: if that one is within ``max_jump_n`` of it, the
+force really moved and the newer reading is published (one sample late); if it
+is back near the old value, the held one was a spike and is dropped
+(``spikes``). One spurious 5 N reading among steady 2 N ones once drove the
+motor from -2 to +10 N in a tick: the virtual tool followed the spike and the
+controller followed the tool. The fastest release the population models moves
+about 1 N per sample at 137 samples/s and 2 N at the framed 69, inside the gate;
+a faster real move is published one sample late, not lost.
 """
 
 from __future__ import annotations
@@ -48,6 +58,8 @@ PROTOCOLS: tuple[WireProtocol, ...] = ("ascii", "framed")
 DEFAULT_MAX_LINE_BYTES: int = 64
 #: Readings beyond this magnitude are dropped: rated capacity with 50 % margin [N].
 DEFAULT_MAX_ABS_FORCE_N: float = 1.5 * LOAD_CELL_CAPACITY_N
+#: A reading this far from the last published one waits for the next to confirm it [N] (module docstring).
+DEFAULT_MAX_JUMP_N: float = 2.5
 #: Framed sequence numbers wrap at this value.
 SEQ_MODULUS: int = 256
 
@@ -86,6 +98,7 @@ class SerialSensorStats:
     seq_gaps: int = 0
     reconnects: int = 0
     stale_fragments: int = 0  # a line cut by a silence longer than stale_after_s, dropped with what follows
+    spikes: int = 0  # a lone reading max_jump_n away from both its neighbours, dropped
     last_error: str = ""
 
 
@@ -136,6 +149,9 @@ class SerialForceSensor:
     max_abs_force_n : float or None
         Larger calibrated magnitudes are dropped as out of range [N]; ``None``
         disables the check (the ``calibrate`` command reads raw counts).
+    max_jump_n : float or None
+        A reading this far from the last published one waits for the next to
+        confirm it, else it is dropped as a spike [N]; ``None`` disables the gate.
     max_line_bytes : int
         Longest accepted line [bytes].
     backoff_initial_s, backoff_max_s : float
@@ -158,6 +174,7 @@ class SerialForceSensor:
         calibration: Calibration | None = None,
         stale_after_s: float = 0.050,
         max_abs_force_n: float | None = DEFAULT_MAX_ABS_FORCE_N,
+        max_jump_n: float | None = DEFAULT_MAX_JUMP_N,
         max_line_bytes: int = DEFAULT_MAX_LINE_BYTES,
         backoff_initial_s: float = 0.1,
         backoff_max_s: float = 2.0,
@@ -182,12 +199,15 @@ class SerialForceSensor:
             raise ValueError(f"max_line_bytes must be >= 1, got {max_line_bytes!r}")
         if max_abs_force_n is not None and not max_abs_force_n > 0:
             raise ValueError(f"max_abs_force_n must be > 0 N or None, got {max_abs_force_n!r}")
+        if max_jump_n is not None and not (math.isfinite(max_jump_n) and max_jump_n > 0):
+            raise ValueError(f"max_jump_n must be a finite force > 0 N or None, got {max_jump_n!r}")
         self.port = port
         self.baud = baud
         self.protocol: WireProtocol = protocol
         self.calibration = calibration if calibration is not None else Calibration.default()
         self.stale_after_s = float(stale_after_s)
         self.max_abs_force_n = max_abs_force_n
+        self.max_jump_n = max_jump_n
         self.max_line_bytes = max_line_bytes
         self.backoff_initial_s = float(backoff_initial_s)
         self.backoff_max_s = float(backoff_max_s)
@@ -205,6 +225,7 @@ class SerialForceSensor:
         self._serial: serial.SerialBase | None = None
         self._fault_reported = False
         self._last_seq: int | None = None
+        self._held: tuple[float, float, float] | None = None  # a jump waiting for the next reading: (t, N, counts)
 
     # --- ForceSensor -----------------------------------------------------------
 
@@ -320,6 +341,7 @@ class SerialForceSensor:
                 opened_before = True
                 self._serial = port
                 self._last_seq = None
+                self._held = None
                 self._link = _Link(
                     DeviceState.CONNECTING, f"waiting for data on {self.port}", time.monotonic()
                 )
@@ -394,11 +416,28 @@ class SerialForceSensor:
             if self._last_seq is not None and seq != (self._last_seq + 1) % SEQ_MODULUS:
                 self._count("seq_gaps")
             self._last_seq = seq
+        if not self._passes_jump_gate(t_now, force_n, counts):
+            return
         self._latest = (t_now, force_n, counts, self._latest[3] + 1)
         self._count("good")
         if self._link.state is not DeviceState.OK:
             self._link = _Link(DeviceState.OK, "", self._link.t_open)
             self._fault_reported = False
+
+    def _passes_jump_gate(self, t_now: float, force_n: float, counts: float) -> bool:
+        """Whether this reading is published now (module docstring); a held jump is confirmed or dropped here."""
+        held, self._held = self._held, None
+        if self.max_jump_n is None or self._latest[3] == 0:
+            return True
+        if held is not None and abs(force_n - held[1]) <= self.max_jump_n:
+            return True  # the force moved: this reading, which confirms it, goes out
+        if held is not None and abs(force_n - self._latest[1]) <= self.max_jump_n:
+            self._count("spikes")  # back where it was: the held reading was a spike
+            return True
+        if abs(force_n - self._latest[1]) > self.max_jump_n:
+            self._held = (t_now, force_n, counts)
+            return False
+        return True
 
     def _decode(self, line: bytes) -> tuple[float, int | None]:
         text = line.strip(b" \t")

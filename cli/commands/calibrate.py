@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
 
     # Raw counts are what is being calibrated, so no range check on them.
     sensor = SerialForceSensor(
-        spec.port, baud=spec.baud, protocol=spec.protocol, max_abs_force_n=None,
+        spec.port, baud=spec.baud, protocol=spec.protocol, max_abs_force_n=None, max_jump_n=None,
         stale_after_s=args.timeout_s,
     )
     sensor.open()

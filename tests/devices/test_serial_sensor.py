@@ -254,3 +254,26 @@ def test_constructor_rejects_bad_options():
         SerialForceSensor("/dev/null", stale_after_s=0.0)
     with pytest.raises(ValueError, match="backoff_max_s"):
         SerialForceSensor("/dev/null", backoff_initial_s=1.0, backoff_max_s=0.5)
+
+
+def test_a_lone_spike_is_dropped_and_a_real_step_is_published_one_sample_late(raw_pty, make_sensor):
+    """A 5 N reading among steady 2 N ones once drove the motor from -2 to +10 N in one tick."""
+    counts = TEST_CALIBRATION.counts
+    sensor = make_sensor(raw_pty.path, stale_after_s=10.0)
+    _wait_port_open(sensor)
+    raw_pty.write(b"%d\n%d\n" % (counts(2.1), counts(2.0)))
+    _wait_stat(sensor, "good", 2)
+    raw_pty.write(b"%d\n" % counts(5.0))  # the spike: held, never published
+    time.sleep(0.1)
+    assert sensor.latest().force_n == pytest.approx(2.0) and sensor.stats.good == 2
+    raw_pty.write(b"%d\n" % counts(2.0))  # back: the held reading was a spike
+    _wait_stat(sensor, "spikes", 1)
+    assert sensor.latest().force_n == pytest.approx(2.0) and sensor.stats.good == 3
+    raw_pty.write(b"%d\n" % counts(6.0))  # a real step: held until the next reading confirms it
+    time.sleep(0.1)
+    assert sensor.latest().force_n == pytest.approx(2.0)
+    raw_pty.write(b"%d\n" % counts(6.2))
+    _wait_stat(sensor, "good", 4)
+    assert sensor.latest().force_n == pytest.approx(6.2) and sensor.stats.spikes == 1
+    with pytest.raises(ValueError, match="max_jump_n"):
+        SerialForceSensor("/dev/null", max_jump_n=0.0)
