@@ -107,6 +107,10 @@ def _mean_finite(samples: Sequence[float], what: str) -> float:
     return math.fsum(values) / len(values)
 
 
+def _std(samples: Sequence[float], mean: float) -> float:
+    return math.sqrt(math.fsum((float(v) - mean) ** 2 for v in samples) / len(samples))
+
+
 def tare(samples: Sequence[float]) -> float:
     """Offset [counts]: the mean of readings taken with no load.
 
@@ -119,7 +123,7 @@ def tare(samples: Sequence[float]) -> float:
 
 
 def scale_from_known_mass(
-    samples: Sequence[float], mass_kg: float, offset: float
+    samples: Sequence[float], mass_kg: float, offset: float, *, tare_samples: Sequence[float] | None = None
 ) -> Calibration:
     """Calibration from readings [counts] with a known mass [kg] on the cell.
 
@@ -131,6 +135,9 @@ def scale_from_known_mass(
         The known mass [kg], > 0 and within the rated capacity.
     offset : float
         The tare offset [counts] from :func:`tare`.
+    tare_samples : sequence of float, optional
+        The readings the offset came from: held to the same noise test as the loaded ones (a cell touched or
+        swinging during the tare gives a wrong offset).
 
     Raises
     ------
@@ -148,10 +155,14 @@ def scale_from_known_mass(
         raise ValueError(
             f"readings did not change with the weight on ({span:+.2f} counts); is it on the cell?"
         )
-    noise = math.sqrt(math.fsum((float(v) - loaded) ** 2 for v in samples) / len(samples))
+    noise = _std(samples, loaded)
     if abs(span) < MIN_SPAN_TO_NOISE * noise:
         raise ValueError(f"the readings vary by {noise:.1f} counts (std) for a span of {span:+.1f} counts: too noisy "
                          "to scale on; hold the weight still, or use a heavier one")
+    if tare_samples is not None and abs(span) < MIN_SPAN_TO_NOISE * (tare_noise := _std(tare_samples, offset)):
+        raise ValueError(f"the readings with no load varied by {tare_noise:.1f} counts (std) for a span of "
+                         f"{span:+.1f} counts: the tare is not trustworthy; leave the cell untouched and still, "
+                         "and tare again")
     newtons_per_count = mass_kg * STANDARD_GRAVITY_N_PER_KG / span
     nominal = Calibration.default().newtons_per_count
     factor = abs(newtons_per_count) / nominal

@@ -125,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
         time.sleep(args.settle_s)
         loaded = _collect(sensor, args.samples, timeout_s=args.timeout_s)
         try:
-            calibration = scale_from_known_mass(loaded, args.mass_kg, offset)
+            calibration = scale_from_known_mass(loaded, args.mass_kg, offset, tare_samples=empty)
         except ValueError as exc:
             raise CliError(str(exc)) from exc
     finally:

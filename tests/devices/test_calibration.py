@@ -61,6 +61,15 @@ def test_scale_rejects_bad_input(samples, mass_kg, match):
         scale_from_known_mass(samples, mass_kg, 100.0)
 
 
+def test_a_tare_taken_while_the_cell_moved_is_refused():
+    still = [100.0, 101.0, 99.0, 100.0]
+    touched = [100.0, 160.0, 40.0, 100.0]  # std 42 counts, for a span of 400
+    loaded = [500.0, 501.0, 499.0]
+    assert scale_from_known_mass(loaded, 0.5, tare(still), tare_samples=still).offset_counts == pytest.approx(100.0)
+    with pytest.raises(ValueError, match="with no load varied by 42.4 counts"):
+        scale_from_known_mass(loaded, 0.5, tare(touched), tare_samples=touched)
+
+
 def test_tare_rejects_empty_and_calibration_validates():
     with pytest.raises(ValueError, match="no tare samples"):
         tare([])
