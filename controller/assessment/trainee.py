@@ -134,7 +134,8 @@ def compute_trainee_metrics(
                               fracture_t_s=nan, release_t_s=nan, **common)  # type: ignore[arg-type]
     t_f, f_f = float(ta[kf]), float(f[kf])
     after = slice(kf, None)
-    overshoot = max(0.0, float(np.nanmax(f[after])) - f_f)
+    # Unknown, not zero, when the sensor had no fresh reading at the fracture (a stale spell).
+    overshoot = max(0.0, float(np.nanmax(f[after])) - f_f) if math.isfinite(f_f) else nan
     plunge = max(0.0, float(np.nanmax(x[after]) - x[kf]) * MM_PER_M)
     t_r = proto.release_t_s if proto.release_t_s is not None else nan
     return TraineeMetrics(

@@ -139,3 +139,20 @@ def test_bad_input():
     proto = TaskProtocol(surface_position_m=SURFACE_M)
     proto.step(0.0, -0.015, 0.0, "no_contact")
     assert proto.step(math.nan, math.nan, math.inf, "no_contact").phase is TaskPhase.READY  # held, not raised
+
+
+def test_a_stale_spell_is_missing_data_not_a_release():
+    """A stale sensor is recorded as no reading (NaN here): not 0 N, which would end the trial as released."""
+    trace = textbook_trial()
+    t = np.asarray(trace["t"])
+    f = np.asarray(trace["force_n"], dtype=float).copy()
+    spell = (t >= 2.0) & (t < 2.6)  # loading, longer than the release hold
+    f[spell] = np.nan
+    m = metrics({**trace, "force_n": f})
+    assert m.status == "complete" and m.end_reason == "released"
+    assert m.fracture_force_n == pytest.approx(6.0) and m.peak_force_n == pytest.approx(6.5)
+    at_fracture = np.asarray(trace["force_n"], dtype=float).copy()
+    at_fracture[(t >= 3.99) & (t <= 4.01)] = np.nan
+    unknown = metrics({**trace, "force_n": at_fracture})
+    assert math.isnan(unknown.fracture_force_n) and math.isnan(unknown.overshoot_n)  # unknown, not 0
+    assert unknown.to_dict()["overshoot_n"] is None
