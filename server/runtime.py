@@ -31,7 +31,6 @@ import math
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import TypeVar
 
@@ -61,6 +60,7 @@ from sinusim.server.profiles import ProfileUnavailable, load_operator_profile
 from sinusim.server.runtime_params import RuntimeParams, check_step_time
 from sinusim.server.runtime_safety import RuntimeSafety, status_text
 from sinusim.server.runtime_types import (
+    ActiveTrial,
     ConflictError,
     RedesignStatus,
     RuntimeConfig,
@@ -79,14 +79,6 @@ from sinusim.server.storage import (
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
-
-
-@dataclass(frozen=True)
-class _ActiveTrial:
-    id: int
-    t0_s: float  # perf_counter time of its first tick [s]
-    started_at: datetime
-    task: TaskProtocol | None = None  # followed in the loop thread only
 
 
 class Runtime(RuntimeParams, RuntimeSafety):
@@ -124,7 +116,7 @@ class Runtime(RuntimeParams, RuntimeSafety):
         self._sensor: ForceSensor | None = None
         self._stack: ControlStack | None = None
         self._loop: ControlLoop | None = None
-        self._trial: _ActiveTrial | None = None
+        self._trial: ActiveTrial | None = None
         self._calibration: CalibrationRecorder | None = None
         self._calibrating = threading.Lock()  # one calibration at a time; a second request is refused
         self._watchdog_reason = ""
@@ -245,7 +237,7 @@ class Runtime(RuntimeParams, RuntimeSafety):
         except concurrent.futures.TimeoutError as exc:
             raise TimeoutError("the control loop did not take the command in time") from exc
 
-    def _event(self, kind: str, detail: str, *, trial: _ActiveTrial | None = None, t_s: float | None = None) -> None:
+    def _event(self, kind: str, detail: str, *, trial: ActiveTrial | None = None, t_s: float | None = None) -> None:
         """Queue an event for the running trial (no-op when none runs)."""
         trial = trial if trial is not None else self._trial
         if trial is None:
@@ -338,7 +330,7 @@ class Runtime(RuntimeParams, RuntimeSafety):
                 # A replayed profile has ended: the trial is complete, as if stopped.
                 self._end_in_loop(trial, "operator profile ended", t_s)
 
-    def _end_in_loop(self, trial: _ActiveTrial, detail: str, t_s: float) -> None:
+    def _end_in_loop(self, trial: ActiveTrial, detail: str, t_s: float) -> None:
         """Loop thread: stop recording ``trial`` now and close it as completed off the loop."""
         self._trial = None
         if self.rig is not None:
@@ -425,7 +417,7 @@ class Runtime(RuntimeParams, RuntimeSafety):
             self._loop.rearm_watchdog()
         self._allowed_n = 0.0
 
-    def _begin(self, trial_id: int, profile: Profile | None) -> _ActiveTrial:
+    def _begin(self, trial_id: int, profile: Profile | None) -> ActiveTrial:
         # The simulated tool goes back to rest in the same tick as the stack: reset from another thread,
         # the old stack would see the tool jump 65 mm for a few ticks, kick it, and the trial would start
         # with a +-6 N swing (measured).
@@ -439,10 +431,11 @@ class Runtime(RuntimeParams, RuntimeSafety):
         # The wall time of t = 0, the tick's wake-up: the resets above can take tens of ms on a loaded host, and
         # started_at + t must be the wall time of every sample and event.
         started_at = utc_now() - timedelta(seconds=max(time.perf_counter() - self._tick_t_s, 0.0))
-        self._trial = _ActiveTrial(trial_id, self._tick_t_s, started_at, task)
+        self._trial = ActiveTrial(trial_id, self._tick_t_s, started_at, task,
+                                  designs=[(0.0, params.controller.u_max_n, params.controller.name)])
         return self._trial
 
-    def _end(self, trial_id: int) -> _ActiveTrial | None:
+    def _end(self, trial_id: int) -> ActiveTrial | None:
         trial = self._trial
         if trial is None or trial.id != trial_id:
             return None
@@ -472,7 +465,7 @@ class Runtime(RuntimeParams, RuntimeSafety):
                     raise ConflictError(f"trial {trial_id} is {trial.state}, not running")
                 if trial.station != self.store.station:  # only that station records it: closing it here would not stop it
                     raise ConflictError(self.store.running_conflict(trial_id, trial.station))
-                active = _ActiveTrial(trial_id, time.perf_counter(), utc_now())  # detached already (a fault): settle
+                active = ActiveTrial(trial_id, time.perf_counter(), utc_now())  # detached already (a fault): settle
             self._event(kind, detail, trial=active, t_s=time.perf_counter())
             ended_at = utc_now()
             try:
@@ -482,12 +475,12 @@ class Runtime(RuntimeParams, RuntimeSafety):
                 raise
             return self.store.get_trial(trial_id)
 
-    def _finalize(self, trial: _ActiveTrial, state: str, kind: str, detail: str, t_s: float) -> None:
+    def _finalize(self, trial: ActiveTrial, state: str, kind: str, detail: str, t_s: float) -> None:
         """A finalize thread: the closing event, then the record closed (retried while the storage fails)."""
         self._event(kind, detail, trial=trial, t_s=t_s)
         self._settle_retrying(trial, state, utc_now())
 
-    def _settle_retrying(self, trial: _ActiveTrial, state: str, ended_at: datetime) -> None:
+    def _settle_retrying(self, trial: ActiveTrial, state: str, ended_at: datetime) -> None:
         while True:
             try:
                 with self._trial_lock:
@@ -503,14 +496,14 @@ class Runtime(RuntimeParams, RuntimeSafety):
                     return
                 time.sleep(1.0)  # the writer retries its batch meanwhile; the samples go first
 
-    def _settle(self, trial: _ActiveTrial, state: str, ended_at: datetime) -> None:
+    def _settle(self, trial: ActiveTrial, state: str, ended_at: datetime) -> None:
         """Flush the recorder, compute the metrics and close the record (never the loop thread)."""
         if not self.writer.flush():
             raise StorageError(self.writer.fault or "the sample writer did not commit in time")
         rows = self.store.samples(trial.id)
         # The parameters applied last, with the task the trial was followed by.
         params = self._params if trial.task is None else self._params.model_copy(update={"task": trial.task.params})
-        metrics = trial_metrics(rows, params, rate_hz=self.config.rate_hz)
+        metrics = trial_metrics(rows, params, rate_hz=self.config.rate_hz, designs=trial.designs)
         self.store.set_trial_state(trial.id, state, ended_at=ended_at, metrics=metrics)
         log.info("trial %d %s: %d samples", trial.id, state, len(rows))
 

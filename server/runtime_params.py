@@ -27,7 +27,7 @@ from sinusim.controller.params import REDESIGN_GROUPS, RigParams
 from sinusim.controller.simulation.closed_loop import simulate
 from sinusim.controller.stack import ControlStack, StackDesign, design_stack
 from sinusim.devices.sim import SimRig
-from sinusim.server.runtime_types import ConflictError, RedesignStatus, RuntimeConfig
+from sinusim.server.runtime_types import ActiveTrial, ConflictError, RedesignStatus, RuntimeConfig
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -67,6 +67,8 @@ class RuntimeParams:
     _redesign_gen: int
     _redesign_target: RigParams | None
     _orbit_m: float
+    _trial: ActiveTrial | None
+    _tick_t_s: float
 
     if TYPE_CHECKING:  # defined by Runtime (the loop thread's side)
         def _call_in_loop(self, fn: Callable[[], T], *, timeout_s: float = 2.0) -> T: ...
@@ -178,5 +180,7 @@ class RuntimeParams:
             update={"controller": design.params.controller, "observer": design.params.observer})
         stack.swap_design(dataclasses.replace(design, params=params))
         self._params = params
+        if (trial := self._trial) is not None:
+            trial.designs.append((self._tick_t_s - trial.t0_s, params.controller.u_max_n, params.controller.name))
         self._event("params", f"redesigned in {design_s:.2f} s: controller {params.controller.model_dump_json()}, "
                               f"observer {params.observer.model_dump_json()}")

@@ -6,14 +6,29 @@ telemetry hub, the scene) and the routes need not import the runtime.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 
+from sinusim.controller.assessment.protocol import TaskProtocol
 from sinusim.controller.params import RigParams
 
 
 class ConflictError(RuntimeError):
     """The request conflicts with the current state (HTTP 409)."""
+
+
+@dataclass(frozen=True)
+class ActiveTrial:
+    """The trial the loop records."""
+
+    id: int
+    t0_s: float  # perf_counter time of its first tick [s]
+    started_at: datetime
+    task: TaskProtocol | None = None  # followed in the loop thread only
+    #: (trial time [s], u_max [N], controller) of each design it ran with, from its start; appended by the loop
+    #: thread at a swap, so that its metrics judge each sample by the bound then in force.
+    designs: list[tuple[float, float, str]] = field(default_factory=list)
 
 
 @dataclass(frozen=True)

@@ -68,12 +68,16 @@ def compute_metrics(
     phase: Sequence[str],
     solve_ms: ArrayLike,
     status: Sequence[str],
-    u_max: float,
+    u_max: float | ArrayLike,
     controller: str,
     model: str,
     rate_hz: float,
 ) -> TrialMetrics:
-    """Metrics of a run from its per-step traces (SI units; phase strings as in TissuePhase)."""
+    """Metrics of a run from its per-step traces (SI units; phase strings as in TissuePhase).
+
+    ``u_max`` is the bound the requests are judged by: one value, or one per step (a bound changed during the
+    run); the metrics report the last.
+    """
     ta = np.asarray(t, dtype=float)
     y = np.asarray(position_m, dtype=float)
     r = np.asarray(reference_m, dtype=float)
@@ -85,6 +89,7 @@ def compute_metrics(
         raise ValueError("all traces must have the same length")
     if ta.size == 0:
         raise ValueError("no samples")
+    bound = np.broadcast_to(np.asarray(u_max, dtype=float), ta.shape)
     fractured = np.array([p == "fractured" for p in phase])
     detected = bool(fractured.any())
     if detected:
@@ -102,8 +107,8 @@ def compute_metrics(
         rms_error_mm=float(np.sqrt(np.mean((y - r) ** 2)) * 1000.0),
         reference_span_mm=float((np.max(r) - np.min(r)) * 1000.0),
         max_abs_u=float(np.max(np.abs(u))),
-        u_max=float(u_max),
-        constraint_violations=int(np.sum(np.abs(ureq) > u_max + VIOLATION_TOL_N)),
+        u_max=float(bound[-1]),
+        constraint_violations=int(np.sum(np.abs(ureq) > bound + VIOLATION_TOL_N)),
         fracture_detected=detected,
         fracture_time_s=t_f,
         fracture_force_n=f_f,

@@ -405,3 +405,26 @@ def test_a_design_too_slow_for_the_tick_is_refused_before_it_goes_online(runtime
     with pytest.raises(ValueError, match="too long for the 5 ms tick"):
         rp.check_step_time(slow_design(runtime.params, rate_hz=200.0), 200.0)  # type: ignore[arg-type]
     rp.check_step_time(design_stack(runtime.params, rate_hz=200.0), 200.0)
+
+
+def test_a_bound_changed_during_a_trial_judges_each_sample_by_the_bound_then(runtime: Runtime) -> None:
+    """u_max 10 -> 1.5 N mid-trial: the forces above 1.5 N from before the change were counted as violations."""
+    runtime.set_push(6.0)
+    trial = runtime.store.create_trial(TrialCreate(subject="bound"), runtime.params)
+    runtime.start_trial(trial.id)
+    assert wait_until(lambda: abs(runtime.snapshot().u_requested_n) > 3.0, 5.0)  # type: ignore[union-attr]
+    lowered = runtime.params.controller.model_copy(update={"u_max_n": 1.5})
+    assert runtime.update_group("controller", lowered) == "redesigning"
+    assert wait_until(lambda: runtime.redesign.state == "done", 10.0)
+    time.sleep(0.3)
+    done = runtime.stop_trial(trial.id)
+    rows = runtime.store.samples(trial.id)
+    assert max(abs(r[5]) for r in rows) > 3.0  # requests above the new bound, made under the old one
+    assert done.metrics is not None and done.metrics.u_max == 1.5
+    assert done.metrics.constraint_violations == 0 and done.metrics.controller == "pd"
+    from sinusim.server.scoring import trial_metrics
+
+    one_bound = trial_metrics(rows, runtime.params, rate_hz=200.0)  # what the record said before
+    assert one_bound is not None and one_bound.constraint_violations > 10
+    two = trial_metrics(rows, runtime.params, rate_hz=200.0, designs=[(0.0, 10.0, "pd"), (0.5, 10.0, "qmm-du-rt")])
+    assert two is not None and two.controller == "pd, then qmm-du-rt"
