@@ -66,13 +66,22 @@ def _prompt(message: str) -> str:
     return line.strip()
 
 
+#: Past the timeout, how long to wait for the outcome of an open still in progress, so that the error names it [s].
+OPEN_OUTCOME_WAIT_S = 2.0
+
+
 def _wait_ok(sensor: SerialForceSensor, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if sensor.state.state is DeviceState.OK:
+    while True:
+        state = sensor.state
+        if state.state is DeviceState.OK:
             return
+        now = time.monotonic()
+        # On a loaded machine the reader may not have tried the port yet: "opening PORT" says nothing of why.
+        opening = state.state is DeviceState.CONNECTING and state.reason.startswith("opening ")
+        if now >= deadline and not (opening and now < deadline + OPEN_OUTCOME_WAIT_S):
+            raise CliError(f"no data from {sensor.port}: {state.reason or state.state.value}")
         time.sleep(0.01)
-    raise CliError(f"no data from {sensor.port}: {sensor.state.reason or sensor.state.state.value}")
 
 
 def _collect(sensor: SerialForceSensor, n: int, *, timeout_s: float) -> list[float]:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import sys
+import time
 
 import pytest
 
@@ -183,3 +184,20 @@ def test_calibrate_cli_without_data(make_emulator, tmp_path, monkeypatch, capsys
     assert code == 2
     err = capsys.readouterr().err
     assert "no data from" in err and "samples" in err
+
+
+def test_calibrate_names_why_the_port_failed_even_when_the_open_is_slow(tmp_path, capsys, monkeypatch):
+    """On a loaded machine the 0.3 s timeout once ran out before the first open: the error said only 'opening'."""
+    import serial
+
+    real = serial.serial_for_url
+
+    def slow_open(url, *a, **k):  # type: ignore[no-untyped-def]
+        time.sleep(0.6)  # longer than the timeout below
+        return real(url, *a, **k)
+
+    monkeypatch.setattr(serial, "serial_for_url", slow_open)
+    assert main(["calibrate", "--data-dir", str(tmp_path), "--force-sensor", "serial:/nonexistent/tty",
+                 "--timeout-s", "0.3"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no data from /nonexistent/tty: cannot open" in err, err
