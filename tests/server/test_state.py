@@ -88,15 +88,20 @@ def test_every_parameter_has_a_label_for_people(client: TestClient) -> None:
     assert schema["$defs"]["ControllerParams"]["properties"]["arm_source"]["x-read-only"] is True
 
 
+def _trial_in_state(c: TestClient, subject: str) -> tuple[dict[str, Any], Any]:
+    """A new trial, read once into the state (the value a failing or hung database must leave shown), and the store."""
+    trial = c.post("/api/trials", json={"subject": subject}).json()
+    assert c.get("/api/state").json()["trial"]["id"] == trial["id"]
+    return trial, c.app.state.store  # type: ignore[attr-defined]
+
+
 def test_the_state_keeps_flowing_while_the_database_fails(fresh_client: TestClient,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """A 503 from /api/state made the page say the rig server was unreachable during a database outage."""
     from sinusim.server.storage import StorageError
 
     c = fresh_client
-    trial = c.post("/api/trials", json={"subject": "outage"}).json()
-    assert c.get("/api/state").json()["trial"]["id"] == trial["id"]
-    store = c.app.state.store  # type: ignore[attr-defined]
+    trial, store = _trial_in_state(c, "outage")
 
     def down(*_a, **_k):  # type: ignore[no-untyped-def]
         raise StorageError("connection refused")
@@ -116,9 +121,7 @@ def test_the_state_answers_while_the_database_hangs(fresh_client: TestClient,
     from sinusim.server.routes.state import STATE_READ_WAIT_S
 
     c = fresh_client
-    trial = c.post("/api/trials", json={"subject": "hang"}).json()
-    assert c.get("/api/state").json()["trial"]["id"] == trial["id"]
-    store = c.app.state.store  # type: ignore[attr-defined]
+    trial, store = _trial_in_state(c, "hang")
     release = threading.Event()
     calls: list[float] = []
     real = store.list_trials
