@@ -74,6 +74,8 @@ def test_a_trial_deleted_under_the_writer_is_ended_and_the_next_one_records(stor
             with store.engine.begin() as conn:
                 conn.execute(delete(trials).where(trials.c.id == doomed))
             assert wait_until(lambda: runtime.active_trial_id is None, 5.0), "the trial was not ended"
+            # rows of the deleted trial still queued are dropped after it ends: read health once they are gone
+            assert wait_until(lambda: runtime.writer.pending == 0, 5.0)
             health = b.get("/api/health").json()
             assert health["status"] == "fault" and health["storage"]["state"] == "fault"
             assert f"trial {doomed}" in health["storage"]["reason"]

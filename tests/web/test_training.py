@@ -29,8 +29,9 @@ TRIAL_END_MS = 40_000
 #: The fracture marker's colour on the plots (markers.js) and the felt force's (app.js).
 MARKER_RGB = (197, 48, 48)
 FELT_RGB = (124, 58, 237)
-#: The expert holds on this long after seeing the fracture: slower than the trainee's quick release below.
-EXPERT_DELAY_S = 0.1
+#: The expert holds on this long after seeing the fracture: slower than the trainee's quick release below, by more
+#: than the test's polls of the API can stall on a loaded box (0.43 s seen), yet far quicker than a 4 N/s release.
+EXPERT_DELAY_S = 0.5
 
 
 def open_page(browser: Any, server: Server, width: int, height: int) -> tuple[Any, Any, Console]:
