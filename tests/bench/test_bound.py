@@ -35,7 +35,7 @@ def test_the_bound_is_below_the_closed_loop_and_grows_as_the_free_moves_start_la
 
 
 def test_run_bounds_table_and_refusals(capsys: pytest.CaptureFixture[str]) -> None:
-    res = run_bounds(2, 5, [1], controller="qmm-du-rt", model="derived")
+    res = run_bounds(2, 17, [1], controller="qmm-du-rt", model="derived")  # a 2.3 s run: the bounds are dense solves
     row = res["rows"][0]
     assert row["clairvoyant_percent"] <= min(row["from_before_turn_percent"].values()) + 1e-6
     assert row["from_before_turn_percent"]["50"] <= row["from_before_turn_percent"]["0"] + 1e-6 <= row["rmsd_percent"] * 1.02

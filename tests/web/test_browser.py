@@ -92,6 +92,10 @@ def test_trial_to_fracture_with_keys_then_export(
     wide: tuple[Any, Console], interactive: Server, screenshots: Path, tmp_path: Path
 ) -> None:
     page, console = wide
+    # The test stops the trial itself after the scene has drawn, which can take 30 s on a loaded box: past the
+    # task's 30 s limit the trial would end by itself first and Stop would be disabled.
+    task = interactive.request("GET", "/api/params")["task"]
+    interactive.request("PUT", "/api/params/task", {**task, "timeout_s": 120.0}, auth=True)
     page.select_option("#session-subject", "__new__")
     page.fill("#new-subject-name", SUBJECT)
     page.click("#btn-add-subject")
@@ -157,6 +161,7 @@ def test_trial_to_fracture_with_keys_then_export(
     assert dl.value.suggested_filename == f"sinusim_trial_{trial_id}.zip"
     page.screenshot(path=str(screenshots / "instructor-1280.png"), full_page=True)
     assert console.unexpected() == []
+    interactive.request("PUT", "/api/params/task", task, auth=True)
 
 
 def test_instructor_params_validation_and_delete(narrow: tuple[Any, Console], interactive: Server, screenshots: Path) -> None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import io
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -258,6 +259,11 @@ def test_pass_and_fail_against_an_expert_then_curve_and_cohort(browser: Any, rig
             for bound in (spec["lower"], spec["upper"]):
                 assert bound is None or low <= bound <= high, (spec["key"], bound, low, high)
         assert page.text_content("#curve-grid figure[data-metric='reaction_time_s'] .readout-x") == "last trial 3:"
+        # The readout says the last value and its verdict once, not a "fail -" beside a pass.
+        readout = page.inner_text("#curve-grid figure[data-metric='reaction_time_s'] .readout")
+        assert "pass" in readout and "fail" not in readout and readout.count(" s") == 1, readout
+        steadiness = page.inner_text("#curve-grid figure[data-metric='indentation_rate_cv'] .readout")
+        assert re.search(r"value\s+\d+\.\d+\s+(pass|fail)$", steadiness.strip()), steadiness  # no "-" as its unit
         page.locator(".curve-card").screenshot(path=str(DOCS_IMG / "learning-curve.png"))
 
         desk.click("#tab-instructor")  # re-reads the cohort

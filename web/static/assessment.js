@@ -116,8 +116,8 @@ function curvePlot(spec) {
       if (t.lower != null) y.push({ value: t.lower, color: "#b7791f", dash: [5, 3], width: 1.5 });
       return { y };
     }),
-    series: [{ label: "value", unit: spec.unit, color: "#5f6673", points: true }, { label: "pass", unit: spec.unit, color: "#1e7b45", points: true, width: 0 },
-      { label: "fail", unit: spec.unit, color: "#c0392b", points: true, width: 0 }],
+    series: [{ label: "value", unit: spec.unit === "-" ? "" : spec.unit, color: "#5f6673", points: true }, { label: "pass", color: "#1e7b45", points: true, width: 0, mark: true },
+      { label: "fail", color: "#c0392b", points: true, width: 0, mark: true }],
   });
   entry.plot.nowWord = "last";
   ctx.curvePlots.set(spec.key, entry);

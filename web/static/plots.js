@@ -5,11 +5,13 @@
 //   plotControls(bar, views)          Pause/Resume and Reset-zoom buttons for a set of views
 //   PALETTE                           colours for N series (distinct, readable on white)
 //
-// opts: { title, xLabel, yLabel, series: [{ label, unit, color, width, dash, points }],
+// opts: { title, xLabel, yLabel, series: [{ label, unit, color, width, dash, points, mark }],
 //         xRange: [lo, hi], yRange: [lo, hi], yInclude, integerX, height, hooks }
 // xRange / yRange are the fixed default ranges: the axis shows at least that span and grows
 // (autoscale) only when the data leave it, so sensor noise at rest is not blown up to full scale.
 // yInclude() returns values the y axis must also show (a threshold line beside the data).
+// A `mark` series re-draws points of another in its colour (pass / fail): its readout item is its label alone,
+// shown only where it has a point ("value 6.01 mm · pass", not "pass 6.01 mm · fail –").
 // PlotView: { plot, setData(data), pause(), resume(), paused, zoomed, resetZoom(), destroy(), el,
 //   nowWord (the readout's word for the latest x, "now" unless set) }.
 // Each view shows its legend as a readout line: the values under the cursor (mouse, or the
@@ -85,6 +87,7 @@ function buildReadout(view, series, xLabel, xUnit) {
   const where = document.createElement("span");
   where.className = "readout-x";
   line.append(where);
+  const items = [];
   const values = series.map((s, i) => {
     const item = document.createElement("span");
     item.className = "readout-item";
@@ -93,11 +96,12 @@ function buildReadout(view, series, xLabel, xUnit) {
     swatch.style.background = s.color ?? PALETTE[i % PALETTE.length];
     if (s.dash) swatch.classList.add("dashed");
     const value = document.createElement("b");
-    item.append(swatch, `${s.label} `, value);
+    item.append(swatch, s.mark ? s.label : `${s.label} `, value);
     line.append(item);
+    items.push(item);
     return value;
   });
-  view.readout = { line, where, values, series, xLabel, xUnit };
+  view.readout = { line, where, items, values, series, xLabel, xUnit };
   return line;
 }
 
@@ -221,7 +225,11 @@ export function linePlot(el, opts) {
     const hover = v.plot.cursor.idx;
     const idx = hover != null && hover >= 0 ? hover : lastFinite(data[0]);
     r.where.textContent = idx < 0 ? "" : `${hover != null && hover >= 0 ? "at" : v.nowWord ?? "now"} ${r.xLabel.replace(/ \[.*\]$/, "")} ${opts.integerX ? String(data[0][idx]) : valueText(data[0][idx], r.xUnit)}:`;
-    r.values.forEach((b, i) => (b.textContent = valueText(idx < 0 ? null : data[i + 1][idx], r.series[i].unit)));
+    r.values.forEach((b, i) => {
+      const value = idx < 0 ? null : data[i + 1][idx];
+      if (!r.series[i].mark) b.textContent = valueText(value, r.series[i].unit);
+      else r.items[i].hidden = value == null || !Number.isFinite(value);
+    });
   };
   return view;
 }
