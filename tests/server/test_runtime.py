@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -394,7 +395,9 @@ def test_a_design_too_slow_for_the_tick_is_refused_before_it_goes_online(runtime
     assert runtime.update_group("controller", runtime.params.controller.model_copy(update={"u_max_n": 6.0})) == "redesigning"
     assert wait_until(lambda: runtime.redesign.state == "failed", 10.0)
     error = runtime.redesign.error
-    assert error.startswith("pd takes 6.") and "5 ms tick of the 200 Hz loop" in error and "qmm-du-rt" in error
+    took = re.match(r"pd takes (\d+\.\d) ms a step", error)  # 6 ms of sleep, or more on a loaded host
+    assert took and float(took.group(1)) >= 6.0, error
+    assert "5 ms tick of the 200 Hz loop" in error and "qmm-du-rt" in error
     assert runtime.params.controller.u_max_n == ControllerParams(name="pd").u_max_n  # the old design kept
     time.sleep(0.2)
     assert not runtime.loop_stats().watchdog_tripped and abs(runtime.snapshot().u_n) > 0.05  # type: ignore[union-attr]

@@ -244,6 +244,33 @@ def test_plots_have_fixed_ranges_pause_zoom_and_a_readout(wide: tuple[Any, Conso
     assert console.unexpected() == []
 
 
+def test_phase_and_fracture_labels_sit_inside_their_band_and_plot(wide: tuple[Any, Console]) -> None:
+    """The labels were drawn with the alignment uPlot's axes left on the canvas (right): "approach" was cut off at
+    the plot's left edge and each phase's name stood in the phase before it."""
+    page, _ = wide
+    drawn = page.evaluate("""async () => {
+        const { markersPlugin } = await import("/static/markers.js");
+        const ctx = document.createElement("canvas").getContext("2d");
+        const calls = [];
+        const fill = ctx.fillText.bind(ctx);
+        ctx.fillText = (text, x, y) => { calls.push({ text, x, width: ctx.measureText(text).width, align: ctx.textAlign }); fill(text, x, y); };
+        ctx.textAlign = "right";
+        const u = { ctx, bbox: { left: 50, top: 0, width: 400, height: 100 }, valToPos: (v) => 50 + 100 * v };
+        const plugin = markersPlugin(() => ({ bands: [{ from: 0, to: 1, label: "approach", color: "#eee" },
+                                                      { from: 1, to: 3, label: "loading", color: "#fed" }],
+                                              x: [{ value: 1.5, label: "fracture" }, { value: 3.95, label: "now" }] }));
+        plugin.draw[0](u);
+        return calls;
+    }""")
+    labels = {c["text"]: c for c in drawn}
+    scale = page.evaluate("devicePixelRatio || 1")
+    assert all(c["align"] == "left" for c in drawn), drawn
+    assert 50 <= labels["approach"]["x"] and labels["approach"]["x"] + labels["approach"]["width"] <= 150, labels
+    assert 150 <= labels["loading"]["x"] <= 150 + 4 * scale, labels  # in its own band, not the one before
+    assert labels["fracture"]["x"] > 200, labels  # right of its line
+    assert labels["now"]["x"] + labels["now"]["width"] <= 450 < labels["now"]["x"] + labels["now"]["width"] + 10, labels  # at the end: left of it
+
+
 def test_status_bar_in_plain_words_with_details(wide: tuple[Any, Console], rig: Server, screenshots: Path) -> None:
     page, console = wide
     assert page.query_selector("#statusbar [aria-live], #statusbar[aria-live]") is None, "the status bar must not speak every second"

@@ -15,13 +15,15 @@ export function markersPlugin(get) {
     ctx.rect(left, top, width, height);
     ctx.clip();
     ctx.font = `${11 * dpr}px system-ui, sans-serif`;
+    ctx.textAlign = "left"; // uPlot leaves the alignment of its last axis labels (right) on the context
+    ctx.textBaseline = "alphabetic";
     for (const b of marks.bands ?? []) {
       const x0 = u.valToPos(b.from, "x", true);
       const x1 = u.valToPos(b.to, "x", true);
       if (!Number.isFinite(x0) || !Number.isFinite(x1) || x1 <= x0) continue;
       ctx.fillStyle = b.color;
       ctx.fillRect(x0, top, x1 - x0, height);
-      if (b.label && x1 - x0 > 40 * dpr) {
+      if (b.label && x1 - x0 > Math.max(40 * dpr, ctx.measureText(b.label).width + 6 * dpr)) {
         ctx.fillStyle = "#4b5563";
         ctx.fillText(b.label, x0 + 3 * dpr, top + 12 * dpr);
       }
@@ -44,7 +46,10 @@ export function markersPlugin(get) {
       ctx.stroke();
       ctx.setLineDash([]);
       if (m.label) {
-        if (vertical) ctx.fillText(m.label, pos + 3 * dpr, top + 26 * dpr);
+        if (vertical) { // right of the line, or left of it where the plot ends (a fracture just now, live)
+          const w = ctx.measureText(m.label).width;
+          ctx.fillText(m.label, pos + 3 * dpr + w <= left + width ? pos + 3 * dpr : pos - 3 * dpr - w, top + 26 * dpr);
+        }
         else ctx.fillText(m.label, left + 3 * dpr, pos - 3 * dpr);
       }
     };
