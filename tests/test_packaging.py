@@ -67,7 +67,8 @@ def test_wheel_runs_from_a_fresh_venv_away_from_the_repository(wheel: Path, tmp_
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-    subprocess.run([str(venv / "bin" / "pip"), "install", "-q", str(wheel)], check=True, env=env,
+    # --no-compile: byte-compiling every dependency was half of this test's time, and it tests nothing of ours
+    subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "--no-compile", str(wheel)], check=True, env=env,
                    capture_output=True, text=True, timeout=900, cwd=tmp_path)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()

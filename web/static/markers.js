@@ -49,8 +49,7 @@ export function markersPlugin(get) {
         if (vertical) { // right of the line, or left of it where the plot ends (a fracture just now, live)
           const w = ctx.measureText(m.label).width;
           ctx.fillText(m.label, pos + 3 * dpr + w <= left + width ? pos + 3 * dpr : pos - 3 * dpr - w, top + 26 * dpr);
-        }
-        else ctx.fillText(m.label, left + 3 * dpr, pos - 3 * dpr);
+        } else ctx.fillText(m.label, left + 3 * dpr, pos - 3 * dpr);
       }
     };
     for (const m of marks.x ?? []) line(m, true);

@@ -87,7 +87,6 @@ function buildReadout(view, series, xLabel, xUnit) {
   const where = document.createElement("span");
   where.className = "readout-x";
   line.append(where);
-  const items = [];
   const values = series.map((s, i) => {
     const item = document.createElement("span");
     item.className = "readout-item";
@@ -98,10 +97,9 @@ function buildReadout(view, series, xLabel, xUnit) {
     const value = document.createElement("b");
     item.append(swatch, s.mark ? s.label : `${s.label} `, value);
     line.append(item);
-    items.push(item);
     return value;
   });
-  view.readout = { line, where, items, values, series, xLabel, xUnit };
+  view.readout = { line, where, values, series, xLabel, xUnit };
   return line;
 }
 
@@ -228,7 +226,7 @@ export function linePlot(el, opts) {
     r.values.forEach((b, i) => {
       const value = idx < 0 ? null : data[i + 1][idx];
       if (!r.series[i].mark) b.textContent = valueText(value, r.series[i].unit);
-      else r.items[i].hidden = value == null || !Number.isFinite(value);
+      else b.parentElement.hidden = value == null || !Number.isFinite(value); // the whole item
     });
   };
   return view;
