@@ -66,7 +66,7 @@ from sinusim.server.runtime_types import (
     RuntimeConfig,
     RuntimeSnapshot,
 )
-from sinusim.server.schemas import EventCreate, TrialPublic
+from sinusim.server.schemas import EventCreate, TrialDesign, TrialPublic
 from sinusim.server.scoring import trial_metrics
 from sinusim.server.storage import (
     NotFoundError,
@@ -432,7 +432,7 @@ class Runtime(RuntimeParams, RuntimeSafety):
         # started_at + t must be the wall time of every sample and event.
         started_at = utc_now() - timedelta(seconds=max(time.perf_counter() - self._tick_t_s, 0.0))
         self._trial = ActiveTrial(trial_id, self._tick_t_s, started_at, task,
-                                  designs=[(0.0, params.controller.u_max_n, params.controller.name)])
+                                  designs=[TrialDesign(0.0, params.controller.u_max_n, params.controller.name)])
         return self._trial
 
     def _end(self, trial_id: int) -> ActiveTrial | None:

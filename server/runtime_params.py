@@ -28,6 +28,7 @@ from sinusim.controller.simulation.closed_loop import simulate
 from sinusim.controller.stack import ControlStack, StackDesign, design_stack
 from sinusim.devices.sim import SimRig
 from sinusim.server.runtime_types import ActiveTrial, ConflictError, RedesignStatus, RuntimeConfig
+from sinusim.server.schemas import TrialDesign
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
@@ -181,6 +182,6 @@ class RuntimeParams:
         stack.swap_design(dataclasses.replace(design, params=params))
         self._params = params
         if (trial := self._trial) is not None:
-            trial.designs.append((self._tick_t_s - trial.t0_s, params.controller.u_max_n, params.controller.name))
+            trial.designs.append(TrialDesign(self._tick_t_s - trial.t0_s, params.controller.u_max_n, params.controller.name))
         self._event("params", f"redesigned in {design_s:.2f} s: controller {params.controller.model_dump_json()}, "
                               f"observer {params.observer.model_dump_json()}")

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from sinusim.controller.assessment.protocol import TaskProtocol
 from sinusim.controller.params import RigParams
+from sinusim.server.schemas import TrialDesign
 
 
 class ConflictError(RuntimeError):
@@ -26,9 +27,9 @@ class ActiveTrial:
     t0_s: float  # perf_counter time of its first tick [s]
     started_at: datetime
     task: TaskProtocol | None = None  # followed in the loop thread only
-    #: (trial time [s], u_max [N], controller) of each design it ran with, from its start; appended by the loop
-    #: thread at a swap, so that its metrics judge each sample by the bound then in force.
-    designs: list[tuple[float, float, str]] = field(default_factory=list)
+    #: Each design it ran with, from its start; appended by the loop thread at a swap, so that its metrics
+    #: judge each sample by the bound then in force.
+    designs: list[TrialDesign] = field(default_factory=list)
 
 
 @dataclass(frozen=True)

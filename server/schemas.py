@@ -11,7 +11,7 @@ from __future__ import annotations
 import copy
 import unicodedata
 from datetime import datetime
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 from pydantic import BaseModel, ConfigDict, Field, create_model, field_validator
 from pydantic_core import PydanticUndefined
@@ -35,6 +35,14 @@ SAMPLE_UNITS: tuple[str, ...] = ("s", "m", "m", "N", "N", "N", "-", "-", "N", "m
 
 #: One recorded tick, as ``SAMPLE_FIELDS``; ``force_n`` is None while the sensor had no fresh reading.
 SampleRow = tuple[float, float, float, float | None, float, float, int, str, float, float, str]
+
+
+class TrialDesign(NamedTuple):
+    """A design a trial ran with, from ``t_s`` on (trial time [s]): its input bound [N] and controller name."""
+
+    t_s: float
+    u_max_n: float
+    controller: str
 
 
 class _Strict(BaseModel):

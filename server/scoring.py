@@ -9,14 +9,14 @@ import numpy as np
 from sinusim.controller.assessment.metrics import compute_metrics
 from sinusim.controller.assessment.trainee import compute_trainee_metrics
 from sinusim.controller.params import RigParams
-from sinusim.server.schemas import SAMPLE_FIELDS, SampleRow, TraineeMetricsPublic, TrialMetrics
+from sinusim.server.schemas import SAMPLE_FIELDS, SampleRow, TraineeMetricsPublic, TrialDesign, TrialMetrics
 
 
 def trial_metrics(rows: list[SampleRow], params: RigParams, *, rate_hz: float,
-                  designs: Sequence[tuple[float, float, str]] = ()) -> TrialMetrics | None:
+                  designs: Sequence[TrialDesign] = ()) -> TrialMetrics | None:
     """``sinusim.controller.assessment.metrics.compute_metrics`` of stored samples; ``None`` without samples.
 
-    ``designs`` (trial time [s], u_max [N], controller) of each design the trial ran with, in order: each sample is
+    ``designs``: each design the trial ran with, in order (``ActiveTrial.designs``): each sample is
     then judged by the bound in force when it was taken, and ``controller`` names them all ("pd, then qmm-du-rt").
     Without it, ``params``' own.
     """
@@ -26,10 +26,10 @@ def trial_metrics(rows: list[SampleRow], params: RigParams, *, rate_hz: float,
     u_max: float | np.ndarray = params.controller.u_max_n
     controller = params.controller.name
     if designs:
-        starts = np.array([d[0] for d in designs])
-        bounds = np.array([d[1] for d in designs])
+        starts = np.array([d.t_s for d in designs])
+        bounds = np.array([d.u_max_n for d in designs])
         u_max = bounds[np.maximum(np.searchsorted(starts, np.asarray(col["t"], dtype=float), side="right") - 1, 0)]
-        names = [d[2] for d in designs]
+        names = [d.controller for d in designs]
         controller = ", then ".join(n for i, n in enumerate(names) if i == 0 or n != names[i - 1])
     metrics = compute_metrics(
         t=col["t"], position_m=col["position_m"], reference_m=col["reference_m"], force_n=col["force_n"],

@@ -137,15 +137,14 @@ def _solve_lmi(
     if objective == "gain":
         # |L| <= |Y| because P >= I: bound Y to keep the gain (and the noise it passes) small.
         cons.append(cp.bmat([[gain2 * np.eye(p_out), Y.T], [Y, np.eye(n)]]) >> 0)
-    for aj, cj in zip(a, c):
-        m = P @ aj - Y @ cj
+    closed = [P @ aj - Y @ cj for aj, cj in zip(a, c)]  # P A_cl at each vertex, A_cl = A_j - L C_j
+    for m in closed:
         blk = cp.bmat([[rho**2 * P, m.T], [m, P]])
         cons.append(0.5 * (blk + blk.T) >> margin * np.eye(2 * n))
     if objective == "h2" and noise is not None:
         g_list, s_y = noise
         Z = cp.Variable((p_out, p_out), symmetric=True)
-        for aj, cj, gj in zip(a, c, g_list):
-            m = P @ aj - Y @ cj
+        for m, gj in zip(closed, g_list):
             gram = cp.bmat([[P - np.eye(n), m.T], [m, P]])  # P >= A_cl' P A_cl + I: P bounds the error's Gramian
             cons.append(0.5 * (gram + gram.T) >> 0)
             cons.append(cp.trace(gj.T @ P @ gj) <= gain2)

@@ -14,6 +14,7 @@ moment of fracture and then frozen, together with F_f(v) and a(v).
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 from typing import Literal
 
@@ -133,34 +134,63 @@ class TissueParams(BaseModel):
 
 
 # --- The law: pure, vectorised functions (x in mm, v in mm/min, force in gf) ---
+# A Python float stays a float, with math's operations: the virtual tool steps the law 20 times a 5 ms rig tick,
+# and numpy's set-up per call on a scalar was most of the tick (~45 of ~50 us a step). Anything else is a float
+# array. The two give the same numbers (the same IEEE operations in the same order).
+
+FloatOrArray = float | NDArray[np.float64]
 
 
-def static_force_gf(x_mm: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+def _arg(x: ArrayLike) -> FloatOrArray:
+    return float(x) if isinstance(x, float) else np.asarray(x, dtype=float)  # np.float64 too: a float subclass
+
+
+def _polyval(coeffs: tuple[float, ...], x: FloatOrArray) -> FloatOrArray:
+    """``np.polyval``'s Horner sums."""
+    out: FloatOrArray = 0.0 if isinstance(x, float) else np.zeros(np.shape(x))
+    for c in coeffs:
+        out = out * x + c
+    return out
+
+
+def _clip(x: FloatOrArray, lo: float, hi: float) -> FloatOrArray:
+    return min(max(x, lo), hi) if isinstance(x, float) else np.minimum(np.maximum(x, lo), hi)
+
+
+def _exp(x: FloatOrArray) -> FloatOrArray:
+    return math.exp(x) if isinstance(x, float) else np.exp(x)
+
+
+def _where(cond: bool | NDArray[np.bool_], a: FloatOrArray, b: float) -> FloatOrArray:
+    return (a if cond else b) if isinstance(cond, bool) else np.where(cond, a, b)
+
+
+def static_force_gf(x_mm: ArrayLike, params: TissueParams) -> FloatOrArray:
     """F_s(x) of Table 1 [gf] at indentation ``x_mm`` [mm]."""
-    return np.polyval(params.static_force_coeffs_gf, np.asarray(x_mm, dtype=float))
+    return _polyval(params.static_force_coeffs_gf, _arg(x_mm))
 
 
-def static_stiffness_gf_per_mm(x_mm: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+def static_stiffness_gf_per_mm(x_mm: ArrayLike, params: TissueParams) -> FloatOrArray:
     """dF_s/dx [gf/mm], the 'local' reading of K(x) in eq (2)."""
-    return np.polyval(np.polyder(params.static_force_coeffs_gf), np.asarray(x_mm, dtype=float))
+    return _polyval(tuple(np.polyder(params.static_force_coeffs_gf).tolist()), _arg(x_mm))
 
 
-def fracture_displacement_mm(v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+def fracture_displacement_mm(v_mm_min: ArrayLike, params: TissueParams) -> FloatOrArray:
     """x_f(v) of eq (2) [mm] at indentation rate ``v_mm_min`` [mm/min]."""
-    return np.polyval(params.fracture_displacement_coeffs_mm, np.asarray(v_mm_min, dtype=float))
+    return _polyval(params.fracture_displacement_coeffs_mm, _arg(v_mm_min))
 
 
-def fracture_force_gf(v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+def fracture_force_gf(v_mm_min: ArrayLike, params: TissueParams) -> FloatOrArray:
     """F_f(v) of Table 1 [gf]."""
-    return np.polyval(params.fracture_force_coeffs_gf, np.asarray(v_mm_min, dtype=float))
+    return _polyval(params.fracture_force_coeffs_gf, _arg(v_mm_min))
 
 
-def cutting_slope_gf_per_mm(v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+def cutting_slope_gf_per_mm(v_mm_min: ArrayLike, params: TissueParams) -> FloatOrArray:
     """a(v) of Table 1 [gf/mm]."""
-    return np.polyval(params.cutting_slope_coeffs_gf_per_mm, np.asarray(v_mm_min, dtype=float))
+    return _polyval(params.cutting_slope_coeffs_gf_per_mm, _arg(v_mm_min))
 
 
-def clamp_rate(v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+def clamp_rate(v_mm_min: ArrayLike, params: TissueParams) -> FloatOrArray:
     """The rate the law is evaluated at: the signed v clipped to the valid range [mm/min].
 
     The law (eq 2) is fitted to indentation at constant rates; a tool being withdrawn (v < 0) is read as the
@@ -168,38 +198,34 @@ def clamp_rate(v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]
     backing off broke the floor, and it added a fast push's rate term (about B v, up to 0.12 N) to the force
     pushing the tool out.
     """
-    return np.clip(np.asarray(v_mm_min, dtype=float), params.rate_min_mm_min, params.rate_max_mm_min)
+    return _clip(_arg(v_mm_min), params.rate_min_mm_min, params.rate_max_mm_min)
 
 
-def loading_force_gf(x_mm: ArrayLike, v_mm_min: ArrayLike, params: TissueParams) -> NDArray[np.float64]:
+def loading_force_gf(x_mm: ArrayLike, v_mm_min: ArrayLike, params: TissueParams) -> FloatOrArray:
     """F_1 of eq (2) [gf] for indentation ``x_mm`` > 0 [mm] at rate ``v_mm_min`` [mm/min].
 
     F_1 = F_s(x) + K(x) v tau_s (1 - exp(-x / (v tau_s))); zero for x <= 0.
     """
-    x = np.asarray(x_mm, dtype=float)
-    v = clamp_rate(v_mm_min, params)
-    vt = v * params.tau_s
-    if params.stiffness_mode == "constant":
-        k = params.relaxation_k
-    else:
-        k = static_stiffness_gf_per_mm(np.maximum(x, 0.0), params)
-    xp = np.maximum(x, 0.0)
-    f = static_force_gf(xp, params) + k * vt * (1.0 - np.exp(-xp / vt))
-    return np.where(x > 0.0, f, 0.0)
+    x = _arg(x_mm)
+    vt = clamp_rate(v_mm_min, params) * params.tau_s
+    xp = _clip(x, 0.0, math.inf)
+    k = params.relaxation_k if params.stiffness_mode == "constant" else static_stiffness_gf_per_mm(xp, params)
+    f = static_force_gf(xp, params) + k * vt * (1.0 - _exp(-xp / vt))
+    return _where(x > 0.0, f, 0.0)
 
 
 def cutting_force_gf(
     x_mm: ArrayLike, fracture_rate_mm_min: float, fracture_x_mm: float, params: TissueParams
-) -> NDArray[np.float64]:
+) -> FloatOrArray:
     """F_2 of eq (2) [gf]: F_f(v_f) + min(a(v_f), 0) (x - x_f), floored at 0, for x > x_f.
 
     Table 1's a(v) turns positive above ~505 mm/min (+14 N/mm at 600): read as printed, a fast push would meet
     a wall that stiffens after the fracture instead of the plunge. The cut is never stiffer than a flat F_f.
     """
-    x = np.asarray(x_mm, dtype=float)
-    slope = np.minimum(cutting_slope_gf_per_mm(fracture_rate_mm_min, params), 0.0)
+    x = _arg(x_mm)
+    slope = _clip(cutting_slope_gf_per_mm(fracture_rate_mm_min, params), -math.inf, 0.0)
     f = fracture_force_gf(fracture_rate_mm_min, params) + slope * (x - fracture_x_mm)
-    return np.where(x > fracture_x_mm, np.maximum(f, 0.0), 0.0)
+    return _where(x > fracture_x_mm, _clip(f, 0.0, math.inf), 0.0)
 
 
 @dataclass(frozen=True)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import math
 from functools import cache
 from typing import Any
 
 import numpy as np
 
+from sinusim.controller.mpc import ipm_kernel
 from sinusim.controller.mpc.ipm_qmm import IpmQmmController
 from sinusim.controller.params import ControllerParams, RigParams
 from sinusim.controller.simulation.closed_loop import simulate
@@ -57,3 +59,31 @@ def worst_lmi_eig(ipm: IpmQmmController, region: int, theta: np.ndarray, phi: np
     x = np.concatenate([phi[ipm._iu, ipm._ju], y.ravel(), [gamma, du]])
     return min(float(np.linalg.eigvalsh(0.5 * (b + b.T))[0]) / max(1.0, float(np.abs(b).max()))
                for b in ipm._blocks(region, x, theta))
+
+
+def ipm_certified_gap(ipm: IpmQmmController, region: int, theta: np.ndarray) -> float:
+    """How far the last accepted solve of ``ipm`` (compiled) can be above the optimum of its problem, relative to its
+    gamma, certified by weak duality from its final dual iterate Z (inf unless Z >= 0 to rounding).
+
+    For every feasible x with gamma(x) <= the solve's gamma_I: gamma(x) = -<F0, Z> + <Z, S(x)> + rd'x
+    >= -<F0, Z> - |rd| R, where rd = c - F'(Z) is the dual residual and R bounds |x| there: Phi <= gamma I
+    (implied by the middle-region vertex LMI, ``sinusim.controller.mpc.ipm_qmm``), so |Phi|_F <= sqrt(n) gamma_I;
+    the tail bound gives |e Phi + Y|^2 <= u_tail^2 gamma_I; du lies within its bounds. Independent of the reference:
+    where the reference is itself off (a point outside the LMIs), this still tells whether the IPM's is optimal.
+    """
+    if not ipm.compiled:
+        raise ValueError("ipm_certified_gap reads the compiled kernel's workspace")
+    lmi = ipm._full if ipm.stats.full else ipm._relaxed
+    x = ipm._warm[lmi.with_eq13][1]
+    f0, d = ipm._scaled(lmi, region, theta)
+    dd = d.reshape(lmi.nb, lmi.N)
+    z = ipm._work[lmi.with_eq13].mats[ipm_kernel.Z] * dd[:, :, None] * dd[:, None, :]  # D Z D: the dual of S, not D S D
+    if min(float(np.linalg.eigvalsh(b)[0]) for b in z) < -1e-12 * max(1.0, float(np.abs(z).max())):
+        return math.inf
+    rd = ipm._c - lmi.fmat[region] @ z.ravel()
+    n, gamma = ipm.n, float(x[ipm._i_gamma])
+    u2, du_lo, du_hi = theta[n + 3], theta[n + 1], theta[n + 2]
+    radius = math.sqrt(n * gamma**2 + (math.sqrt(u2 * gamma) + float(np.linalg.norm(ipm._e_t_inv)) * gamma) ** 2
+                       + gamma**2 + max(du_lo**2, du_hi**2))
+    lower = -float(f0 @ z.ravel()) - float(np.linalg.norm(rd)) * radius
+    return (gamma - lower) / abs(gamma)

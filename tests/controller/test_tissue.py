@@ -11,11 +11,14 @@ from sinusim.controller.models.tissue import (
     TissueModel,
     TissueParams,
     TissuePhase,
+    clamp_rate,
+    cutting_force_gf,
     cutting_slope_gf_per_mm,
     fracture_displacement_mm,
     fracture_force_gf,
     loading_force_gf,
     static_force_gf,
+    static_stiffness_gf_per_mm,
 )
 
 P = TissueParams()
@@ -57,6 +60,33 @@ def test_loading_force_viscous_term_constant_and_local():
 def test_loading_force_is_vectorised():
     f = loading_force_gf(np.array([0.0, 2.0, 4.0]), np.array([100.0, 100.0, 100.0]), P)
     assert f.shape == (3,) and f[0] == 0.0 and f[1] < f[2]
+
+
+@pytest.mark.parametrize("mode", ["constant", "local"])
+def test_a_float_gets_exactly_the_arrays_numbers_and_stays_a_float(mode):
+    """The law runs on Python floats with math (the rig's 20 substeps a tick) and on arrays with numpy: the same
+    numbers to the bit, edge values included, and np.polyval's."""
+    p = TissueParams(stiffness_mode=mode)
+    rng = np.random.default_rng(3)
+    x = np.concatenate([rng.uniform(-5.0, 30.0, 400), [0.0, -0.0, 1e-300, np.inf, -np.inf, np.nan, 1e300]])
+    v = np.concatenate([rng.uniform(-800.0, 900.0, 400), [0.0, -0.0, 10.0, np.inf, -np.inf, np.nan, 600.0]])
+    laws = {
+        "F_s": lambda a, b: static_force_gf(a, p), "dF_s": lambda a, b: static_stiffness_gf_per_mm(a, p),
+        "x_f": lambda a, b: fracture_displacement_mm(b, p), "F_f": lambda a, b: fracture_force_gf(b, p),
+        "a": lambda a, b: cutting_slope_gf_per_mm(b, p), "v": lambda a, b: clamp_rate(b, p),
+        "F_1": lambda a, b: loading_force_gf(a, b, p), "F_2": lambda a, b: cutting_force_gf(a, 150.0, 12.0, p),
+    }
+    with np.errstate(all="ignore"):
+        assert np.array_equal(static_force_gf(x, p), np.polyval(p.static_force_coeffs_gf, x), equal_nan=True)
+        assert np.array_equal(cutting_slope_gf_per_mm(v, p), np.polyval(p.cutting_slope_coeffs_gf_per_mm, v),
+                              equal_nan=True)
+        for name, law in laws.items():
+            on_array = law(x, v)
+            on_floats = [law(float(a), float(b)) for a, b in zip(x, v)]
+            assert all(type(f) is float for f in on_floats), name
+            on_np64 = [law(np.float64(a), np.float64(b)) for a, b in zip(x, v)]
+            assert np.array_equal(np.array(on_floats), on_array, equal_nan=True), name
+            assert np.array_equal(np.array(on_np64, dtype=float), on_array, equal_nan=True), name
 
 
 def _push(model, v_m_s, *, start_mm=-8.0, stop_mm=25.0, dt=1e-3):

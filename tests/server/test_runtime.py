@@ -15,7 +15,7 @@ from sinusim.devices.base import DeviceState, DeviceStatus, ForceSample
 from sinusim.server.profiles import save_uploaded
 from sinusim.server.runtime import Runtime
 from sinusim.server.runtime_types import ConflictError, RuntimeConfig
-from sinusim.server.schemas import TrialCreate
+from sinusim.server.schemas import TrialCreate, TrialDesign
 from sinusim.server.storage import open_store
 from tests.helpers import wait_until
 
@@ -429,5 +429,5 @@ def test_a_bound_changed_during_a_trial_judges_each_sample_by_the_bound_then(run
 
     one_bound = trial_metrics(rows, runtime.params, rate_hz=200.0)  # what the record said before
     assert one_bound is not None and one_bound.constraint_violations > 10
-    two = trial_metrics(rows, runtime.params, rate_hz=200.0, designs=[(0.0, 10.0, "pd"), (0.5, 10.0, "qmm-du-rt")])
+    two = trial_metrics(rows, runtime.params, rate_hz=200.0, designs=[TrialDesign(0.0, 10.0, "pd"), TrialDesign(0.5, 10.0, "qmm-du-rt")])
     assert two is not None and two.controller == "pd, then qmm-du-rt"
