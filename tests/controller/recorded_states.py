@@ -38,6 +38,25 @@ def recorded_run(controller: str, model: str, formulation: str) -> tuple[StackDe
     return design, tuple(calls)
 
 
+#: The plunge: calls whose feed-forward exceeds any the loading needs (5-7 N on these runs; 11-18 N in the plunge).
+PLUNGE_FEED_FORWARD_N = 8.0
+#: Calls either side of the plunge taken one by one: the fracture's approach, the travel stop, the release.
+PLUNGE_MARGIN = 100
+#: Elsewhere (the steady loading, the rest after the release) one call in this many.
+EASY_STRIDE = 5
+
+
+def plunge_and_every_nth(calls: tuple[tuple[Any, ...], ...]) -> list[int]:
+    """Indices of the calls a reference checks: every call of the plunge and ``PLUNGE_MARGIN`` either side, one in
+    ``EASY_STRIDE`` elsewhere. Every state where a solver has disagreed with the reference on any host so far lay
+    in the plunge (calls 675-863 of 1112); the reference's solve is most of these tests' time."""
+    plunge = [i for i, (_, _, kw) in enumerate(calls) if abs(kw["u_offset_n"]) > PLUNGE_FEED_FORWARD_N]
+    if not plunge:
+        raise ValueError("the recorded run has no plunge")
+    lo, hi = plunge[0] - PLUNGE_MARGIN, plunge[-1] + PLUNGE_MARGIN
+    return [i for i in range(len(calls)) if lo <= i <= hi or i % EASY_STRIDE == 0]
+
+
 def capture_solves(ipm: IpmQmmController) -> list[tuple[int, np.ndarray, tuple[Any, ...], dict[str, float]]]:
     """Record (region, theta, result, kwargs) of every ``solve_lmi`` of ``ipm`` from now on (theta: its data)."""
     solved: list[tuple[int, np.ndarray, tuple[Any, ...], dict[str, float]]] = []

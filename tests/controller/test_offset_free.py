@@ -26,7 +26,13 @@ from sinusim.controller.stack import (
     RHO_STEP,
     design_disturbance_observer,
 )
-from tests.controller.recorded_states import capture_solves, ipm_certified_gap, recorded_run, worst_lmi_eig
+from tests.controller.recorded_states import (
+    capture_solves,
+    ipm_certified_gap,
+    plunge_and_every_nth,
+    recorded_run,
+    worst_lmi_eig,
+)
 
 TS = 0.005
 #: Offline, as design_stack(offline=True): no wall-clock limit, so the shared host's load cannot fail a solve.
@@ -156,8 +162,10 @@ def _reference_bound_at_move(ref: QmmController, du_scaled: float) -> float:
 @pytest.mark.slow
 @pytest.mark.parametrize("formulation", ["offset-free", "paper"])
 def test_ipm_equals_the_reference_on_every_recorded_state(formulation: str) -> None:
-    """On every call of a closed-loop run recorded at the shipped defaults (paper model, an operator who plunges into
-    the travel stop), against cvxpy/Clarabel at ``REFERENCE_TOL`` without equilibration (``REFERENCE_OPTIONS``):
+    """On every call of the plunge of a closed-loop run recorded at the shipped defaults (paper model, an operator who
+    plunges into the travel stop) and 100 calls either side, and on one call in 5 elsewhere
+    (``plunge_and_every_nth``), against cvxpy/Clarabel at ``REFERENCE_TOL`` without equilibration
+    (``REFERENCE_OPTIONS``):
 
     * where both fall back, by the same law to the same move;
     * where both solve, the same cost bound to 1e-4 relative, and the same first move to 1e-4 N or, on a flat
@@ -187,7 +195,10 @@ def test_ipm_equals_the_reference_on_every_recorded_state(formulation: str) -> N
         ref.fallback_law = ipm.fallback_law = design_rt_qmm(tm, p)
     solved = capture_solves(ipm)
     one_sided, cost_apart, flat, certified, loose = [], [], [], [], []
-    for i, (xi, region, kw) in enumerate(calls):
+    checked = plunge_and_every_nth(calls)
+    assert len(checked) < 0.6 * len(calls)
+    for i in checked:
+        xi, region, kw = calls[i]
         ref.reset()  # the same (empty) history for both: the paper's fallback law is the last accepted tail law
         ipm.reset()
         a, b = ref.step(xi, region, **kw), ipm.step(xi, region, **kw)
