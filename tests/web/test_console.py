@@ -458,7 +458,8 @@ def test_parameter_panel_for_people(wide: tuple[Any, Console], rig: Server, scre
     trial = rig.request("POST", "/api/trials", {"subject": "params", "condition": "", "notes": ""})
     rig.request("POST", f"/api/trials/{trial['id']}/start")
     try:
-        page.wait_for_selector("#status-word:text('running')")
+        # The page knows the trial runs (not the status word: on a loaded host it says "attention" for the misses)
+        page.wait_for_selector('#trial-info[data-state="running"]', state="attached")
         surface.fill("-3")
         form.locator("button[type=submit]").click()
         page.wait_for_selector("#confirm-dialog[open]")
