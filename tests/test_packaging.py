@@ -7,6 +7,7 @@ import os
 import shutil
 import subprocess
 import sys
+import sysconfig
 import tomllib
 import zipfile
 from collections.abc import Iterator
@@ -64,12 +65,24 @@ def test_wheel_installs_only_the_sinusim_namespace(wheel: Path) -> None:
 
 @pytest.mark.slow
 def test_wheel_runs_from_a_fresh_venv_away_from_the_repository(wheel: Path, tmp_path: Path) -> None:
+    """The wheel alone, installed in a new venv, runs a simulation from another folder.
+
+    Its dependencies are this environment's, made visible by a path file (which does not run this environment's
+    own path files, so the editable install's finder stays out): installing them again was ~45 s of copying on a
+    slow host and tests nothing of ours. ``pip check`` proves that the wheel's declared requirements are met by
+    what the new venv sees (without the path file it names every one as missing).
+    """
     venv = tmp_path / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    (site,) = (venv / "lib").glob("python3*/site-packages")
+    (site / "_dependencies.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
     env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "VIRTUAL_ENV")}
-    # --no-compile: byte-compiling every dependency was half of this test's time, and it tests nothing of ours
-    subprocess.run([str(venv / "bin" / "pip"), "install", "-q", "--no-compile", str(wheel)], check=True, env=env,
-                   capture_output=True, text=True, timeout=900, cwd=tmp_path)
+    python = str(venv / "bin" / "python")
+    pip = [sys.executable, "-m", "pip", "--python", python]
+    subprocess.run([*pip, "install", "-q", "--no-deps", "--no-compile", str(wheel)], check=True, env=env,
+                   capture_output=True, text=True, timeout=600, cwd=tmp_path)
+    check = subprocess.run([*pip, "check"], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120)
+    assert check.returncode == 0, check.stdout + check.stderr
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
     sinusim = str(venv / "bin" / "sinusim")
@@ -82,7 +95,7 @@ def test_wheel_runs_from_a_fresh_venv_away_from_the_repository(wheel: Path, tmp_
     metrics = json.loads(run.stdout)
     assert metrics["controller"] == "pd" and metrics["rmsd_percent"] > 0
     # It ran the installed copy, not the repository's sources.
-    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import sinusim.controller as c; print(c.__file__)"],
+    where = subprocess.run([python, "-c", "import sinusim.controller as c; print(c.__file__)"],
                            capture_output=True, text=True, env=env, cwd=elsewhere, timeout=60)
     assert str(venv) in where.stdout and str(REPO) not in where.stdout
 
