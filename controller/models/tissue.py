@@ -135,8 +135,8 @@ class TissueParams(BaseModel):
 
 # --- The law: pure, vectorised functions (x in mm, v in mm/min, force in gf) ---
 # A Python float stays a float, with math's operations: the virtual tool steps the law 20 times a 5 ms rig tick,
-# and numpy's set-up per call on a scalar was most of the tick (~45 of ~50 us a step). Anything else is a float
-# array. The two give the same numbers (the same IEEE operations in the same order).
+# and numpy's set-up per call on a scalar was most of the tick (a step took ~60 us, now ~5 us). Anything else is a
+# float array. The two give the same numbers (the same IEEE operations in the same order).
 
 FloatOrArray = float | NDArray[np.float64]
 
