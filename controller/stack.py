@@ -76,19 +76,25 @@ class StackOutput:
     disturbance_n: float = 0.0
 
 
-def design_stack(params: RigParams, *, rate_hz: float = 200.0, offline: bool = False) -> StackDesign:
+def design_stack(params: RigParams, *, rate_hz: float = 200.0, offline: bool = False,
+                 solve_budget_s: float | None = None) -> StackDesign:
     """Design the observer and controller for ``params`` at ``rate_hz`` (offline; may raise ValueError).
 
     The derived model set uses the arm ``params.controller.arm`` (Table 3,
     or a calibrated trainee's); the observer is certified or this raises.
     ``offline``: for simulations, no wall-clock solver time limit, so that a
     result does not depend on the host's load (a real-time loop keeps it).
+    ``solve_budget_s``: for a real-time loop, the MPC's solve also stops after
+    this long and its step falls back (a late move would miss the tick's
+    deadline); the params' own ``solver_time_limit_s`` is unchanged.
     With the offset-free formulation the observer runs on the model with
     the input disturbance, and the QMM solvers fall back to the closed-form
     qmm-du-rt move for the current state.
     """
     if not (math.isfinite(rate_hz) and 1.0 <= rate_hz <= 5000.0):
         raise ValueError(f"rate_hz must be within 1-5000 Hz, got {rate_hz}")
+    if solve_budget_s is not None and (offline or not (math.isfinite(solve_budget_s) and solve_budget_s > 0)):
+        raise ValueError(f"solve_budget_s must be a positive time for an online design, got {solve_budget_s}")
     cp = params.controller
     offset_free = cp.formulation == "offset-free"
     ms = model_set(cp.model, ts=1.0 / rate_hz, arm=cp.arm)
@@ -104,14 +110,17 @@ def design_stack(params: RigParams, *, rate_hz: float = 200.0, offline: bool = F
         mpc = MpcParams(**{k: v for k, v in cp.model_dump().items() if k in MpcParams.model_fields})
         if offline:
             mpc = mpc.model_copy(update={"solver_time_limit_s": math.inf})
+        # The budget is the online solves'; qmm-du-rt's one solve is its offline design, which keeps the limit.
+        online = mpc if solve_budget_s is None else mpc.model_copy(
+            update={"solver_time_limit_s": min(mpc.solver_time_limit_s, solve_budget_s)})
         if cp.name == "qmm-du-fast":
-            ctl = design_fast_qmm(tm, mpc)
+            ctl = design_fast_qmm(tm, online)
         elif cp.name == "qmm-du-ipm":
-            ctl = design_ipm_qmm(tm, mpc)
+            ctl = design_ipm_qmm(tm, online)
         elif cp.name == "qmm-du-rt":
             ctl = design_rt_qmm(tm, mpc)
         else:
-            ctl = design_qmm(cp.name, tm, mpc)
+            ctl = design_qmm(cp.name, tm, online)
         if offset_free and cp.name != "qmm-du-rt":
             ctl.fallback_law = design_rt_qmm(tm, mpc) if ctl.augmented else None
     return StackDesign(params, rate_hz, tm, obs, ctl, est)

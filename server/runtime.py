@@ -40,7 +40,7 @@ from sinusim.controller.assessment.protocol import TaskProtocol, expected_orbit_
 from sinusim.controller.estimation.identification import CalibrationData
 from sinusim.controller.params import RigParams
 from sinusim.controller.simulation.profiles import Profile
-from sinusim.controller.stack import ControlStack, design_stack
+from sinusim.controller.stack import ControlStack
 from sinusim.devices.base import (
     DeviceState,
     DeviceStatus,
@@ -57,7 +57,7 @@ from sinusim.devices.sim import SensorDrivenRig, SimRig
 from sinusim.server.calibration import CalibrationFailed, CalibrationRecorder, arm_mismatch
 from sinusim.server.loop import ControlLoop, LoopStats
 from sinusim.server.profiles import ProfileUnavailable, load_operator_profile
-from sinusim.server.runtime_params import RuntimeParams, check_step_time
+from sinusim.server.runtime_params import RuntimeParams, design_for_rig
 from sinusim.server.runtime_safety import RuntimeSafety, status_text
 from sinusim.server.runtime_types import (
     ActiveTrial,
@@ -135,8 +135,7 @@ class Runtime(RuntimeParams, RuntimeSafety):
     def start(self) -> None:
         """Open the devices, design the stack (slow) and start the loop; raises on bad devices."""
         cfg = self.config
-        design = design_stack(self._params, rate_hz=cfg.rate_hz)
-        check_step_time(design, cfg.rate_hz)
+        design = design_for_rig(self._params, cfg.rate_hz)
         haptic = make_haptic_device(cfg.device)
         external = make_force_sensor(cfg.force_sensor, data_dir=cfg.data_dir, stale_after_s=cfg.stale_sensor_s)
         if haptic is None:

@@ -40,20 +40,50 @@ STEP_TEST_PUSH_N = 3.0
 #: The share of the tick its median step may take: beyond it the loop misses most deadlines, the watchdog trips
 #: after 20 in a row and the force is held at zero, so such a design is refused before it goes online.
 STEP_TEST_SHARE = 0.8
+#: On the rig an MPC solve stops at this share of the tick and the step takes the fallback move (for the
+#: offset-free formulation the closed-form qmm-du-rt move of the current state): a late move is a deadline miss,
+#: which the hand feels as a held force. The rest of the tick (observer, device, virtual tool, the other threads'
+#: GIL) reached a p99 of 2.6 ms at 200 Hz on a slow host with qmm-du-rt. There qmm-du-ipm on the `fast` profile
+#: missed 7.8 % of a trial's ticks at 0.6, 1.2 % at 0.4, with a quarter of its moves the fallback's at the same
+#: RMSD (docs/BENCHMARKS.md).
+RIG_SOLVE_SHARE = 0.4
+#: The share of the test steps that may fall back: beyond it the design would run as its fallback law on the rig.
+STEP_TEST_FALLBACK_SHARE = 0.2
+
+
+def design_for_rig(params: RigParams, rate_hz: float) -> StackDesign:
+    """``design_stack`` for the ``rate_hz`` loop, its solves cut at ``RIG_SOLVE_SHARE`` of the tick, then timed by
+    ``check_step_time`` on this machine (ValueError, naming the figures, if it cannot keep the ticks)."""
+    design = design_stack(params, rate_hz=rate_hz, solve_budget_s=RIG_SOLVE_SHARE / rate_hz)
+    check_step_time(design, rate_hz)
+    return design
 
 
 def check_step_time(design: StackDesign, rate_hz: float) -> None:
     """ValueError, naming the figures and the way out, if ``design`` cannot keep the ``rate_hz`` loop's ticks."""
     run = simulate(lambda _t: STEP_TEST_PUSH_N, STEP_TEST_TICKS * design.ts, params=design.params, design=design)
+    judged = STEP_TEST_TICKS - STEP_TEST_WARMUP
     median_ms = float(np.median(run.step_ms[STEP_TEST_WARMUP:]))
+    fallbacks = sum(1 for s in run.status[STEP_TEST_WARMUP:] if s.startswith("fallback"))
     tick_ms = 1e3 / rate_hz
+    name = design.params.controller.name
+    if rate_hz > 200:
+        way_out = "Choose qmm-du-rt or pd, or serve at --rate 200."
+    elif name == "qmm-du-ipm":
+        way_out = "Choose qmm-du-rt (the same LMIs, its tail fixed offline) or pd, or serve at a lower --rate."
+    else:
+        way_out = "Choose qmm-du-ipm (the same MPC with its own solver), qmm-du-rt or pd."
+    budget = f"{RIG_SOLVE_SHARE * tick_ms:.2g} ms"
     if median_ms > STEP_TEST_SHARE * tick_ms:
-        name = design.params.controller.name
+        cut = f", though {fallbacks} of its solves were cut at {budget}" if fallbacks else ""
         raise ValueError(
-            f"{name} takes {median_ms:.1f} ms a step on this machine (median of {STEP_TEST_TICKS - STEP_TEST_WARMUP} "
-            f"test steps), too long for the {tick_ms:g} ms tick of the {rate_hz:g} Hz loop: the force would be held "
-            f"at zero. " + ("Choose qmm-du-rt or pd, or serve at --rate 200." if rate_hz > 200 else
-                            "Choose qmm-du-ipm (the same MPC with its own solver), qmm-du-rt or pd."))
+            f"{name} takes {median_ms:.1f} ms a step on this machine (median of {judged} test steps{cut}), too long "
+            f"for the {tick_ms:g} ms tick of the {rate_hz:g} Hz loop: the force would be held at zero. " + way_out)
+    if fallbacks > STEP_TEST_FALLBACK_SHARE * judged:
+        raise ValueError(
+            f"{name} does not finish its solve within {budget} (its share of the {tick_ms:g} ms tick of the "
+            f"{rate_hz:g} Hz loop) on this machine: {fallbacks} of {judged} test steps fell back to another law, so "
+            f"the rig would not run {name}. " + way_out)
 
 
 class RuntimeParams:
@@ -89,9 +119,8 @@ class RuntimeParams:
             self._redesign_gen += 1  # supersedes a background redesign; target carries its changes
             self._redesign_target = None
         t0 = time.perf_counter()
-        design = design_stack(target, rate_hz=self.config.rate_hz)
+        design = design_for_rig(target, self.config.rate_hz)
         design_s = time.perf_counter() - t0
-        check_step_time(design, self.config.rate_hz)
         self._call_in_loop(lambda: self._swap(design, design_s))
         self.redesign = RedesignStatus("done", 1.0, "", f"{target.controller.name} designed in {design_s:.2f} s")
         radii = ", ".join(f"{r:.3f}" for r in design.observer.spectral_radius_per_region)
@@ -151,8 +180,7 @@ class RuntimeParams:
         self.redesign = RedesignStatus("running", 0.1, "")
         t0 = time.perf_counter()
         try:
-            design = design_stack(target, rate_hz=self.config.rate_hz)
-            check_step_time(design, self.config.rate_hz)
+            design = design_for_rig(target, self.config.rate_hz)
         except Exception as exc:  # noqa: BLE001 - any design failure keeps the old design
             if gen == self._redesign_gen:
                 self._redesign_target = None

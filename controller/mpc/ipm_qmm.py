@@ -325,9 +325,12 @@ class IpmQmmController(NumpyIterations, DirectQmmController):
                 start = starts.pop(0)
             x0 = None  # a warm start that failed: once more from the cold start
         st.status = status
+        if status in ("solved", "inaccurate", "time_limit"):
+            # A solve cut at the deadline still leaves an interior iterate (with the workspace's S and Z): the next
+            # tick continues from it, where a cold start would take longer still and time out again.
+            self._warm[lmi.with_eq13] = (compiled, x.copy())
         if status not in ("solved", "inaccurate"):
             raise ValueError(f"ipm {status} after {st.iterations} it")
-        self._warm[lmi.with_eq13] = (compiled, x.copy())
         return x
 
     def _scaled(self, lmi: _PackedLmi, region: int, theta: Array) -> tuple[Array, Array]:

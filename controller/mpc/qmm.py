@@ -88,7 +88,8 @@ class MpcParams(BaseModel):
                               json_schema_extra=ui(order=31, level="expert"))
     solver_time_limit_s: float = Field(
         1.0, gt=0, le=10, title="Solver time limit",
-        description="Solver watchdog; a real-time loop also has its own deadline watchdog [s].",
+        description="Solver watchdog [s]; on the rig each solve also stops at its share of the loop's tick "
+                    "(then the step takes the fallback move), and the loop has its own deadline watchdog.",
         json_schema_extra=ui(order=32, level="expert", unit="s"),
     )
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import math
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -220,3 +221,43 @@ def test_failed_warm_start_is_retried_cold(tm: TrackingModel) -> None:
     a = cold.step(xi, 0, **kw)  # type: ignore[arg-type]
     assert b.status == "optimal" and ipm.stats.status == "solved" and ipm.fallbacks == 0
     assert b.du == pytest.approx(a.du, abs=1e-9) and ipm.iterations >= cold.iterations
+
+
+def test_a_solve_cut_at_its_deadline_falls_back_and_the_next_one_continues_from_its_iterate(tm: TrackingModel) -> None:
+    """The rig cuts a solve at its share of the tick (``design_stack(solve_budget_s=...)``): that step takes the
+    fallback move, and the next solve continues from the cut iterate (fewer iterations than a cold start, which
+    is what a failed solve would otherwise leave) and lands on the cold solver's optimum."""
+    cold, ipm = design_ipm_qmm(tm, PARAMS, warm_start=False), design_ipm_qmm(tm, PARAMS)
+    kw = random_step_inputs(np.random.default_rng(47), tm, u_max_n=PARAMS.u_max_n)
+    xi = kw.pop("xi")
+    t0 = time.perf_counter()
+    a = cold.step(xi, 1, **kw)  # type: ignore[arg-type]
+    ipm.time_limit_s = 0.4 * (time.perf_counter() - t0)
+    for _ in range(3):  # a host stall can cut the solve before it has got anywhere: cut it again
+        ipm.reset()
+        cut = ipm.step(xi, 1, **kw)  # type: ignore[arg-type]
+        if ipm.iterations >= 3:
+            break
+    assert a.status == "optimal" and cut.fallback and "time_limit" in cut.status and math.isfinite(cut.du)
+    assert ipm.stats.status == "time_limit" and 3 <= ipm.iterations < cold.iterations
+    ipm.time_limit_s = math.inf
+    b = ipm.step(xi, 1, **kw)  # type: ignore[arg-type]
+    assert b.status == "optimal" and ipm.stats.status == "solved" and ipm.iterations < cold.iterations
+    assert b.cost_bound == pytest.approx(a.cost_bound, rel=2e-4)
+    assert b.du == pytest.approx(a.du, abs=2e-2)  # the optimum is flat in du (as in the warm-start test)
+
+
+def test_an_online_design_takes_the_loops_solve_budget_and_keeps_the_params() -> None:
+    from sinusim.controller.params import ControllerParams, RigParams
+    from sinusim.controller.stack import design_stack
+
+    params = RigParams(controller=ControllerParams(name="qmm-du-ipm"))
+    limit_s = params.controller.solver_time_limit_s
+    assert design_stack(params, rate_hz=200.0).controller.time_limit_s == limit_s  # type: ignore[attr-defined]
+    cut = design_stack(params, rate_hz=200.0, solve_budget_s=0.003)
+    assert cut.controller.time_limit_s == 0.003 and cut.params.controller.solver_time_limit_s == limit_s  # type: ignore[attr-defined]
+    assert design_stack(params, rate_hz=200.0, solve_budget_s=2 * limit_s).controller.time_limit_s == limit_s  # type: ignore[attr-defined]
+    assert design_stack(params, rate_hz=200.0, offline=True).controller.time_limit_s == math.inf  # type: ignore[attr-defined]
+    for bad, kw in ((math.nan, {}), (0.0, {}), (0.003, {"offline": True})):
+        with pytest.raises(ValueError, match="solve_budget_s must be a positive time for an online design"):
+            design_stack(params, rate_hz=200.0, solve_budget_s=bad, **kw)  # type: ignore[arg-type]

@@ -378,8 +378,11 @@ def test_a_design_too_slow_for_the_tick_is_refused_before_it_goes_online(runtime
     import sinusim.server.runtime_params as rp
     from sinusim.controller.stack import design_stack
 
-    def slow_design(params: RigParams, *, rate_hz: float) -> object:
-        design = design_stack(params, rate_hz=rate_hz)
+    budgets: list[float | None] = []
+
+    def slow_design(params: RigParams, *, rate_hz: float, solve_budget_s: float | None = None) -> object:
+        budgets.append(solve_budget_s)
+        design = design_stack(params, rate_hz=rate_hz, solve_budget_s=solve_budget_s)
         fast_step = design.controller.step
 
         def step(*a, **k):  # type: ignore[no-untyped-def]
@@ -403,11 +406,26 @@ def test_a_design_too_slow_for_the_tick_is_refused_before_it_goes_online(runtime
     assert not runtime.loop_stats().watchdog_tripped and abs(runtime.snapshot().u_n) > 0.05  # type: ignore[union-attr]
     done = runtime.stop_trial(trial.id)
     assert any(e.kind == "redesign_failed" and "too long" in e.detail for e in done.events)
+    assert budgets == [pytest.approx(rp.RIG_SOLVE_SHARE / 200.0)]  # the rig's designs cut their solves
     monkeypatch.undo()
     # the same check at start: the rig refuses to start rather than hold the force at zero
     with pytest.raises(ValueError, match="too long for the 5 ms tick"):
         rp.check_step_time(slow_design(runtime.params, rate_hz=200.0), 200.0)  # type: ignore[arg-type]
     rp.check_step_time(design_stack(runtime.params, rate_hz=200.0), 200.0)
+
+
+def test_a_design_whose_solves_do_not_finish_within_the_tick_is_refused() -> None:
+    """With its solves cut at the rig's share of the tick, an MPC too slow for it would run as its fallback law."""
+    import sinusim.server.runtime_params as rp
+    from sinusim.controller.stack import design_stack
+
+    params = RigParams(controller=ControllerParams(name="qmm-du-ipm"))
+    cut = design_stack(params, rate_hz=200.0, solve_budget_s=1e-7)  # no solve can finish
+    budget = f"{rp.RIG_SOLVE_SHARE * 5.0:.2g} ms"
+    with pytest.raises(ValueError, match=rf"qmm-du-ipm does not finish its solve within {budget} .* 25 of 25 test "
+                                         r"steps fell back") as refused:
+        rp.check_step_time(cut, 200.0)
+    assert "Choose qmm-du-rt" in str(refused.value) and "Choose qmm-du-ipm" not in str(refused.value)
 
 
 def test_a_bound_changed_during_a_trial_judges_each_sample_by_the_bound_then(runtime: Runtime) -> None:
