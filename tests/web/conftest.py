@@ -216,6 +216,21 @@ def pixels(data: bytes) -> list[tuple[int, int, int]]:
     return [tuple(raw[i : i + 3]) for i in range(0, width * height * channels, channels)]  # type: ignore[misc]
 
 
+#: How long one screenshot of the embedded 3-D scene may wait for the page [ms]: the scene's software WebGL can
+#: stall the renderer for many seconds on a loaded 2-core box, and a poll of the scene then simply tries again.
+SCENE_SHOT_TIMEOUT_MS = 10_000
+
+
+def scene_pixels(page: Any) -> list[tuple[int, int, int]] | None:
+    """The RGB pixels of the embedded 3-D scene, or None when the renderer was too busy to take them."""
+    from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
+
+    try:
+        return pixels(page.locator("#scene-frame").screenshot(timeout=SCENE_SHOT_TIMEOUT_MS))
+    except PlaywrightTimeoutError:
+        return None
+
+
 def set_operator(server: Server, **changes: Any) -> None:
     """Change fields of the simulated operator (``PUT /api/params/operator``, the rest as they are)."""
     operator = server.request("GET", "/api/params")["operator"]

@@ -19,7 +19,7 @@ from typing import Any
 import pytest
 
 from sinusim.controller.paper import GRAM_FORCE_N
-from tests.web.conftest import SCREENSHOTS, Console, Server, pixels
+from tests.web.conftest import SCREENSHOTS, Console, Server, pixels, scene_pixels
 
 pytestmark = pytest.mark.browser
 
@@ -119,8 +119,8 @@ def test_trial_to_fracture_with_keys_then_export(
     page.wait_for_function("() => !document.querySelector('#scene-frame').hidden")
     deadline = time.monotonic() + 30  # let the embedded scene draw (software WebGL is slow on a loaded box)
     while time.monotonic() < deadline:
-        px = pixels(page.locator("#scene-frame").screenshot())
-        if sum(1 for r, g, b in px if r > g + 40 and r > b + 40) > len(px) // 100:
+        px = scene_pixels(page)
+        if px is not None and sum(1 for r, g, b in px if r > g + 40 and r > b + 40) > len(px) // 100:
             break
         page.wait_for_timeout(500)
     page.evaluate("window.scrollTo(0, 0)")  # the frame screenshots scrolled; the sticky bar belongs on top

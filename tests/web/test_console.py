@@ -17,7 +17,7 @@ from typing import Any
 
 import pytest
 
-from tests.web.conftest import DOCS_IMG, REPO, Console, Server, ServeProcess, pixels
+from tests.web.conftest import DOCS_IMG, REPO, Console, Server, ServeProcess, scene_pixels
 
 pytestmark = pytest.mark.browser
 
@@ -621,17 +621,18 @@ def test_restart_mid_trial_disables_then_recovers_the_page_and_the_scene(
             page.wait_for_timeout(300)
         assert live, [ws.url for ws in sockets]
         deadline = time.monotonic() + 45
-        tissue, colours = 0, 0
+        tissue, colours, size = 0, 0, 1
         while time.monotonic() < deadline:
-            px = pixels(page.locator("#scene-frame").screenshot())
-            colours = len(set(px))
-            tissue = sum(1 for r, g, b in px if r > g + 40 and r > b + 40)
-            if colours > 30 and tissue > len(px) // 100:
-                break
+            px = scene_pixels(page)
+            if px is not None:
+                colours, size = len(set(px)), len(px)
+                tissue = sum(1 for r, g, b in px if r > g + 40 and r > b + 40)
+                if colours > 30 and tissue > size // 100:
+                    break
             page.wait_for_timeout(1000)
         page.screenshot(path=str(screenshots / "after-restart.png"))
         assert colours > 30, "the 3-D scene looks blank after the restart"
-        assert tissue > len(px) // 100, "no tissue plate in the 3-D scene after the restart"
+        assert tissue > size // 100, "no tissue plate in the 3-D scene after the restart"
         assert console.unexpected() == []
     finally:
         context.close()

@@ -59,9 +59,14 @@ function safetyText(safety) {
 function solverText(status) {
   if (SOLVER_OK.has(status)) return status ? "solving normally" : "not run yet";
   if (status.startsWith("relaxed:")) return "outside its certified region: a relaxed, still bounded move";
-  if (status.startsWith("fallback")) return "fell back to the last safe control law";
+  // The fallback is the closed-form qmm-du-rt move for the current state (docs/CONTROLLER.md 9.5).
+  if (status.startsWith("fallback")) {
+    return status.includes("time_limit")
+      ? "its last solve did not finish within its share of the tick; the fallback move was used"
+      : "its last solve failed; the fallback move was used";
+  }
   if (status === "inaccurate") return "solved, less accurately";
-  if (status === "max_iter" || status === "time_limit") return "ran out of time; the last safe law was used";
+  if (status === "max_iter" || status === "time_limit") return "ran out of time; the fallback move was used";
   return status;
 }
 
