@@ -108,6 +108,9 @@ class SimRig:
             self.plant.reset(self.params.start_position_m)
             self._push_n = 0.0
             self._motor_n = 0.0
+            # The load cell holds its last sample until its next one (up to 8 ms at 125 Hz): taken before the
+            # reset, a push of several N would reach the reset stack's first tick and kick the tool.
+            self.cell.value = 0.0
 
     def start_calibration(self) -> None:
         """The operator holds the handle where it is, passively, through the grip of its arm."""

@@ -34,6 +34,25 @@ def test_interactive_push_moves_the_tool_and_is_measured():
     assert rig._push_target_n == 0.0
 
 
+def test_a_reset_leaves_no_reading_of_the_push_before_it():
+    """A trial starts from rest with the operator idle: the held sample of the push before it is gone at once
+    (it kicked the first tick of a trial started right after a plunge)."""
+    rig = SimRig(OperatorParams(mode="interactive", sensor_noise_n=0.0, sensor_quantum_n=0.0), step_s=0.005)
+    rig.haptic.open()
+    rig.set_push(8.0)
+    for _ in range(400):  # read every tick, as the loop does: the cell samples at its own 125 Hz
+        rig.haptic.command_force(0.0)
+        rig.sensor.latest()
+    rig.set_push(0.0)  # the push still ramps down at 4 N/s
+    rig.haptic.command_force(0.0)
+    held = rig.sensor.latest()
+    assert held.force_n > 7.0
+    rig.reset()
+    assert rig.sensor.latest().t_measured == held.t_measured  # no new sample yet: what it holds is read
+    assert rig.sensor.latest().force_n == 0.0
+    assert rig.haptic.read().position_m == OperatorParams().start_position_m
+
+
 def test_force_is_clamped_and_ramped_in():
     rig = SimRig(OperatorParams(), step_s=0.005, force_limit_n=10.0, ramp_s=0.3)
     rig.haptic.open()
