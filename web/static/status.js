@@ -59,7 +59,7 @@ function safetyText(safety) {
 function solverText(status) {
   if (SOLVER_OK.has(status)) return status ? "solving normally" : "not run yet";
   if (status.startsWith("relaxed:")) return "outside its certified region: a relaxed, still bounded move";
-  // The fallback is the closed-form qmm-du-rt move for the current state (docs/CONTROLLER.md 9.5).
+  // The fallback: offset-free, the closed-form qmm-du-rt move of the current state; paper, its tail law (CONTROLLER.md 9.5).
   if (status.startsWith("fallback")) {
     return status.includes("time_limit")
       ? "its last solve did not finish within its share of the tick; the fallback move was used"
